@@ -1,0 +1,19 @@
+"""The PC's side of the cart's serial link: ``SerialCart`` and its named errors."""
+
+from actor.driver.errors import (
+    CartDisconnectedError,
+    CartError,
+    CartFirmwareError,
+    CartFrameError,
+    CartLateReplyError,
+    CartNotConnectedError,
+    CartPowerUpError,
+    CartTimeoutError,
+)
+from actor.driver.frames import CartReading, FrameTracker
+from actor.driver.serial_cart import SerialCart
+
+__all__ = [
+    "CartDisconnectedError", "CartError", "CartFirmwareError", "CartFrameError", "CartLateReplyError",
+    "CartNotConnectedError", "CartPowerUpError", "CartReading", "CartTimeoutError", "FrameTracker", "SerialCart",
+]

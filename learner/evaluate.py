@@ -1,0 +1,109 @@
+"""Greedy evaluation from 100 fixed start positions, and saving/loading learned policies."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from learner.network import StackedGreedyPolicy, Weights
+from learner.rollout import run_episodes
+from protocol.task import TaskSettings
+from simulator.dynamics import Dynamics
+from simulator.env import GolfCartVecEnv
+
+EVAL_SEED = 20210507
+EVAL_STARTS = 100
+
+
+def fixed_starts(n: int = EVAL_STARTS, seed: int = EVAL_SEED, task: TaskSettings = TaskSettings()) -> np.ndarray:
+    """The evaluation's start positions: uniform in [-0.5, 0.5] from a fixed seed."""
+    return np.random.default_rng(seed).uniform(-task.start_range, task.start_range, n)
+
+
+@dataclass
+class Evaluation:
+    success_rate: float
+    """Fraction of episodes in the goal set at step 250 (the paper's success)."""
+    mean_steps_to_goal: float
+    """Mean steps until the wheel entered the goal set for good, over successful episodes."""
+    mean_cost: float
+    """Mean summed cost per episode."""
+    failures: int
+    """Episodes that ended in the forbidden set."""
+    episodes: int
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def evaluate(policies: list[Weights], dynamics: Dynamics, task: TaskSettings = TaskSettings(),
+             starts: np.ndarray | None = None, scales: list | None = None) -> list[Evaluation]:
+    """Run each policy greedily from every start at once; one Evaluation per policy."""
+    starts = fixed_starts(task=task) if starts is None else np.asarray(starts, dtype=np.float64)
+    lanes, k = len(policies), len(starts)
+    stacked = [(np.stack([p[layer][0] for p in policies]), np.stack([p[layer][1] for p in policies])[:, None, :])
+               for layer in range(len(policies[0]))]
+    policy = StackedGreedyPolicy(stacked, None if scales is None else np.asarray(scales, np.float32))
+    env = GolfCartVecEnv(dynamics, lanes * k, task)
+    played = run_episodes(env, lambda states, t: policy(states.reshape(lanes, k, 3)).reshape(-1), np.tile(starts, lanes))
+    success = played.success(task.episode_steps, task).reshape(lanes, k)
+    steps = played.steps_to_goal(task.episode_steps, task).reshape(lanes, k)
+    cost = played.total_cost.reshape(lanes, k)
+    failures = (played.terminal.any(axis=0)).reshape(lanes, k)
+    results = []
+    for lane in range(lanes):
+        reached = steps[lane][~np.isnan(steps[lane])]
+        results.append(Evaluation(
+            success_rate=float(success[lane].mean()),
+            mean_steps_to_goal=float(reached.mean()) if reached.size else float("nan"),
+            mean_cost=float(cost[lane].mean()), failures=int(failures[lane].sum()), episodes=k))
+    return results
+
+
+POLICY_FORMAT = "dcmotor-rl/q-network"
+POLICY_VERSION = 1
+
+
+def save_policy(path: str | os.PathLike, weights: Weights, input_scale, meta: dict | None = None) -> None:
+    """Write a Q network as JSON (no pickle): layer shapes and values, input scale, metadata."""
+    document = {
+        "format": POLICY_FORMAT, "version": POLICY_VERSION,
+        "input_scale": [float(v) for v in input_scale],
+        "layers": [{"weight": np.asarray(w, np.float64).tolist(), "bias": np.asarray(b, np.float64).tolist()}
+                   for w, b in weights],
+        "meta": meta or {},
+    }
+    Path(path).write_text(json.dumps(document, indent=1))
+
+
+def load_policy(path: str | os.PathLike) -> tuple[Weights, np.ndarray, dict]:
+    """Read a policy written by save_policy; errors name the file and what is wrong."""
+    path = Path(path)
+    try:
+        document = json.loads(path.read_text())
+    except FileNotFoundError as error:
+        raise ValueError(f"{path}: no such policy file") from error
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{path}: not a JSON policy file ({error})") from error
+    if not isinstance(document, dict) or document.get("format") != POLICY_FORMAT:
+        raise ValueError(f"{path}: not a {POLICY_FORMAT} file (field 'format')")
+    if document.get("version") != POLICY_VERSION:
+        raise ValueError(f"{path}: policy version {document.get('version')!r} not understood (this build reads {POLICY_VERSION})")
+    try:
+        weights = [(np.asarray(layer["weight"], np.float32), np.asarray(layer["bias"], np.float32))
+                   for layer in document["layers"]]
+        scale = np.asarray(document["input_scale"], np.float32)
+    except (KeyError, TypeError, ValueError) as error:
+        raise ValueError(f"{path}: malformed field in policy ({error})") from error
+    fan_in = 4
+    for index, (w, b) in enumerate(weights):
+        if w.ndim != 2 or w.shape[0] != fan_in or b.shape != (w.shape[1],):
+            raise ValueError(f"{path}: layer {index} has weight {w.shape} and bias {b.shape}, which do not chain")
+        fan_in = w.shape[1]
+    if fan_in != 1 or scale.shape != (3,):
+        raise ValueError(f"{path}: the network must end in one output and input_scale hold 3 factors")
+    return weights, scale, document.get("meta", {})

@@ -1,0 +1,169 @@
+"""Full-batch Rprop fitting of stacked sigmoid MLPs, with a hand-written backward pass.
+
+The networks are tiny (at most 171 parameters) and the pattern sets large (up to ~10^5
+rows), so an epoch is a handful of batched matrix products and element-wise sigmoids; the
+autograd graph would only add overhead. Each lane (one network) has its own rows (padded
+with zero-weight rows to a common length), its own loss and its own Rprop state, and stops
+on its own when its loss has converged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+
+@dataclass(frozen=True)
+class RpropSettings:
+    """Rprop (the iRprop- variant torch uses) and when a fit stops."""
+
+    initial_step: float = 0.01
+    """Initial per-weight step size (torch's Rprop lr)."""
+    eta_minus: float = 0.5
+    """Step size factor after a gradient sign change."""
+    eta_plus: float = 1.2
+    """Step size factor while the gradient keeps its sign."""
+    min_step: float = 1e-6
+    max_step: float = 50.0
+    max_epochs: int = 150
+    """Upper bound on epochs per fit (the authors always ran exactly 150)."""
+    min_epochs: int = 0
+    """Epochs always run before the convergence test applies."""
+    tolerance: float = 0.0
+    """Stop a lane when its loss fell by less than this fraction over ``window`` epochs (0: never)."""
+    window: int = 5
+
+
+class StackedMLP:
+    """``lanes`` sigmoid MLPs as stacked torch tensors, feature-major.
+
+    Inside, weights are (lanes, fan_out, fan_in) and activations (lanes, features, rows): a
+    product with a tiny left operand and a long right one is several times faster on the CPU
+    than the row-major layout. The numpy side keeps the (fan_in, fan_out) convention.
+    """
+
+    def __init__(self, layers: list[tuple[np.ndarray, np.ndarray]]):
+        self.weights = [torch.tensor(np.swapaxes(w, 1, 2), dtype=torch.float32).contiguous() for w, _ in layers]
+        self.biases = [torch.tensor(np.swapaxes(b, 1, 2), dtype=torch.float32).contiguous() for _, b in layers]
+        self.lanes = self.weights[0].shape[0]
+
+    def parameters(self) -> list[torch.Tensor]:
+        return [p for pair in zip(self.weights, self.biases) for p in pair]
+
+    def numpy_layers(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Weights as numpy in the (lanes, fan_in, fan_out) / (lanes, 1, fan_out) convention."""
+        return [(np.ascontiguousarray(np.swapaxes(w.numpy(), 1, 2)), np.ascontiguousarray(np.swapaxes(b.numpy(), 1, 2)))
+                for w, b in zip(self.weights, self.biases)]
+
+    def set_lanes(self, lanes: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray]]) -> None:
+        """Overwrite the networks of some lanes (a reset) with the matching lanes of ``layers``."""
+        index = torch.as_tensor(lanes, dtype=torch.long)
+        for w, b, (new_w, new_b) in zip(self.weights, self.biases, layers):
+            w[index] = torch.as_tensor(np.swapaxes(new_w[lanes], 1, 2))
+            b[index] = torch.as_tensor(np.swapaxes(new_b[lanes], 1, 2))
+
+    @torch.no_grad()
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(lanes, fan_in, rows) -> (lanes, rows) outputs."""
+        h = x
+        for w, b in zip(self.weights, self.biases):
+            h = torch.sigmoid(torch.baddbmm(b, w, h))
+        return h[:, 0, :]
+
+    @torch.no_grad()
+    def loss_and_gradients(self, x: torch.Tensor, target: torch.Tensor, row_weight: torch.Tensor
+                           ) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """Per-lane weighted squared error and its gradients, in ``parameters()`` order.
+
+        ``x`` is (lanes, fan_in, rows); ``row_weight`` is (lanes, rows): 1/n_lane on a lane's
+        real rows, 0 on padding, so each lane's loss is its own mean squared error.
+        """
+        activations = [x]
+        h = x
+        for w, b in zip(self.weights, self.biases):
+            h = torch.sigmoid(torch.baddbmm(b, w, h))
+            activations.append(h)
+        out = h[:, 0, :]
+        error = out - target
+        weighted = error * row_weight
+        loss = (weighted * error).sum(dim=1)
+        # d loss / d pre-activation of the output layer, (lanes, 1, rows)
+        delta = (2.0 * weighted * out * (1.0 - out)).unsqueeze(1)
+        grads: list[torch.Tensor] = []
+        for layer in range(len(self.weights) - 1, -1, -1):
+            below = activations[layer]
+            grads.append(delta.sum(dim=2, keepdim=True))              # bias (lanes, out, 1)
+            grads.append(torch.bmm(delta, below.transpose(1, 2)))      # weight (lanes, out, in)
+            if layer:
+                delta = torch.bmm(self.weights[layer].transpose(1, 2), delta) * below * (1.0 - below)
+        grads.reverse()  # now (W0, b0, W1, b1, ...)
+        return loss, grads
+
+
+class StackedRprop:
+    """Rprop state for every parameter of a StackedMLP; lanes can be frozen or reset."""
+
+    def __init__(self, net: StackedMLP, settings: RpropSettings):
+        self.net = net
+        self.settings = settings
+        self.steps = [torch.full_like(p, settings.initial_step) for p in net.parameters()]
+        self.previous = [torch.zeros_like(p) for p in net.parameters()]
+
+    def reset_lanes(self, lanes: np.ndarray) -> None:
+        index = torch.as_tensor(lanes, dtype=torch.long)
+        for step, previous in zip(self.steps, self.previous):
+            step[index] = self.settings.initial_step
+            previous[index] = 0.0
+
+    @torch.no_grad()
+    def update(self, grads: list[torch.Tensor], active: torch.Tensor) -> None:
+        """One Rprop step; lanes where ``active`` is false are left untouched."""
+        s = self.settings
+        shape = (-1,) + (1,) * (grads[0].dim() - 1)
+        live = active.view(shape).to(grads[0].dtype)
+        for param, grad, step, previous in zip(self.net.parameters(), grads, self.steps, self.previous):
+            grad = grad * live
+            sign = torch.sign(grad * previous)
+            factor = torch.where(sign > 0, s.eta_plus, torch.where(sign < 0, s.eta_minus, 1.0))
+            step.mul_(factor).clamp_(s.min_step, s.max_step)
+            grad = torch.where(sign < 0, torch.zeros_like(grad), grad)
+            param.sub_(torch.sign(grad) * step)
+            previous.copy_(grad)
+
+
+@dataclass
+class FitReport:
+    epochs: np.ndarray
+    """Epochs each lane ran."""
+    loss: np.ndarray
+    """Each lane's loss at its last epoch."""
+
+
+def fit(net: StackedMLP, optimizer: StackedRprop, x: torch.Tensor, target: torch.Tensor,
+        row_weight: torch.Tensor, settings: RpropSettings, max_epochs: np.ndarray | None = None) -> FitReport:
+    """Full-batch Rprop on every lane until it converges or reaches its epoch budget."""
+    lanes = net.lanes
+    budget = np.full(lanes, settings.max_epochs) if max_epochs is None else np.asarray(max_epochs)
+    active = torch.ones(lanes, dtype=torch.bool)
+    epochs = np.zeros(lanes, dtype=np.int64)
+    history: list[np.ndarray] = []
+    last_loss = np.full(lanes, np.nan)
+    for epoch in range(int(budget.max())):
+        loss, grads = net.loss_and_gradients(x, target, row_weight)
+        loss_np = loss.numpy()
+        live = active.numpy()
+        last_loss[live] = loss_np[live]
+        epochs[live] += 1
+        history.append(loss_np)
+        stop = epochs >= budget
+        if settings.tolerance > 0 and epoch + 1 >= max(settings.min_epochs, settings.window + 1):
+            before = history[-1 - settings.window]
+            stop |= (before - loss_np) <= settings.tolerance * np.maximum(before, 1e-12)
+        still = live & ~stop
+        if not still.any():
+            break
+        active = torch.from_numpy(still)
+        optimizer.update(grads, active)
+    return FitReport(epochs, last_loss)

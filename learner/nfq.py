@@ -1,0 +1,314 @@
+"""Neural Fitted Q iteration (Riedmiller 2005) as the paper runs it, for many lanes at once.
+
+One episode per lane, then one NFQ iteration per lane:
+
+1. act for an episode: greedy on the current Q network, epsilon-random by the schedule;
+2. add its transitions to the lane's pattern set (growing batch), and hint-to-goal rows
+   (random goal states, any action, target 0) up to ``hint_percent`` of the transitions;
+3. targets ``c + gamma * min_b Q(s', b)`` for both actions in one pass, just ``c`` where s'
+   is forbidden (terminal), 0 for hint rows;
+4. every ``reset_every`` episodes, re-initialise the network and Rprop state (the targets
+   were already computed by the old network, as the authors do);
+5. full-batch Rprop on all rows, warm-started from the previous network, until the loss has
+   converged or ``max_epochs`` (the faithful setting: exactly 150 epochs every time).
+
+A lane is one seed of one configuration; lanes that share the network size train together in
+one batched network pass (see ``learner.fit``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import torch
+
+from learner.fit import FitReport, RpropSettings, StackedMLP, StackedRprop, fit
+from learner.network import StackedGreedyPolicy, init_weights, layer_sizes
+from learner.rollout import Episodes, run_episodes
+from learner.schedules import EXPLORATIONS, STARTS, epsilon, start_position
+from protocol.task import TaskSettings
+from simulator.dynamics import Dynamics
+from simulator.env import GolfCartVecEnv
+
+
+@dataclass(frozen=True)
+class NFQSettings:
+    """One learning run; defaults are the paper's best simulation settings."""
+
+    episodes: int = 300
+    """Episodes to learn for (one NFQ iteration after each)."""
+    parameters: int = 91
+    """Q network size: 39, 61, 91, 121 or 171 parameters (4-4-3-1 ... 4-10-10-1)."""
+    hint_percent: float = 2.0
+    """Hint-to-goal rows, as a percentage of the transitions collected so far."""
+    hint_voltage: float = 0.2
+    """Hint states draw their voltage uniformly in [-hint_voltage, hint_voltage]."""
+    exploration: str = "linear"
+    """Exploration schedule: none, constant_2, constant_10, linear or exponential."""
+    reset_every: int = 50
+    """Re-initialise network and optimiser every this many episodes (0: never)."""
+    starts: str = "curriculum_exponential"
+    """Start positions: gaussian_0.15, gaussian_0.3, uniform, curriculum_linear, curriculum_exponential."""
+    curriculum_full_at: float = 2 / 3
+    """Fraction of the run after which a curriculum reaches the full start range."""
+    curriculum_rate: float = 1.0
+    """Growth of the exponential curriculum's range per episode, in e-folds (the authors: 1)."""
+    gamma: float = 1.0
+    """Discount factor (the authors' code: 1, a minimum-time task with a terminal failure)."""
+    max_epochs: int = 150
+    """Rprop epochs per NFQ iteration at most (the authors: exactly 150)."""
+    tolerance: float = 1e-3
+    """Stop Rprop when the loss fell by less than this fraction over ``window`` epochs; 0 = fixed epochs."""
+    window: int = 5
+    """Epochs over which convergence is judged."""
+    min_epochs: int = 10
+    """Epochs always run in an iteration before convergence may stop it."""
+    input_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    """Factors on (pos, vel, voltage) before they enter the network (the paper: none)."""
+    seed: int = 0
+    """Seeds network initialisation, start positions, exploration and hint rows."""
+
+    def __post_init__(self) -> None:
+        layer_sizes(self.parameters)
+        if self.exploration not in EXPLORATIONS:
+            raise ValueError(f"unknown exploration '{self.exploration}'; choose one of {', '.join(EXPLORATIONS)}")
+        if self.starts not in STARTS:
+            raise ValueError(f"unknown starts '{self.starts}'; choose one of {', '.join(STARTS)}")
+        if self.episodes < 1 or self.max_epochs < 1 or self.reset_every < 0 or not 0 <= self.hint_percent < 100:
+            raise ValueError(f"NFQSettings out of range: episodes={self.episodes}, max_epochs={self.max_epochs}, "
+                             f"reset_every={self.reset_every}, hint_percent={self.hint_percent}")
+        if not 0 < self.gamma <= 1:
+            raise ValueError(f"NFQSettings.gamma must lie in (0, 1], got {self.gamma}")
+
+    @classmethod
+    def faithful(cls, **changes) -> "NFQSettings":
+        """The authors' fitting schedule: exactly 150 Rprop epochs in every iteration."""
+        return cls(**{"tolerance": 0.0, "min_epochs": 0, **changes})
+
+    def replace(self, **changes) -> "NFQSettings":
+        known = {f.name for f in dataclasses.fields(self)}
+        unknown = sorted(set(changes) - known)
+        if unknown:
+            raise ValueError(f"unknown NFQ setting(s): {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass
+class EpisodeLog:
+    """What happened in one episode of one lane."""
+
+    episode: int
+    length: int
+    cost: float
+    success: bool
+    loss: float
+    epochs: int
+    transitions: int
+    start: float
+    epsilon: float
+    reset: bool
+    act_s: float
+    """Wall time of the episode's acting (simulator and policy)."""
+    fit_s: float
+    """Wall time of the NFQ iteration (targets and Rprop)."""
+
+
+@dataclass
+class LaneResult:
+    settings: NFQSettings
+    log: list[EpisodeLog] = field(default_factory=list)
+    layers: list[tuple[np.ndarray, np.ndarray]] | None = None
+    """Final network (fan_in, fan_out) per layer."""
+
+    @property
+    def train_successes(self) -> int:
+        return sum(entry.success for entry in self.log)
+
+    @property
+    def transitions(self) -> int:
+        return self.log[-1].transitions if self.log else 0
+
+
+class PatternSet:
+    """Each lane's growing batch: transitions and hint rows, feature-major, padded to a common length."""
+
+    def __init__(self, lanes: int, capacity: int):
+        self.capacity = capacity
+        self.inputs = torch.zeros(lanes, 4, capacity)      # pos, vel, voltage, action
+        self.next_states = torch.zeros(lanes, 3, capacity)
+        self.costs = torch.zeros(lanes, capacity)
+        self.bootstrap = torch.zeros(lanes, capacity)      # 0 on terminal and hint rows
+        self.rows = np.zeros(lanes, dtype=np.int64)
+        self.transitions = np.zeros(lanes, dtype=np.int64)
+        self.hints = np.zeros(lanes, dtype=np.int64)
+
+    def _grow(self, needed: int) -> None:
+        if needed <= self.capacity:
+            return
+        new = max(needed, int(self.capacity * 1.5))
+        for name in ("inputs", "next_states", "costs", "bootstrap"):
+            old = getattr(self, name)
+            grown = torch.zeros(old.shape[:-1] + (new,))
+            grown[..., :self.capacity] = old
+            setattr(self, name, grown)
+        self.capacity = new
+
+    def append(self, lane: int, inputs: np.ndarray, next_states: np.ndarray, costs: np.ndarray,
+               bootstrap: np.ndarray, hint: bool = False) -> None:
+        count = len(costs)
+        start = int(self.rows[lane])
+        self._grow(start + count)
+        rows = slice(start, start + count)
+        self.inputs[lane, :, rows] = torch.from_numpy(np.ascontiguousarray(inputs.T, dtype=np.float32))
+        self.next_states[lane, :, rows] = torch.from_numpy(np.ascontiguousarray(next_states.T, dtype=np.float32))
+        self.costs[lane, rows] = torch.from_numpy(costs.astype(np.float32))
+        self.bootstrap[lane, rows] = torch.from_numpy(bootstrap.astype(np.float32))
+        self.rows[lane] += count
+        if hint:
+            self.hints[lane] += count
+        else:
+            self.transitions[lane] += count
+
+    def view(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(inputs, next_states, costs, bootstrap, row_weight) trimmed to the longest lane."""
+        used = int(self.rows.max())
+        weight = torch.zeros(len(self.rows), used)
+        for lane, rows in enumerate(self.rows):
+            weight[lane, :rows] = 1.0 / max(int(rows), 1)
+        return (self.inputs[..., :used], self.next_states[..., :used], self.costs[:, :used],
+                self.bootstrap[:, :used], weight)
+
+
+@torch.no_grad()
+def compute_targets(net: StackedMLP, next_states: torch.Tensor, costs: torch.Tensor,
+                    bootstrap: torch.Tensor, gamma: torch.Tensor) -> torch.Tensor:
+    """c + gamma * min_b Q(s', b), both actions in one network pass; just c where not bootstrapped."""
+    lanes, _, rows = next_states.shape
+    both = torch.empty(lanes, 4, 2 * rows)
+    both[:, :3, :rows] = next_states
+    both[:, :3, rows:] = next_states
+    both[:, 3, :rows] = 0.0
+    both[:, 3, rows:] = 1.0
+    q = net.forward(both)
+    best_next = torch.minimum(q[:, :rows], q[:, rows:])
+    return costs + gamma.view(-1, 1) * best_next * bootstrap
+
+
+ProgressCallback = Callable[[int, list[LaneResult]], None]
+
+
+def train_lanes(lane_settings: list[NFQSettings], dynamics: Dynamics, task: TaskSettings = TaskSettings(),
+                progress: ProgressCallback | None = None) -> list[LaneResult]:
+    """Run NFQ for every lane; all lanes must share the network size and episode count."""
+    first = lane_settings[0]
+    if any(s.parameters != first.parameters or s.episodes != first.episodes for s in lane_settings):
+        raise ValueError("lanes trained together must share 'parameters' and 'episodes'")
+    lanes = len(lane_settings)
+    episodes = first.episodes
+    sizes = layer_sizes(first.parameters)
+    rngs = [np.random.default_rng(s.seed) for s in lane_settings]
+    init_rngs = [np.random.default_rng([s.seed, 1]) for s in lane_settings]
+    net = StackedMLP(_fresh_layers(sizes, init_rngs, np.arange(lanes)))
+    rprop = RpropSettings(max_epochs=max(s.max_epochs for s in lane_settings), tolerance=first.tolerance,
+                          window=first.window, min_epochs=first.min_epochs)
+    optimizer = StackedRprop(net, rprop)
+    patterns = PatternSet(lanes, capacity=min(episodes, 400) * task.episode_steps)
+    gamma = torch.tensor([s.gamma for s in lane_settings])
+    env = GolfCartVecEnv(dynamics, lanes, task)
+    results = [LaneResult(s) for s in lane_settings]
+    budget = np.array([s.max_epochs for s in lane_settings])
+    scale = np.array([s.input_scale for s in lane_settings], dtype=np.float32)  # (lanes, 3)
+
+    for episode in range(episodes):
+        starts = np.array([start_position(s.starts, episode, episodes, rng, task.start_range,
+                                          s.curriculum_full_at, s.curriculum_rate)
+                           for s, rng in zip(lane_settings, rngs)])
+        eps = np.array([epsilon(s.exploration, episode, episodes) for s in lane_settings])
+        began = time.perf_counter()
+        played = _play(env, net, starts, eps, rngs, task, scale)
+        acted = time.perf_counter()
+        successes = played.success(task.episode_steps, task)
+        for lane in range(lanes):
+            _collect(patterns, lane, played, lane_settings[lane], rngs[lane], task, scale[lane])
+
+        inputs, next_states, costs, bootstrap, row_weight = patterns.view()
+        targets = compute_targets(net, next_states, costs, bootstrap, gamma)
+        # never after the last episode: that would hand back a network fitted only once
+        reset = np.array([s.reset_every > 0 and (episode + 1) % s.reset_every == 0 and episode + 1 < episodes
+                          for s in lane_settings])
+        if reset.any():
+            index = np.flatnonzero(reset)
+            net.set_lanes(index, _fresh_layers(sizes, init_rngs, index, lanes))
+            optimizer.reset_lanes(index)
+        report: FitReport = fit(net, optimizer, inputs, targets, row_weight, rprop, budget)
+        fitted = time.perf_counter()
+
+        for lane, result in enumerate(results):
+            result.log.append(EpisodeLog(
+                episode=episode, length=int(played.length[lane]), cost=float(played.total_cost[lane]),
+                success=bool(successes[lane]), loss=float(report.loss[lane]), epochs=int(report.epochs[lane]),
+                transitions=int(patterns.transitions[lane]), start=float(starts[lane]), epsilon=float(eps[lane]),
+                reset=bool(reset[lane]), act_s=acted - began, fit_s=fitted - acted))
+        if progress is not None:
+            progress(episode, results)
+
+    final = net.numpy_layers()
+    for lane, result in enumerate(results):
+        result.layers = [(w[lane], b[lane, 0]) for w, b in final]
+    return results
+
+
+def _fresh_layers(sizes: tuple[int, ...], init_rngs: list[np.random.Generator], index: np.ndarray,
+                  lanes: int | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
+    """New initial weights for the lanes in ``index`` (others zero), each from its own generator."""
+    lanes = len(index) if lanes is None else lanes
+    stacked = [(np.zeros((lanes, i, o), np.float32), np.zeros((lanes, 1, o), np.float32))
+               for i, o in zip(sizes[:-1], sizes[1:])]
+    for lane in index:
+        for (w, b), (new_w, new_b) in zip(stacked, init_weights(sizes, init_rngs[lane], 1)):
+            w[lane], b[lane] = new_w[0], new_b[0]
+    return stacked
+
+
+def _play(env: GolfCartVecEnv, net: StackedMLP, starts: np.ndarray, eps: np.ndarray,
+          rngs: list[np.random.Generator], task: TaskSettings, scale: np.ndarray) -> Episodes:
+    """One epsilon-greedy episode per lane; the random draws are made up front, per lane."""
+    steps = task.episode_steps
+    explore = np.stack([rng.random(steps) < e for rng, e in zip(rngs, eps)], axis=1)      # (T, lanes)
+    random_actions = np.stack([rng.integers(0, 2, steps) for rng in rngs], axis=1)
+    policy = StackedGreedyPolicy(net.numpy_layers(), scale)
+
+    def act(states: np.ndarray, t: int) -> np.ndarray:
+        greedy = policy(states[:, None, :])[:, 0]
+        return np.where(explore[t], random_actions[t], greedy)
+
+    return run_episodes(env, act, starts)
+
+
+def _collect(patterns: PatternSet, lane: int, played: Episodes, settings: NFQSettings,
+             rng: np.random.Generator, task: TaskSettings, scale: np.ndarray) -> None:
+    """Append one lane's new transitions and top its hint rows up to hint_percent."""
+    states, actions, costs, next_states, terminal = played.lane_rows(lane)
+    inputs = np.concatenate([states * scale, actions[:, None].astype(np.float64)], axis=1)
+    patterns.append(lane, inputs, next_states * scale, costs, (~terminal).astype(np.float64))
+    wanted = int(round(settings.hint_percent / 100.0 * patterns.transitions[lane]))
+    missing = wanted - int(patterns.hints[lane])
+    if missing > 0:
+        hint_inputs = np.stack([
+            rng.uniform(-task.goal_pos, task.goal_pos, missing),
+            rng.uniform(-task.goal_vel, task.goal_vel, missing),
+            rng.uniform(-settings.hint_voltage, settings.hint_voltage, missing),
+            rng.integers(0, 2, missing).astype(np.float64)], axis=1)
+        hint_inputs[:, :3] *= scale
+        zeros = np.zeros(missing)
+        patterns.append(lane, hint_inputs, np.zeros((missing, 3)), zeros, zeros, hint=True)
+
+
+def train(settings: NFQSettings, dynamics: Dynamics, task: TaskSettings = TaskSettings(),
+          progress: ProgressCallback | None = None) -> LaneResult:
+    """One learning run (a single lane)."""
+    return train_lanes([settings], dynamics, task, progress)[0]

@@ -1,0 +1,125 @@
+"""Golf-cart steering environments over any ``Dynamics`` (1-NN or physics plant).
+
+| item        | value                                                                         |
+|-------------|-------------------------------------------------------------------------------|
+| observation | Box(3): pos (error to target, rev), vel (rev/step), voltage (applied, [-1, 1]) |
+| action      | Discrete(2): 0 ramps the command down by 0.1, 1 ramps it up by 0.1            |
+| reward      | minus the task cost: 0 goal, -1 forbidden, -0.001 (-0.002 moving away) else  |
+| start       | at rest (vel 0, voltage 0) at a position uniform in [-0.5, 0.5] (or given)   |
+| terminated  | the wheel entered the forbidden set (|pos| > 0.7 or |vel| > 0.04)             |
+| truncated   | after 250 steps                                                              |
+| info        | cost, goal (in the goal set), distance (to the nearest recorded state, 1-NN)  |
+
+The actuation delay of the hardware is part of the environment: the voltage a state shows
+is applied over the coming step, and the command an action sets is applied one step later.
+
+``GolfCartVecEnv`` steps many wheels in one call (numpy arrays in and out);
+``GolfCartEnv`` is the Gymnasium single-wheel view of it.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from protocol.task import TaskSettings, cost as task_cost, is_forbidden, is_goal, ramp
+from simulator.dynamics import Dynamics
+
+
+class GolfCartVecEnv:
+    """``n`` independent wheels stepped together; finished wheels stay put until reset."""
+
+    def __init__(self, dynamics: Dynamics, n: int = 1, task: TaskSettings = TaskSettings(), seed: int | None = None):
+        if n < 1:
+            raise ValueError(f"GolfCartVecEnv needs n >= 1 wheels, got {n}")
+        self.dynamics = dynamics
+        self.n = n
+        self.task = task
+        self.rng = np.random.default_rng(seed)
+        self._index = np.arange(n)
+        self.state = np.zeros((n, 3))
+        """(n, 3) observation: error to target, velocity, applied voltage."""
+        self.pending = np.zeros(n)
+        """The command sent last step, applied from the next step on."""
+        self.steps = np.zeros(n, dtype=np.int64)
+        self.done = np.ones(n, dtype=bool)
+
+    def reset(self, seed: int | None = None, starts: np.ndarray | None = None) -> np.ndarray:
+        """Every wheel at rest with zero command, at ``starts`` (errors to target) or uniform ones."""
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        if starts is None:
+            starts = self.rng.uniform(-self.task.start_range, self.task.start_range, self.n)
+        starts = np.broadcast_to(np.asarray(starts, dtype=np.float64), (self.n,))
+        self.state = np.zeros((self.n, 3))
+        self.state[:, 0] = starts
+        self.pending = np.zeros(self.n)
+        self.steps = np.zeros(self.n, dtype=np.int64)
+        self.done = np.zeros(self.n, dtype=bool)
+        self.dynamics.reset(self._index, starts + self.task.target, self.rng)
+        return self.state.copy()
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+        """Advance live wheels; returns (obs, cost, terminated, truncated, info) arrays of length n."""
+        actions = np.broadcast_to(np.asarray(actions, dtype=np.int64), (self.n,))
+        live = ~self.done
+        idx = self._index[live]
+        cost = np.zeros(self.n)
+        distance = np.zeros(self.n)
+        terminated = np.zeros(self.n, dtype=bool)
+        truncated = np.zeros(self.n, dtype=bool)
+        if idx.size:
+            absolute = self.state[idx].copy()
+            absolute[:, 0] += self.task.target
+            result = self.dynamics.step(absolute, actions[idx], idx)
+            next_pos = result.next_pos - self.task.target
+            next_voltage = self.pending[idx]
+            self.pending[idx] = ramp(next_voltage, actions[idx], self.task)
+            self.state[idx, 0] = next_pos
+            self.state[idx, 1] = result.next_vel
+            self.state[idx, 2] = next_voltage
+            self.steps[idx] += 1
+            cost[idx] = task_cost(next_pos, result.next_vel, next_voltage, self.task)
+            distance[idx] = result.distance
+            terminated[idx] = is_forbidden(next_pos, result.next_vel, self.task)
+            truncated[idx] = ~terminated[idx] & (self.steps[idx] >= self.task.episode_steps)
+            self.done[idx] = terminated[idx] | truncated[idx]
+        goal = is_goal(self.state[:, 0], self.state[:, 1], self.task)
+        return self.state.copy(), cost, terminated, truncated, {"distance": distance, "goal": goal}
+
+
+class GolfCartEnv(gym.Env):
+    """Gymnasium view of one wheel: ``reset(seed=..., options={'start': pos})``, ``step(a)``."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, dynamics: Dynamics, task: TaskSettings = TaskSettings()):
+        self.task = task
+        self._vec = GolfCartVecEnv(dynamics, 1, task)
+        # Beyond these the episode has long ended: the forbidden set bounds pos and vel.
+        high = np.array([2.0 + abs(task.target), 1.0, task.max_voltage])
+        self.observation_space = gym.spaces.Box(-high, high, dtype=np.float64)
+        self.action_space = gym.spaces.Discrete(2)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        options = options or {}
+        unknown = set(options) - {"start"}
+        if unknown:
+            raise ValueError(f"GolfCartEnv.reset: unknown option(s) {sorted(unknown)}; known: ['start']")
+        start = options.get("start")
+        if start is None:
+            start = self.np_random.uniform(-self.task.start_range, self.task.start_range)
+        obs = self._vec.reset(seed=None if seed is None else int(self.np_random.integers(2**63)), starts=start)
+        return obs[0], {"distance": 0.0}
+
+    def step(self, action):
+        if not self.action_space.contains(action):
+            raise ValueError(f"GolfCartEnv.step: action must be 0 or 1, got {action!r}")
+        if self._vec.done[0]:
+            raise RuntimeError("GolfCartEnv.step called on a finished episode; call reset() first")
+        obs, cost, terminated, truncated, info = self._vec.step(np.array([action]))
+        return (obs[0], -float(cost[0]), bool(terminated[0]), bool(truncated[0]),
+                {"cost": float(cost[0]), "distance": float(info["distance"][0]), "goal": bool(info["goal"][0])})

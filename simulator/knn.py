@@ -1,0 +1,70 @@
+"""The paper's simulator: 1-nearest-neighbour over recorded hardware transitions.
+
+One KD-tree per action over (pos, vel, voltage). Queried with a state and an action, it
+finds the recorded transition of that action whose state is nearest (Euclidean) and returns
+that transition's next position and velocity. The next voltage is not taken from the
+recording: it follows from the actions actually taken (see ``protocol.task``), as in the
+authors' simulator. Queried exactly at a recorded state it reproduces that transition.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Iterable
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from protocol.golfcart import Transitions, load_transitions
+from protocol.task import N_ACTIONS
+from simulator.dynamics import Dynamics, StepResult
+
+
+class KnnDynamics(Dynamics):
+    """1-NN dynamics; stateless, so any number of wheels can share it."""
+
+    def __init__(self, transitions: Transitions):
+        if len(transitions) == 0:
+            raise ValueError("KnnDynamics needs at least one transition")
+        self.transitions = transitions
+        states = transitions.states
+        self._trees: list[cKDTree] = []
+        self._next: list[np.ndarray] = []
+        for action in range(N_ACTIONS):
+            rows = transitions.action == action
+            if not rows.any():
+                raise ValueError(f"the recordings hold no transition with action {action}; "
+                                 f"1-NN needs both actions ({', '.join(transitions.sources)})")
+            # A state recorded twice (the wheel at rest) maps to one of its recorded
+            # successors; a query at a recorded state is always at distance 0.
+            self._trees.append(cKDTree(states[rows], balanced_tree=True, compact_nodes=True))
+            self._next.append(np.stack([transitions.next_pos[rows], transitions.next_vel[rows]], axis=1))
+
+    @classmethod
+    def from_files(cls, data: str | os.PathLike | Iterable[str | os.PathLike] | None = None) -> "KnnDynamics":
+        """Build from golf-cart .npz files or a directory of them."""
+        return cls(load_transitions(data))
+
+    def __len__(self) -> int:
+        return len(self.transitions)
+
+    def query(self, states: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(next (pos, vel) of the neighbour, distance to it) for each (state, action) row."""
+        states = np.atleast_2d(np.asarray(states, dtype=np.float64))
+        actions = np.broadcast_to(np.asarray(actions), (len(states),))
+        if len(states) == 1:  # the common single-wheel case, without masking overhead
+            action = int(actions[0])
+            distance, row = self._trees[action].query(states[0])
+            return self._next[action][row][None, :], np.array([distance])
+        out = np.empty((len(states), 2))
+        distance = np.empty(len(states))
+        for action in range(N_ACTIONS):
+            mask = actions == action
+            if mask.any():
+                distance[mask], rows = self._trees[action].query(states[mask])
+                out[mask] = self._next[action][rows]
+        return out, distance
+
+    def step(self, states: np.ndarray, actions: np.ndarray, index: np.ndarray) -> StepResult:
+        nxt, distance = self.query(states, actions)
+        return StepResult(nxt[:, 0], nxt[:, 1], distance)

@@ -1,0 +1,156 @@
+"""Least-squares fit of the plant's parameters to recorded episodes by simulated rollouts.
+
+The objective is open-loop prediction error: from sampled recorded states (hidden state from
+warm-up, see ``fidelity``) the plant replays the recorded voltages; residuals are position
+errors at several horizons, each divided by sqrt(horizon) so one-step and 50-step errors
+weigh comparably. Parameters are fitted in [0, 1]-normalised coordinates within ``FIT_RANGES``
+with scipy's bounded trust-region least squares (finite-difference Jacobian).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from simulator.plant.effects import PlantParams
+from simulator.plant.fidelity import DEFAULT_WARMUP, Episodes, physics_rollout
+
+FIT_RANGES: dict[tuple[str, str], tuple[float, float]] = {
+    ("motor", "speed_per_volt"): (0.2, 6.0),
+    ("motor", "time_constant_s"): (0.003, 0.4),
+    ("motor", "electrical_time_constant_s"): (0.0, 0.1),
+    ("dead_zone", "width"): (0.0, 0.6),
+    ("coulomb_friction", "kinetic"): (0.0, 60.0),
+    ("coulomb_friction", "breakaway"): (0.0, 60.0),  # fitted as the excess over kinetic
+    ("coulomb_friction", "stribeck_speed"): (0.0, 2.0),
+    ("viscous_friction", "coefficient"): (0.0, 60.0),
+    ("backlash", "width"): (0.0, 0.03),
+    ("saturation", "limit"): (0.3, 1.0),
+    ("cogging", "amplitude"): (0.0, 30.0),
+    ("cogging", "phase"): (-np.pi, np.pi),
+    ("spring_load", "stiffness"): (0.0, 200.0),
+    ("spring_load", "centre"): (-0.3, 0.3),
+    ("spring_load", "cubic"): (0.0, 500.0),
+    ("thermal_drift", "coefficient"): (0.0, 0.5),
+    ("latency", "fraction"): (0.0, 0.99),
+    ("observer", "gain"): (0.0, 3.0),
+}
+"""(group, parameter) -> search range; 'observer' is the warm-up's speed correction, not the plant."""
+
+EFFECT_FIT_PARAMS: dict[str, list[str]] = {
+    "dead_zone": ["width"], "coulomb_friction": ["kinetic", "breakaway", "stribeck_speed"], "viscous_friction": ["coefficient"],
+    "backlash": ["width"], "latency": ["fraction"], "saturation": ["limit"], "cogging": ["amplitude", "phase"],
+    "spring_load": ["stiffness", "centre", "cubic"], "thermal_drift": ["coefficient"],
+}
+"""Continuous parameters fitted for each enabled effect (latency, cogging frequency and the
+encoder effects are chosen by search or from the data, not by least squares)."""
+
+SHORT_HORIZONS = (1, 2, 3, 5, 10)
+LONG_HORIZONS = (15, 25, 35, 50)
+
+
+@dataclass
+class FitResult:
+    params: PlantParams
+    observer_gain: float
+    cost: float
+    """Mean squared weighted residual on the fitting starts."""
+    evaluations: int
+
+
+class Objective:
+    """Weighted rollout residuals of a parameter set on a fixed sample of recorded starts."""
+
+    def __init__(self, episodes: Episodes, short_starts: int = 2000, long_starts: int = 1000, seed: int = 0,
+                 warmup: int = DEFAULT_WARMUP):
+        rng = np.random.default_rng(seed)
+        self.episodes = episodes
+        self.warmup = warmup
+        self.samples = []
+        for count, horizons in ((short_starts, SHORT_HORIZONS), (long_starts, LONG_HORIZONS)):
+            rows, steps = episodes.starts(max(horizons))
+            if len(rows) == 0:
+                continue
+            if len(rows) > count:
+                keep = np.sort(rng.choice(len(rows), count, replace=False))
+                rows, steps = rows[keep], steps[keep]
+            truth = episodes.pos[rows[:, None], steps[:, None] + episodes.pad + np.array(horizons)]
+            self.samples.append((rows, steps, horizons, truth))
+        if not self.samples:
+            raise ValueError("no recorded episode is long enough to fit on")
+        self.evaluations = 0
+
+    def residuals(self, params: PlantParams, observer_gain: float) -> np.ndarray:
+        self.evaluations += 1
+        out = []
+        for rows, steps, horizons, truth in self.samples:
+            predicted = physics_rollout(params, self.episodes, rows, steps, max(horizons), self.warmup, observer_gain)
+            chosen = predicted[:, np.array(horizons) - 1]
+            out.append(((chosen - truth) / np.sqrt(np.array(horizons))).ravel())
+        return np.concatenate(out)
+
+
+def free_parameters(params: PlantParams, fit_observer: bool = True) -> list[tuple[str, str]]:
+    """The (group, key) pairs least squares adjusts for the enabled effects."""
+    names = [("motor", "speed_per_volt"), ("motor", "time_constant_s")]
+    if params.motor["electrical_time_constant_s"] > 0:
+        names.append(("motor", "electrical_time_constant_s"))
+    for effect, keys in EFFECT_FIT_PARAMS.items():
+        if params.enabled(effect):
+            names.extend((effect, key) for key in keys)
+    if fit_observer:
+        names.append(("observer", "gain"))
+    return names
+
+
+def _read(params: PlantParams, observer_gain: float, name: tuple[str, str]) -> float:
+    group, key = name
+    if group == "observer":
+        return observer_gain
+    if group == "motor":
+        return params.motor[key]
+    if name == ("coulomb_friction", "breakaway"):
+        return params.value(group, key) - params.value(group, "kinetic")
+    return params.value(group, key)
+
+
+def _write(params: PlantParams, values: dict[tuple[str, str], float]) -> tuple[PlantParams, float | None]:
+    changes: dict[str, dict[str, float]] = {}
+    gain = None
+    for (group, key), value in values.items():
+        if group == "observer":
+            gain = value
+            continue
+        changes.setdefault(group, {})[key] = float(value)
+    if "coulomb_friction" in changes and "breakaway" in changes["coulomb_friction"]:
+        friction = changes["coulomb_friction"]
+        kinetic = friction.get("kinetic", params.value("coulomb_friction", "kinetic"))
+        friction["breakaway"] = kinetic + friction["breakaway"]
+    return params.with_values(**changes), gain
+
+
+def fit(params: PlantParams, objective: Objective, observer_gain: float = 1.0, max_evaluations: int = 400,
+        fit_observer: bool = True) -> FitResult:
+    """Adjust the enabled effects' continuous parameters (and the observer gain) to the objective."""
+    names = free_parameters(params, fit_observer)
+    low = np.array([FIT_RANGES[n][0] for n in names])
+    high = np.array([FIT_RANGES[n][1] for n in names])
+    start = np.array([_read(params, observer_gain, n) for n in names])
+    z0 = np.clip((start - low) / (high - low), 0.0, 1.0)
+    start_evaluations = objective.evaluations
+
+    def unpack(z: np.ndarray) -> tuple[PlantParams, float]:
+        values = dict(zip(names, low + np.clip(z, 0.0, 1.0) * (high - low)))
+        new, gain = _write(params, values)
+        return new, observer_gain if gain is None else gain
+
+    def residuals(z: np.ndarray) -> np.ndarray:
+        new, gain = unpack(z)
+        return objective.residuals(new, gain)
+
+    solution = least_squares(residuals, z0, bounds=(0.0, 1.0), diff_step=2e-3, x_scale=1.0,
+                             max_nfev=max_evaluations, method="trf")
+    new, gain = unpack(solution.x)
+    return FitResult(new, gain, float(np.mean(solution.fun ** 2)), objective.evaluations - start_evaluations)

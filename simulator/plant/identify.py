@@ -1,0 +1,169 @@
+"""``dcmotor identify``: which of the plant's effects the recorded sessions support, and their values.
+
+Procedure (all on the files given; nothing else is read):
+
+1. ``quantization`` is on when every recorded position is a whole number of encoder counts;
+   ``sensor_noise`` is on when a wheel at rest with no command shows reading jitter (its
+   standard deviation in counts is the jitter's).
+2. The recorded episodes are split into fitting episodes and validation episodes (every
+   ``validation_every``-th episode); a candidate is judged on the validation episodes only.
+3. The base motor is fitted for each whole-step ``latency`` (0, 1, 2) and the best is kept.
+4. Forward selection: each candidate effect in turn is switched on and everything refitted;
+   it stays when the validation error drops by at least ``min_gain`` (relative).
+5. The result is written as a parameter file whose ``notes`` record the selection.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from protocol.golfcart import DataError, Transitions, load_transitions
+from simulator.plant.effects import EFFECTS, ParamsError, PlantParams
+from simulator.plant.fidelity import DEFAULT_OBSERVER_GAIN, build_episodes
+from simulator.plant.fitting import FitResult, Objective, fit
+
+CANDIDATES = ("dead_zone", "coulomb_friction", "spring_load", "backlash", "saturation", "viscous_friction", "cogging")
+"""Effects tried by default, in this order (thermal_drift needs whole-session heat history the
+1-second rollouts do not carry, so it is only tried when asked for with --effects)."""
+
+STARTING_VALUES = {
+    "motor": {"speed_per_volt": 2.5, "time_constant_s": 0.05},
+    "dead_zone": {"width": 0.2}, "coulomb_friction": {"kinetic": 2.0, "breakaway": 4.0, "stribeck_speed": 0.1},
+    "spring_load": {"stiffness": 10.0, "centre": 0.0}, "backlash": {"width": 0.003},
+    "saturation": {"limit": 0.95}, "viscous_friction": {"coefficient": 1.0},
+    "cogging": {"amplitude": 1.0, "phase": 0.0}, "thermal_drift": {"coefficient": 0.05},
+}
+
+
+def encoder_effects(transitions: Transitions, params: PlantParams) -> tuple[PlantParams, dict]:
+    """Switch quantization/sensor_noise on or off from what the recorded readings show."""
+    counts_per_rev = int(params.value("quantization", "counts_per_rev"))
+    counts = transitions.pos * counts_per_rev
+    whole = bool(np.all(np.abs(counts - np.round(counts)) < 1e-6))
+    # At rest: zero command for this and the previous step and no recorded motion before.
+    rest = (transitions.voltage == 0) & (transitions.vel == 0)
+    jumps = np.round(transitions.next_vel[rest] * counts_per_rev)
+    jitter = jumps[np.abs(jumps) <= 1]
+    # Reading noise makes +-1 count flips at rest; real creep is one-sided and larger.
+    noise_std = float(np.sqrt(np.mean(jitter ** 2) / 2.0)) if len(jitter) else 0.0
+    params = params.with_effects(on=["quantization"] if whole else [], off=[] if whole else ["quantization"])
+    noisy = noise_std >= 0.05
+    params = params.with_values(sensor_noise={"std_counts": round(noise_std, 4), "enabled": noisy})
+    return params, {"positions_whole_counts": whole, "rest_jitter_std_counts": noise_std}
+
+
+def identify(transitions: Transitions, candidates: tuple[str, ...] = CANDIDATES, min_gain: float = 0.01,
+             validation_every: int = 4, max_evaluations: int = 250, starts: int = 1500,
+             latencies: tuple[int, ...] = (0, 1, 2), log=print) -> tuple[PlantParams, float]:
+    """Identified parameters and the observer gain for warm-up (see the module docstring)."""
+    episodes = build_episodes(transitions)
+    count = len(episodes.length)
+    validation = np.arange(count) % validation_every == validation_every - 1
+    if validation.all() or not validation.any():
+        raise ValueError(f"need at least {validation_every} episodes to fit and validate, got {count}")
+    fit_part, check_part = _split(episodes, ~validation), _split(episodes, validation)
+    fit_objective = Objective(fit_part, short_starts=starts, long_starts=starts // 2, seed=1)
+    check_objective = Objective(check_part, short_starts=starts, long_starts=starts // 2, seed=2)
+
+    params, encoder_notes = encoder_effects(transitions, PlantParams())
+    params = params.with_values(**STARTING_VALUES)
+
+    def score(result: FitResult) -> float:
+        return float(np.mean(check_objective.residuals(result.params, result.observer_gain) ** 2))
+
+    best: FitResult | None = None
+    best_score = np.inf
+    selection = []
+    for steps in latencies:
+        trial = params.with_values(latency={"enabled": steps > 0, "steps": steps})
+        result = fit(trial, fit_objective, DEFAULT_OBSERVER_GAIN, max_evaluations)
+        value = score(result)
+        log(f"identify: base motor, latency {steps} step(s): validation error {value:.4g}")
+        selection.append({"trial": f"latency.steps={steps}", "validation_error": value})
+        if value < best_score:
+            best, best_score = result, value
+    if best is None:
+        raise ValueError("identify: no latency to try (give at least one)")
+    chosen_latency = best.params.value("latency", "steps")
+    for effect in candidates:
+        trial = best.params.with_effects(on=[effect])
+        result = fit(trial, fit_objective, best.observer_gain, max_evaluations)
+        value = score(result)
+        gain = 1.0 - value / best_score
+        kept = gain >= min_gain
+        log(f"identify: + {effect:<17} validation error {value:.4g} ({100 * gain:+.1f}%): {'kept' if kept else 'dropped'}")
+        selection.append({"trial": f"+{effect}", "validation_error": value, "relative_gain": gain, "kept": kept})
+        if kept:
+            best, best_score = result, value
+    notes = {
+        "identified_from": [Path(s).name for s in transitions.sources],
+        "transitions": len(transitions),
+        "observer_gain": best.observer_gain,
+        "latency_steps_chosen": chosen_latency,
+        "selection": selection,
+        "encoder": encoder_notes,
+        "validation_error": best_score,
+    }
+    final = PlantParams(dict(best.params.motor), best.params.effects, notes)
+    return final, best.observer_gain
+
+
+def _split(episodes, mask):
+    from simulator.plant.fidelity import Episodes
+    return Episodes(episodes.pos[mask], episodes.voltage[mask], episodes.action[mask], episodes.length[mask],
+                    episodes.approach[mask], episodes.pad)
+
+
+def _parse(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="dcmotor identify", description=__doc__.split("\n")[0])
+    parser.add_argument("files", nargs="+", help="golf-cart session .npz files or directories of them")
+    parser.add_argument("--out", default="params.json", help="parameter file to write (default params.json)")
+    parser.add_argument("--effects", default=",".join(CANDIDATES),
+                        help=f"comma-separated candidate effects to try, in order (default {','.join(CANDIDATES)})")
+    parser.add_argument("--latencies", default="0,1,2", help="whole-step latencies to try (default 0,1,2)")
+    parser.add_argument("--min-gain", type=float, default=0.01,
+                        help="relative validation improvement an effect must bring to be kept (default 0.01)")
+    parser.add_argument("--max-evaluations", type=int, default=250, help="rollout evaluations per fit (default 250)")
+    parser.add_argument("--starts", type=int, default=1500, help="recorded starts per objective (default 1500)")
+    args = parser.parse_args(argv)
+    names = [name.strip() for name in args.effects.split(",") if name.strip()]
+    fittable = set(EFFECTS) - {"latency", "quantization", "sensor_noise"}
+    for name in names:
+        if name not in fittable:
+            parser.error(f"--effects: '{name}' is not a fittable effect; choose from {', '.join(sorted(fittable))} "
+                         f"(latency, quantization and sensor_noise are always identified)")
+    args.effects = tuple(names)
+    try:
+        args.latencies = tuple(int(x) for x in args.latencies.split(","))
+    except ValueError:
+        parser.error(f"--latencies: expected comma-separated whole numbers, got {args.latencies!r}")
+    if not args.latencies or min(args.latencies) < 0 or max(args.latencies) > 3:
+        parser.error("--latencies: give one or more whole numbers in 0..3")
+    if args.max_evaluations < 10 or args.starts < 50:
+        parser.error("--max-evaluations must be >= 10 and --starts >= 50")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parse(list(sys.argv[1:] if argv is None else argv))
+    try:
+        transitions = load_transitions(args.files)
+    except DataError as error:
+        print(f"dcmotor identify: {error}", file=sys.stderr)
+        return 2
+    began = time.time()
+    try:
+        params, _ = identify(transitions, args.effects, args.min_gain, max_evaluations=args.max_evaluations,
+                             starts=args.starts, latencies=args.latencies)
+        params.save(args.out)
+    except (ValueError, ParamsError, OSError) as error:
+        print(f"dcmotor identify: {error}", file=sys.stderr)
+        return 1
+    print(f"dcmotor identify: effects {', '.join(params.enabled_effects)}; wrote {args.out} "
+          f"({time.time() - began:.0f} s)")
+    return 0

@@ -1,0 +1,136 @@
+"""Two faces of the physics plant: one wheel in continuous time, and n wheels per control step.
+
+``Plant`` is what the virtual Arduino drives: hold a command for any duration, read the
+encoder. ``PlantDynamics`` is the ``simulator.dynamics.Dynamics`` a learner trains on: one
+20 ms step for many wheels in one vectorised call.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+from simulator.dynamics import Dynamics, StepResult
+from simulator.plant.effects import PlantParams
+from simulator.plant.model import Coefficients, WheelState, integrate, read_encoder
+
+
+class Plant:
+    """One wheel: ``advance(voltage, duration_s)`` holds a normalised command, ``encoder_counts()`` reads it.
+
+    With ``latency`` on, a command reaches the motor ``steps * control_period_s`` seconds after
+    it was given (the command before the first one is 0).
+    """
+
+    def __init__(self, params: PlantParams, seed: int | None = None):
+        self.params = params
+        self._co = Coefficients.from_params(params)
+        self._rng = np.random.default_rng(seed)
+        self._state = WheelState(1)
+        self._delay_s = self._co.latency_steps * self._co.period
+        self._time = 0.0
+        self._commands: deque[tuple[float, float]] = deque()
+        self.reset()
+
+    def reset(self, position_rev: float = 0.0) -> None:
+        """At rest at ``position_rev`` with no command pending (chain slack centred)."""
+        self._state.reset(slice(None), np.array([float(position_rev)]))
+        self._time = 0.0
+        self._commands = deque([(-np.inf, 0.0)])  # (time the command was given, command)
+
+    @property
+    def position_rev(self) -> float:
+        """True wheel position (rev), before the encoder's quantisation and noise."""
+        return float(self._state.wheel_pos[0])
+
+    @property
+    def motor_velocity_rev_s(self) -> float:
+        """Motor-side speed in wheel rev/s."""
+        return float(self._state.motor_vel[0])
+
+    @property
+    def time_s(self) -> float:
+        """Simulated time since the last reset."""
+        return self._time
+
+    def encoder_counts(self) -> int:
+        """The encoder's reading in counts (rounded to whole counts even with ``quantization`` off)."""
+        reading = read_encoder(self._state.wheel_pos, self._co, self._rng)[0]
+        return int(round(reading * self._co.counts_per_rev))
+
+    def advance(self, voltage: float, duration_s: float) -> None:
+        """Hold normalised command ``voltage`` in [-1, 1] for ``duration_s`` seconds."""
+        voltage = float(voltage)
+        duration_s = float(duration_s)
+        if not -1.0 <= voltage <= 1.0:
+            raise ValueError(f"Plant.advance: voltage must be in [-1, 1], got {voltage!r}")
+        if not duration_s >= 0.0 or not np.isfinite(duration_s):
+            raise ValueError(f"Plant.advance: duration_s must be a finite number >= 0, got {duration_s!r}")
+        if self._commands[-1][1] != voltage:
+            self._commands.append((self._time, voltage))
+        end = self._time + duration_s
+        while self._time < end - 1e-12:
+            # The motor sees the command given delay_s ago, piecewise constant; integrate each piece.
+            seen_at = self._time - self._delay_s
+            while len(self._commands) > 1 and self._commands[1][0] <= seen_at + 1e-12:
+                self._commands.popleft()
+            applied = self._commands[0][1]
+            piece_end = end
+            if len(self._commands) > 1:
+                piece_end = min(end, self._commands[1][0] + self._delay_s)
+            integrate(self._state, np.array([applied]), piece_end - self._time, self._co)
+            self._time = piece_end
+
+
+class PlantDynamics(Dynamics):
+    """n wheels of the physics plant, one 20 ms control step per ``step`` call.
+
+    ``states[:, 2]`` is the command applied over the step (the environment's actuation delay);
+    ``latency`` adds whole steps on top. The position returned is the encoder's reading
+    (quantised/noisy as the effects say); hidden per slot: motor speed, chain slack, stiction,
+    heat, the latency buffer and the encoder's rounding remainder.
+    """
+
+    def __init__(self, params: PlantParams, n: int = 1, seed: int | None = None):
+        if n < 1:
+            raise ValueError(f"PlantDynamics needs n >= 1 slots, got {n}")
+        self.params = params
+        self.n = n
+        self._co = Coefficients.from_params(params)
+        self._rng = np.random.default_rng(seed)
+        self._state = WheelState(n)
+        self._buffer = np.zeros((n, self._co.latency_steps))
+        self._remainder = np.zeros(n)  # true wheel position minus what the encoder last read
+
+    def reset(self, index: np.ndarray, pos: np.ndarray, rng: np.random.Generator) -> None:
+        index = np.asarray(index)
+        pos = np.broadcast_to(np.asarray(pos, dtype=np.float64), index.shape)
+        half = 0.5 * self._co.backlash
+        gap = rng.uniform(-half, half, index.shape) if half > 0 else 0.0
+        self._state.reset(index, pos, gap)
+        self._buffer[index] = 0.0
+        self._remainder[index] = 0.0
+
+    def step(self, states: np.ndarray, actions: np.ndarray, index: np.ndarray) -> StepResult:
+        states = np.asarray(states, dtype=np.float64)
+        index = np.asarray(index)
+        command = np.clip(states[:, 2], -1.0, 1.0)
+        if self._co.latency_steps:
+            buffer = self._buffer[index]
+            applied = buffer[:, 0].copy()
+            buffer[:, :-1] = buffer[:, 1:]
+            buffer[:, -1] = command
+            self._buffer[index] = buffer
+        else:
+            applied = command
+        part = self._state.take(index)
+        # The caller's position is the encoder's last reading; the true wheel is a remainder away.
+        shift = states[:, 0] + self._remainder[index] - part.wheel_pos
+        part.wheel_pos += shift
+        part.motor_pos += shift
+        integrate(part, applied, self._co.period, self._co)
+        reading = read_encoder(part.wheel_pos, self._co, self._rng)
+        self._remainder[index] = part.wheel_pos - reading
+        self._state.put(index, part)
+        return StepResult(reading, reading - states[:, 0], np.zeros(len(index)))

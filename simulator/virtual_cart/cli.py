@@ -1,0 +1,63 @@
+"""``dcmotor virtual-cart``: serve the physics plant on a pseudo-terminal until told to stop."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+
+from simulator.virtual_cart.faults import FaultPlan
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="dcmotor virtual-cart",
+        description="A virtual Arduino on a pseudo-terminal: prints the port path (first line of stdout), then "
+                    "sends a 4-byte status every 20 ms and answers the firmware's protocol, driving the physics plant.")
+    parser.add_argument("--params", metavar="FILE", help="plant parameter file (default: the one identified from the golf-cart data)")
+    parser.add_argument("--effects-off", metavar="NAME", nargs="+", default=[], help="plant effects to switch off")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the encoder noise and the injected faults")
+    parser.add_argument("--start-position", type=float, default=0.0, metavar="REV", help="wheel position at power-up, rev")
+    parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: run until interrupted)")
+    parser.add_argument("--record", metavar="FILE", help="write what the device did as JSON lines")
+    faults = parser.add_argument_group("injected faults")
+    faults.add_argument("--drop-rate", type=float, default=0.0, help="probability that a status byte is not sent")
+    faults.add_argument("--corrupt-rate", type=float, default=0.0, help="probability that a status byte gets a bit flipped")
+    faults.add_argument("--stall-ms", type=float, default=0.0, metavar="N", help="freeze the device N ms (with --stall-at)")
+    faults.add_argument("--stall-at", type=float, metavar="S", help="when to freeze, seconds after start")
+    faults.add_argument("--unplug-at", type=float, metavar="S", help="close the port S seconds after start")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from simulator.plant import ParamsError
+    from simulator.virtual_cart.device import VirtualCart
+
+    try:
+        plan = FaultPlan(drop_rate=args.drop_rate, corrupt_rate=args.corrupt_rate, stall_ms=args.stall_ms,
+                         stall_at_s=args.stall_at, unplug_at_s=args.unplug_at)
+        cart = VirtualCart(params_path=args.params, effects_off=args.effects_off, seed=args.seed,
+                           start_position=args.start_position, faults=plan, record_path=args.record,
+                           duration_s=args.duration, keep_records=False)
+    except (ParamsError, ValueError) as error:
+        print(f"dcmotor virtual-cart: {error}", file=sys.stderr)
+        return 2
+    print(cart.open(), flush=True)
+
+    def request_stop(signum: int, frame: object) -> None:
+        # The loop runs in a worker thread; the main thread only waits, so stop() cannot deadlock.
+        threading.Thread(target=cart.stop, daemon=True).start()
+
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, request_stop)
+    cart.start()
+    while not cart.wait(0.2):
+        pass
+    cart.stop()
+    if cart.failure is not None:
+        print(f"dcmotor virtual-cart: the device loop failed: {cart.failure!r}", file=sys.stderr)
+        return 1
+    print(f"dcmotor virtual-cart: ended ({cart.end_reason})", file=sys.stderr)
+    return 0

@@ -1,0 +1,87 @@
+"""What the virtual cart did, as JSON-line records, plus the timing figures read from them.
+
+Every record has ``event`` and ``t_ns`` (time.perf_counter_ns(), which is CLOCK_MONOTONIC on
+Linux, so another process on the same machine can compare its own times with these):
+
+- ``start``: port, seed, plant parameter file, effects switched off, fault plan
+- ``status``: one per loop top; ``loop``, ``counts``, ``error`` (code or null), ``reply_ms`` (the
+  figure byte 3 reports), ``voltage`` applied from this loop top, ``bytes`` actually sent (hex),
+  ``position_rev`` (the plant's true position)
+- ``command``: a byte consumed; ``loop``, ``byte``, ``reply_ms`` (arrival minus that loop's status
+  send, exact), ``elapsed_ms`` (the firmware's integer ms from the loop top), ``discarded``
+- ``timeout``: no command within 50 ms of a loop top; the motor was stopped
+- ``fault``: ``kind`` = drop | corrupt | stall | unplug | overflow, with its details
+- ``end``: ``reason`` = duration | stopped | unplugged | error
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from typing import Any, Iterable, TextIO
+
+import numpy as np
+
+
+class Recorder:
+    """Keeps records in memory (optional) and writes them as JSON lines (optional)."""
+
+    def __init__(self, path: str | os.PathLike | None = None, keep: bool = True) -> None:
+        self.records: list[dict[str, Any]] = []
+        self._keep = keep
+        self._file: TextIO | None = None
+        if path is not None:
+            try:
+                self._file = open(path, "w", encoding="utf-8")
+            except OSError as error:
+                raise ValueError(f"--record {path}: cannot write ({error})") from error
+
+    def add(self, event: str, t_ns: int | None = None, **fields: Any) -> dict[str, Any]:
+        record = {"event": event, "t_ns": time.perf_counter_ns() if t_ns is None else int(t_ns), **fields}
+        if self._keep:
+            self.records.append(record)
+        if self._file is not None:
+            self._file.write(json.dumps(record, separators=(",", ":")) + "\n")
+        return record
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
+def read_records(path: str | os.PathLike) -> list[dict[str, Any]]:
+    """Load a --record file (a truncated last line, from a killed device, is skipped)."""
+    records = []
+    with open(path, encoding="utf-8") as file:
+        for line in file:
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+    return records
+
+
+def of_kind(records: Iterable[dict[str, Any]], event: str) -> list[dict[str, Any]]:
+    return [record for record in records if record["event"] == event]
+
+
+def status_periods_ms(records: Iterable[dict[str, Any]]) -> np.ndarray:
+    """Intervals between consecutive status sends, ms."""
+    sends = np.array([record["t_ns"] for record in of_kind(records, "status")], dtype=np.int64)
+    return np.diff(sends) / 1e6
+
+
+def reply_times_ms(records: Iterable[dict[str, Any]]) -> np.ndarray:
+    """For each command the device consumed on time: arrival minus its status's send, ms."""
+    return np.array([record["reply_ms"] for record in of_kind(records, "command") if not record["discarded"]])
+
+
+def summary_ms(values: np.ndarray) -> dict[str, float | int | None]:
+    """p50/p99/max (and the count) of a set of times in ms."""
+    values = np.asarray(values, dtype=float)
+    if values.size == 0:
+        return {"n": 0, "p50": None, "p99": None, "max": None}
+    return {"n": int(values.size), "p50": round(float(np.percentile(values, 50)), 3),
+            "p99": round(float(np.percentile(values, 99)), 3), "max": round(float(values.max()), 3)}

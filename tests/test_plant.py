@@ -1,0 +1,289 @@
+"""The physics plant: each effect moves behaviour the expected way, files round-trip, both faces agree."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from simulator.env import GolfCartEnv, GolfCartVecEnv
+from simulator.plant import EFFECTS, ParamsError, Plant, PlantDynamics, PlantParams, load_params
+from simulator.plant.model import Coefficients, WheelState, integrate
+
+COUNTS = 11208
+
+
+def bare(**values) -> PlantParams:
+    """Base motor only (every effect off), with some values changed."""
+    params = PlantParams().with_values(motor={"speed_per_volt": 2.0, "time_constant_s": 0.05})
+    return params.with_values(**values) if values else params
+
+
+def travel(params: PlantParams, command: float, seconds: float, start: float = 0.0) -> float:
+    plant = Plant(params, seed=0)
+    plant.reset(start)
+    plant.advance(command, seconds)
+    return plant.position_rev - start
+
+
+def test_base_motor_reaches_its_steady_speed():
+    plant = Plant(bare(), seed=0)
+    plant.advance(0.5, 1.0)
+    assert plant.motor_velocity_rev_s == pytest.approx(1.0, rel=1e-3)  # speed_per_volt * 0.5
+
+
+def test_dead_zone_small_command_does_not_move():
+    with_zone = bare().with_effects(on=["dead_zone"]).with_values(dead_zone={"width": 0.2})
+    assert travel(with_zone, 0.15, 0.5) == 0.0
+    assert travel(with_zone.with_effects(off=["dead_zone"]), 0.15, 0.5) > 0.05
+    assert travel(with_zone, 0.6, 0.5) > 0.05
+
+
+def test_coulomb_stiction_holds_below_breakaway_and_friction_slows():
+    friction = bare().with_effects(on=["coulomb_friction"]).with_values(
+        coulomb_friction={"kinetic": 5.0, "breakaway": 12.0})
+    # 0.2 command drives 0.2 * 2 / 0.05 = 8 rev/s^2 < breakaway 12: stuck.
+    assert travel(friction, 0.2, 0.5) == 0.0
+    assert travel(friction.with_effects(off=["coulomb_friction"]), 0.2, 0.5) > 0.05
+    moving_with, moving_without = travel(friction, 0.8, 0.5), travel(bare(), 0.8, 0.5)
+    assert 0 < moving_with < moving_without
+
+
+def test_coulomb_friction_stops_a_coasting_wheel():
+    friction = bare().with_effects(on=["coulomb_friction"]).with_values(
+        coulomb_friction={"kinetic": 20.0, "breakaway": 20.0})
+    plant = Plant(friction, seed=0)
+    plant.advance(1.0, 0.3)
+    plant.advance(0.0, 0.5)
+    assert plant.motor_velocity_rev_s == 0.0
+    position = plant.position_rev
+    plant.advance(0.0, 0.2)
+    assert plant.position_rev == position
+
+
+def test_viscous_friction_lowers_steady_speed():
+    viscous = bare().with_effects(on=["viscous_friction"]).with_values(viscous_friction={"coefficient": 20.0})
+    plant = Plant(viscous, seed=0)
+    plant.advance(1.0, 1.0)
+    assert plant.motor_velocity_rev_s == pytest.approx(2.0 / (1 + 20.0 * 0.05), rel=1e-3)
+
+
+def test_saturation_caps_the_command():
+    capped = bare().with_effects(on=["saturation"]).with_values(saturation={"limit": 0.5})
+    assert travel(capped, 1.0, 0.5) == pytest.approx(travel(bare(), 0.5, 0.5))
+    assert travel(capped, 0.3, 0.5) == pytest.approx(travel(bare(), 0.3, 0.5))
+
+
+def test_spring_load_pulls_toward_centre_with_zero_command():
+    spring = bare().with_effects(on=["spring_load"]).with_values(spring_load={"stiffness": 30.0, "centre": 0.0})
+    assert travel(spring, 0.0, 0.5, start=0.3) < -0.05
+    assert travel(spring, 0.0, 0.5, start=-0.3) > 0.05
+    assert travel(spring.with_effects(off=["spring_load"]), 0.0, 0.5, start=0.3) == 0.0
+
+
+def test_backlash_delays_the_wheel_after_a_reversal():
+    slack = bare().with_effects(on=["backlash"]).with_values(backlash={"width": 0.02})
+    for params, expect_still in ((slack, True), (bare(), False)):
+        plant = Plant(params, seed=0)
+        plant.advance(0.5, 0.3)
+        plant.advance(-0.5, 0.05)  # the motor stops and turns back ...
+        before = plant.position_rev
+        plant.advance(-0.5, 0.005)
+        # ... and with slack the wheel waits until the chain is taken up on the other side.
+        assert (plant.position_rev == before) == expect_still
+
+
+def test_cogging_makes_speed_depend_on_position():
+    cog = bare().with_effects(on=["cogging"]).with_values(cogging={"amplitude": 5.0, "cycles_per_rev": 20.0})
+    speeds = {}
+    for name, params in (("on", cog), ("off", bare())):
+        plant = Plant(params, seed=0)
+        plant.advance(0.5, 1.5)
+        samples = []
+        for _ in range(100):
+            plant.advance(0.5, 0.002)
+            samples.append(plant.motor_velocity_rev_s)
+        speeds[name] = np.ptp(samples)
+    assert speeds["on"] > 0.05 and speeds["off"] < 1e-6
+
+
+def test_thermal_drift_sags_speed_as_the_coil_heats():
+    # A viscous load keeps current flowing at steady speed, so the coil warms and the gain sags.
+    loaded = bare().with_effects(on=["viscous_friction"]).with_values(viscous_friction={"coefficient": 20.0})
+    hot = loaded.with_effects(on=["thermal_drift"]).with_values(thermal_drift={"coefficient": 0.3, "time_constant_s": 1.0})
+    plant = Plant(hot, seed=0)
+    plant.advance(1.0, 0.5)
+    early = plant.motor_velocity_rev_s
+    plant.advance(1.0, 5.0)
+    assert plant.motor_velocity_rev_s < 0.97 * early
+    cold = Plant(loaded, seed=0)
+    cold.advance(1.0, 5.0)
+    assert cold.motor_velocity_rev_s == pytest.approx(1.0, rel=1e-3)
+
+
+def test_quantization_gives_whole_counts():
+    quantised = bare().with_effects(on=["quantization"])
+    dynamics = PlantDynamics(quantised, n=4, seed=0)
+    rng = np.random.default_rng(0)
+    dynamics.reset(np.arange(4), np.zeros(4), rng)
+    state = np.array([[0.0, 0.0, v] for v in (0.3, 0.5, -0.7, 1.0)])
+    for _ in range(5):
+        result = dynamics.step(state, np.zeros(4, dtype=int), np.arange(4))
+        counts = result.next_pos * COUNTS
+        np.testing.assert_allclose(counts, np.round(counts), atol=1e-9)
+        state[:, 0], state[:, 1] = result.next_pos, result.next_vel
+    raw = PlantDynamics(bare(), n=1, seed=0)
+    raw.reset(np.arange(1), np.zeros(1), rng)
+    counts = raw.step(np.array([[0.0, 0.0, 0.37]]), np.zeros(1, dtype=int), np.arange(1)).next_pos * COUNTS
+    assert abs(counts[0] - np.round(counts[0])) > 1e-6
+    plant = Plant(quantised, seed=0)
+    plant.advance(0.4, 0.1)
+    assert isinstance(plant.encoder_counts(), int)
+    assert plant.encoder_counts() == round(plant.position_rev * COUNTS)
+
+
+def test_latency_shifts_the_response_by_whole_steps():
+    commands = [0.0, 0.0, 0.6, 0.6, 0.6, 0.0, -0.6, -0.6, 0.0, 0.0, 0.0, 0.0]
+    tracks = {}
+    for steps in (0, 1, 2):
+        params = bare().with_effects(on=["latency"] if steps else []).with_values(latency={"steps": steps})
+        dynamics = PlantDynamics(params, n=1, seed=0)
+        dynamics.reset(np.arange(1), np.zeros(1), np.random.default_rng(0))
+        pos, track = 0.0, []
+        for command in commands:
+            result = dynamics.step(np.array([[pos, 0.0, command]]), np.zeros(1, dtype=int), np.arange(1))
+            pos = float(result.next_pos[0])
+            track.append(pos)
+        tracks[steps] = np.array(track)
+    np.testing.assert_allclose(tracks[1][1:], tracks[0][:-1], atol=1e-12)
+    np.testing.assert_allclose(tracks[2][2:], tracks[0][:-2], atol=1e-12)
+    assert np.abs(tracks[0]).max() > 0.01
+
+
+def test_continuous_latency_delays_by_the_same_time():
+    params = bare().with_effects(on=["latency"]).with_values(latency={"steps": 2})
+    delayed, prompt = Plant(params, seed=0), Plant(bare(), seed=0)
+    delayed.advance(0.7, 0.04)
+    assert delayed.position_rev == 0.0
+    delayed.advance(0.7, 0.3)
+    prompt.advance(0.7, 0.3)
+    assert delayed.position_rev == pytest.approx(prompt.position_rev, abs=1e-12)
+
+
+def test_sensor_noise_is_seeded():
+    noisy = bare().with_effects(on=["sensor_noise"]).with_values(sensor_noise={"std_counts": 3.0})
+    readings = []
+    for seed in (1, 1, 2):
+        plant = Plant(noisy, seed=seed)
+        plant.advance(0.0, 0.1)
+        readings.append([plant.encoder_counts() for _ in range(20)])
+    assert readings[0] == readings[1] and readings[0] != readings[2]
+    assert len(set(readings[0])) > 1
+    quiet = Plant(bare(), seed=1)
+    assert len({quiet.encoder_counts() for _ in range(20)}) == 1
+
+
+def test_substeps_are_at_most_one_millisecond():
+    co = Coefficients.from_params(bare())
+    assert co.substep <= 0.001
+    # Any duration splits into equal sub-steps <= 1 ms: one 20.7 ms call equals 23 calls of 0.9 ms.
+    one, many = WheelState(1), WheelState(1)
+    integrate(one, np.array([0.8]), 0.0207, co)
+    for _ in range(23):
+        integrate(many, np.array([0.8]), 0.0009, co)
+    assert one.motor_pos[0] == pytest.approx(many.motor_pos[0], rel=1e-12)
+    with pytest.raises(ParamsError, match="substep_s"):
+        bare(motor={"substep_s": 0.002})
+
+
+def test_plant_and_dynamics_agree_step_by_step():
+    params = load_params().with_effects(off=["sensor_noise", "quantization", "backlash"])
+    plant = Plant(params, seed=0)
+    plant.reset(0.2)
+    dynamics = PlantDynamics(params, n=1, seed=0)
+    dynamics.reset(np.arange(1), np.array([0.2]), np.random.default_rng(0))
+    pos = 0.2
+    for command in [0.3, 0.5, 0.8, 0.8, 0.4, 0.0, -0.5, -0.9, -0.9, 0.0]:
+        plant.advance(command, 0.02)
+        pos = float(dynamics.step(np.array([[pos, 0.0, command]]), np.zeros(1, dtype=int), np.arange(1)).next_pos[0])
+        assert pos == pytest.approx(plant.position_rev, abs=1e-12)
+
+
+def test_seeded_dynamics_are_deterministic():
+    params = load_params().with_effects(on=["sensor_noise"])
+    tracks = []
+    for seed in (5, 5):
+        env = GolfCartVecEnv(PlantDynamics(params, n=8, seed=seed), n=8, seed=seed)
+        env.reset()
+        obs = [env.step(np.arange(8) % 2)[0] for _ in range(30)]
+        tracks.append(np.array(obs))
+    np.testing.assert_array_equal(tracks[0], tracks[1])
+
+
+def test_gymnasium_env_checker_passes():
+    check_env(GolfCartEnv(PlantDynamics(load_params(), n=1, seed=0)), skip_render_check=True)
+
+
+def test_vector_env_runs_many_wheels():
+    env = GolfCartVecEnv(PlantDynamics(load_params(), n=64, seed=0), n=64, seed=0)
+    obs = env.reset()
+    for _ in range(50):
+        obs, cost, terminated, truncated, info = env.step(np.ones(64, dtype=int))
+    assert obs.shape == (64, 3) and np.all(np.isfinite(obs))
+    assert np.all(np.abs(obs[:, 1]) > 0) or terminated.any()
+
+
+def test_json_round_trip(tmp_path):
+    params = load_params().with_effects(on=["cogging"]).with_values(cogging={"amplitude": 1.5})
+    path = tmp_path / "p.json"
+    params.save(path)
+    again = load_params(path)
+    assert again.to_dict() == params.to_dict()
+    assert again.enabled("cogging") and again.value("cogging", "amplitude") == 1.5
+    assert set(again.effects) == set(EFFECTS)
+
+
+@pytest.mark.parametrize("mutate, expected", [
+    (lambda d: d["effects"].update(turbo={"enabled": True}), "unknown effect 'turbo'"),
+    (lambda d: d["effects"]["dead_zone"].update(wdth=0.1), "effects.dead_zone.wdth"),
+    (lambda d: d["motor"].pop("speed_per_volt"), "motor.speed_per_volt"),
+    (lambda d: d["effects"]["backlash"].update(width="wide"), "effects.backlash.width"),
+    (lambda d: d["effects"]["latency"].update(steps=1.5), "effects.latency.steps"),
+    (lambda d: d["effects"]["saturation"].update(limit=3.0), "effects.saturation.limit"),
+    (lambda d: d["effects"]["cogging"].update(enabled="yes"), "effects.cogging.enabled"),
+    (lambda d: d.update(format="other"), "format"),
+])
+def test_bad_parameter_files_name_file_and_key(tmp_path, mutate, expected):
+    data = load_params().to_dict()
+    mutate(data)
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(data))
+    with pytest.raises(ParamsError) as error:
+        load_params(path)
+    assert str(path) in str(error.value) and expected in str(error.value)
+
+
+def test_malformed_and_missing_files(tmp_path):
+    path = tmp_path / "broken.json"
+    path.write_text("{not json")
+    with pytest.raises(ParamsError, match="not valid JSON"):
+        load_params(path)
+    with pytest.raises(ParamsError, match="cannot read"):
+        load_params(tmp_path / "absent.json")
+
+
+def test_switching_unknown_effects_is_refused():
+    with pytest.raises(ParamsError, match="unknown effect 'slack'"):
+        load_params().with_effects(off=["slack"])
+    with pytest.raises(ParamsError, match="breakaway"):
+        bare(coulomb_friction={"kinetic": 5.0, "breakaway": 1.0})
+
+
+def test_advance_refuses_bad_input():
+    plant = Plant(bare(), seed=0)
+    with pytest.raises(ValueError, match="voltage"):
+        plant.advance(1.5, 0.02)
+    with pytest.raises(ValueError, match="duration_s"):
+        plant.advance(0.5, -1.0)

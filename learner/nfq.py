@@ -67,6 +67,8 @@ class NFQSettings:
     """Epochs over which convergence is judged."""
     min_epochs: int = 10
     """Epochs always run in an iteration before convergence may stop it."""
+    value_transform: str = "identity"
+    """What the sigmoid output is fitted to: the Q value itself (the paper), its square root, or log(1+1000Q)."""
     input_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
     """Factors on (pos, vel, voltage) before they enter the network (the paper: none)."""
     seed: int = 0
@@ -76,6 +78,8 @@ class NFQSettings:
         layer_sizes(self.parameters)
         if self.exploration not in EXPLORATIONS:
             raise ValueError(f"unknown exploration '{self.exploration}'; choose one of {', '.join(EXPLORATIONS)}")
+        if self.value_transform not in VALUE_TRANSFORMS:
+            raise ValueError(f"unknown value_transform '{self.value_transform}'; choose one of {', '.join(VALUE_TRANSFORMS)}")
         if self.starts not in STARTS:
             raise ValueError(f"unknown starts '{self.starts}'; choose one of {', '.join(STARTS)}")
         if self.episodes < 1 or self.max_epochs < 1 or self.reset_every < 0 or not 0 <= self.hint_percent < 100:
@@ -183,10 +187,38 @@ class PatternSet:
                 self.bootstrap[:, :used], weight)
 
 
+VALUE_TRANSFORMS = ("identity", "sqrt", "log")
+LOG_SPREAD = 1000.0
+"""The log transform maps Q in [0, 1] to log(1 + 1000 Q) / log(1001): one step's cost (0.001) to 0.1."""
+
+
+def to_network(q: torch.Tensor, transform: str) -> torch.Tensor:
+    """A Q value (cost-to-go in [0, 1]) to the value the network's sigmoid output is fitted to."""
+    q = q.clamp(0.0, 1.0)
+    if transform == "sqrt":
+        return q.sqrt()
+    if transform == "log":
+        return torch.log1p(LOG_SPREAD * q) / np.log1p(LOG_SPREAD)
+    return q
+
+
+def from_network(y: torch.Tensor, transform: str) -> torch.Tensor:
+    """Inverse of to_network: the network's output back to a cost-to-go."""
+    if transform == "sqrt":
+        return y * y
+    if transform == "log":
+        return torch.expm1(y * np.log1p(LOG_SPREAD)) / LOG_SPREAD
+    return y
+
+
 @torch.no_grad()
 def compute_targets(net: StackedMLP, next_states: torch.Tensor, costs: torch.Tensor,
-                    bootstrap: torch.Tensor, gamma: torch.Tensor) -> torch.Tensor:
-    """c + gamma * min_b Q(s', b), both actions in one network pass; just c where not bootstrapped."""
+                    bootstrap: torch.Tensor, gamma: torch.Tensor, transform: str = "identity") -> torch.Tensor:
+    """c + gamma * min_b Q(s', b), both actions in one network pass; just c where not bootstrapped.
+
+    Returned in the network's output space (see ``to_network``); the transforms are monotonic,
+    so the greedy action (the smaller output) is the same in either space.
+    """
     lanes, _, rows = next_states.shape
     both = torch.empty(lanes, 4, 2 * rows)
     both[:, :3, :rows] = next_states
@@ -194,8 +226,8 @@ def compute_targets(net: StackedMLP, next_states: torch.Tensor, costs: torch.Ten
     both[:, 3, :rows] = 0.0
     both[:, 3, rows:] = 1.0
     q = net.forward(both)
-    best_next = torch.minimum(q[:, :rows], q[:, rows:])
-    return costs + gamma.view(-1, 1) * best_next * bootstrap
+    best_next = from_network(torch.minimum(q[:, :rows], q[:, rows:]), transform)
+    return to_network(costs + gamma.view(-1, 1) * best_next * bootstrap, transform)
 
 
 ProgressCallback = Callable[[int, list[LaneResult]], None]
@@ -205,8 +237,10 @@ def train_lanes(lane_settings: list[NFQSettings], dynamics: Dynamics, task: Task
                 progress: ProgressCallback | None = None) -> list[LaneResult]:
     """Run NFQ for every lane; all lanes must share the network size and episode count."""
     first = lane_settings[0]
-    if any(s.parameters != first.parameters or s.episodes != first.episodes for s in lane_settings):
-        raise ValueError("lanes trained together must share 'parameters' and 'episodes'")
+    shared = ("parameters", "episodes", "value_transform", "tolerance", "window", "min_epochs")
+    for name in shared:
+        if any(getattr(s, name) != getattr(first, name) for s in lane_settings):
+            raise ValueError(f"lanes trained together must share {', '.join(shared)}; '{name}' differs")
     lanes = len(lane_settings)
     episodes = first.episodes
     sizes = layer_sizes(first.parameters)
@@ -236,7 +270,7 @@ def train_lanes(lane_settings: list[NFQSettings], dynamics: Dynamics, task: Task
             _collect(patterns, lane, played, lane_settings[lane], rngs[lane], task, scale[lane])
 
         inputs, next_states, costs, bootstrap, row_weight = patterns.view()
-        targets = compute_targets(net, next_states, costs, bootstrap, gamma)
+        targets = compute_targets(net, next_states, costs, bootstrap, gamma, first.value_transform)
         # never after the last episode: that would hand back a network fitted only once
         reset = np.array([s.reset_every > 0 and (episode + 1) % s.reset_every == 0 and episode + 1 < episodes
                           for s in lane_settings])

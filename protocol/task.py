@@ -101,7 +101,8 @@ def ramp(voltage, action, task: TaskSettings = TaskSettings()) -> np.ndarray:
     """
     new = np.clip(np.asarray(voltage, dtype=np.float64) + action_delta(action, task),
                   -task.max_voltage, task.max_voltage)
-    return np.round(new / task.voltage_step) * task.voltage_step + 0.0  # + 0.0 turns -0.0 into 0.0
+    # the outer round lands on the double nearest the grid value (3 * 0.1 is 0.30000000000000004)
+    return np.round(np.round(new / task.voltage_step) * task.voltage_step, 12) + 0.0  # + 0.0 turns -0.0 into 0.0
 
 
 def is_goal(pos, vel, task: TaskSettings = TaskSettings()) -> np.ndarray:

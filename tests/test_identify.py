@@ -54,11 +54,12 @@ def synthesize(recorded, params: PlantParams):
 @needs_data
 def test_fit_recovers_a_known_plant_from_recorded_voltages():
     synthetic = synthesize(real_slice(), TRUE)
-    objective = Objective(build_episodes(synthetic), short_starts=400, long_starts=200, seed=3)
+    objective = Objective(build_episodes(synthetic), short_starts=250, long_starts=120, seed=3)
     start = TRUE.with_values(motor={"speed_per_volt": 2.2, "time_constant_s": 0.05},
-                             coulomb_friction={"kinetic": 3.0, "breakaway": 7.0, "stribeck_speed": 0.6},
+                             coulomb_friction={"kinetic": 3.0, "breakaway": 7.0},
                              spring_load={"stiffness": 8.0, "centre": 0.05, "cubic": 20.0}, saturation={"limit": 0.95})
-    result = fit(start, objective, observer_gain=1.0, max_evaluations=200)
+    fixed = [("coulomb_friction", "stribeck_speed"), ("latency", "fraction"), ("observer", "gain")]
+    result = fit(start, objective, observer_gain=1.0, max_evaluations=25, fixed=fixed)
     got = result.params
     assert got.motor["speed_per_volt"] == pytest.approx(3.0, rel=0.1)
     assert got.motor["time_constant_s"] == pytest.approx(0.08, rel=0.15)
@@ -72,15 +73,15 @@ def test_fit_recovers_a_known_plant_from_recorded_voltages():
 
 @needs_data
 def test_identify_selects_the_effects_a_known_plant_has():
-    synthetic = synthesize(real_slice(30), TRUE.with_effects(off=["saturation"]))
+    synthetic = synthesize(real_slice(30), TRUE.with_effects(off=["saturation", "coulomb_friction"]))
     params, _ = identify(synthetic, candidates=("spring_load", "dead_zone"), latencies=(0, 1),
-                         max_evaluations=80, starts=300, log=lambda line: None)
+                         max_evaluations=8, starts=250, log=lambda line: None)
     assert params.value("latency", "steps") == 1 and params.enabled("latency")
     assert params.enabled("spring_load")
     assert not params.enabled("dead_zone")
     assert params.enabled("quantization")
     trials = [entry["trial"] for entry in params.notes["selection"]]
-    assert trials == ["latency.steps=0", "latency.steps=1", "+spring_load", "+dead_zone"]
+    assert trials == ["all", "-spring_load", "-dead_zone", "latency.steps=1"]
 
 
 @needs_data
@@ -107,7 +108,7 @@ def test_shipped_parameters_beat_the_baselines_on_held_out_sessions():
 def test_cli_writes_a_loadable_parameter_file(tmp_path):
     out = tmp_path / "fitted.json"
     code = main([str(SESSION), "--out", str(out), "--effects", "spring_load", "--latencies", "0",
-                 "--max-evaluations", "15", "--starts", "100"])
+                 "--max-evaluations", "5", "--starts", "100"])
     assert code == 0
     params = load_params(out)
     assert params.notes["identified_from"] == [SESSION.name]

@@ -11,6 +11,7 @@ from gymnasium.utils.env_checker import check_env
 from simulator.env import GolfCartEnv, GolfCartVecEnv
 from simulator.plant import EFFECTS, ParamsError, Plant, PlantDynamics, PlantParams, load_params
 from simulator.plant.model import Coefficients, WheelState, integrate
+from simulator.plant.single import integrate_one
 
 COUNTS = 11208
 
@@ -211,6 +212,24 @@ def test_plant_and_dynamics_agree_step_by_step():
         assert pos == pytest.approx(plant.position_rev, abs=1e-12)
 
 
+@pytest.mark.parametrize("effects", [["coulomb_friction", "spring_load", "backlash", "saturation", "dead_zone"],
+                                     ["cogging", "thermal_drift", "viscous_friction", "coulomb_friction"]])
+def test_one_wheel_float_path_matches_the_numpy_path(effects):
+    params = load_params().with_effects(only=effects).with_values(
+        motor={"electrical_time_constant_s": 0.004}, coulomb_friction={"stribeck_speed": 0.5},
+        cogging={"amplitude": 3.0, "cycles_per_rev": 12.0}, thermal_drift={"coefficient": 0.2, "time_constant_s": 0.5})
+    co = Coefficients.from_params(params)
+    batch, single = WheelState(1), WheelState(1)
+    for state in (batch, single):
+        state.reset(slice(None), np.array([0.3]), 0.5 * co.backlash)
+    for command in [0.4, 0.9, 0.9, 0.2, -0.3, -1.0, -0.6, 0.0, 0.0, 0.5, 0.1, -0.1]:
+        integrate(batch, np.array([command]), 0.0207, co)
+        integrate_one(single, command, 0.0207, co)
+        for name in ("motor_pos", "motor_vel", "wheel_pos", "heat"):
+            assert getattr(single, name)[0] == pytest.approx(getattr(batch, name)[0], rel=1e-9, abs=1e-12), name
+        assert single.stuck[0] == batch.stuck[0]
+
+
 def test_seeded_dynamics_are_deterministic():
     params = load_params().with_effects(on=["sensor_noise"])
     tracks = []
@@ -228,11 +247,15 @@ def test_gymnasium_env_checker_passes():
 
 def test_vector_env_runs_many_wheels():
     env = GolfCartVecEnv(PlantDynamics(load_params(), n=64, seed=0), n=64, seed=0)
-    obs = env.reset()
-    for _ in range(50):
+    start = env.reset()
+    ended = np.zeros(64, dtype=bool)
+    for _ in range(60):
         obs, cost, terminated, truncated, info = env.step(np.ones(64, dtype=int))
+        ended |= terminated
     assert obs.shape == (64, 3) and np.all(np.isfinite(obs))
-    assert np.all(np.abs(obs[:, 1]) > 0) or terminated.any()
+    # Full command up: every wheel moved up, and those that reached the forbidden set ended there.
+    assert np.all(obs[:, 0] > start[:, 0] + 0.05)
+    assert np.all(np.abs(obs[ended, 0]) > 0.7)
 
 
 def test_json_round_trip(tmp_path):

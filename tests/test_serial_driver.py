@@ -12,9 +12,8 @@ import time
 import pytest
 
 from actor.driver import (
-    CartDisconnectedError, CartError, CartFirmwareError, CartFrameError, CartLateReplyError, CartNotConnectedError,
-    CartPowerUpError, CartTimeoutError,
-    FrameTracker, SerialCart,
+    CartAlreadyConnectedError, CartDisconnectedError, CartError, CartFirmwareError, CartFrameError, CartLateReplyError,
+    CartNotConnectedError, CartPowerUpError, CartTimeoutError, FrameTracker, SerialCart,
 )
 from protocol.firmware import ACKNOWLEDGE, ERROR_POWER_UP, ERROR_TIMEOUT, ProtocolError, Status, voltage_to_command
 from simulator.plant.effects import PlantParams
@@ -125,6 +124,20 @@ def test_late_pc_gets_the_timeout_error_and_acknowledge_clears_it(virtual_cart) 
     later = run(driver, 0.0, 5)
     assert abs(later[-1].counts - reading.counts) <= 3, "the motor was stopped: the wheel should not move"
     assert all(s["error"] is None for s in of_kind(device.records, "status")[-4:])
+
+
+def test_an_answer_after_the_window_gets_the_timeout_error(virtual_cart) -> None:
+    device, driver = connected(virtual_cart, seed=4)
+    run(driver, 0.0, 3)
+    driver.read_status()
+    time.sleep(0.07)
+    driver.send_voltage(0.5)  # too late: the firmware stopped the motor and discards this byte
+    with pytest.raises(CartLateReplyError):
+        driver.read_status()
+    assert consumed(device)[-1]["byte"] != voltage_to_command(0.5)
+    driver.acknowledge()
+    driver.send_voltage(0.0)
+    assert len(run(driver, 0.0, 3)) == 3
 
 
 def test_dropped_bytes_are_resynchronised_or_named(virtual_cart, caplog: pytest.LogCaptureFixture) -> None:
@@ -256,6 +269,8 @@ def test_misuse_fails_clearly(virtual_cart, tmp_path) -> None:
     with pytest.raises(ValueError, match="read_timeout_s"):
         SerialCart("/dev/x", read_timeout_s=0)
     device, driver = connected(virtual_cart, seed=14)
+    with pytest.raises(CartAlreadyConnectedError):
+        driver.connect()
     driver.read_status()
     with pytest.raises(ProtocolError):
         driver.send_voltage(1.5)

@@ -1,6 +1,7 @@
 """The PC's side of the cart's serial link: ``SerialCart`` and its named errors."""
 
 from actor.driver.errors import (
+    CartAlreadyConnectedError,
     CartDisconnectedError,
     CartError,
     CartFirmwareError,
@@ -14,6 +15,7 @@ from actor.driver.frames import CartReading, FrameTracker
 from actor.driver.serial_cart import SerialCart
 
 __all__ = [
-    "CartDisconnectedError", "CartError", "CartFirmwareError", "CartFrameError", "CartLateReplyError",
-    "CartNotConnectedError", "CartPowerUpError", "CartReading", "CartTimeoutError", "FrameTracker", "SerialCart",
+    "CartAlreadyConnectedError", "CartDisconnectedError", "CartError", "CartFirmwareError", "CartFrameError",
+    "CartLateReplyError", "CartNotConnectedError", "CartPowerUpError", "CartReading", "CartTimeoutError",
+    "FrameTracker", "SerialCart",
 ]

@@ -6,6 +6,8 @@ actor can decide per kind: reconnect, acknowledge and go on, or stop the run.
 
 from __future__ import annotations
 
+from protocol.firmware import ERROR_NAMES, ERROR_TIMEOUT
+
 
 class CartError(RuntimeError):
     """Base of every failure of the serial link to the cart."""
@@ -13,6 +15,10 @@ class CartError(RuntimeError):
 
 class CartNotConnectedError(CartError):
     """An operation that needs an open port was called before connect() or after disconnect()."""
+
+
+class CartAlreadyConnectedError(CartError):
+    """connect() was called on a cart that is connected."""
 
 
 class CartDisconnectedError(CartError):
@@ -44,3 +50,11 @@ class CartPowerUpError(CartFirmwareError):
 class CartLateReplyError(CartFirmwareError):
     """The firmware reports 0x82: no command came within 50 ms, so it stopped the motor.
     ``SerialCart.acknowledge()`` clears it."""
+
+
+def firmware_error(port: str, code: int, detail: str = "") -> CartFirmwareError:
+    """The named error for a firmware error code confirmed on ``port``."""
+    message = f"{port}: firmware error {code:#04x} ({ERROR_NAMES.get(code, 'unknown')})" + (f"; {detail}" if detail else "")
+    if code == ERROR_TIMEOUT:
+        return CartLateReplyError(message + "; the motor is stopped, call acknowledge()", code)
+    return CartPowerUpError(message + "; the device reset", code)

@@ -28,8 +28,8 @@ from types import TracebackType
 from typing import NoReturn
 
 from actor.driver.errors import (
-    CartDisconnectedError, CartError, CartFrameError, CartLateReplyError, CartNotConnectedError,
-    CartPowerUpError, CartTimeoutError,
+    CartAlreadyConnectedError, CartDisconnectedError, CartError, CartFrameError, CartNotConnectedError,
+    CartTimeoutError, firmware_error,
 )
 from actor.driver.frames import REPLY_SLACK_MS, CartReading, FrameTracker, split_burst
 from actor.driver.link import SerialLink
@@ -48,7 +48,7 @@ LAG_CHECK_S = 0.030
 """After leaving a status unanswered to drain a queued byte: if no next status comes this soon,
 nothing was queued, and the answer is sent after all (still inside the 50 ms window)."""
 WINDOW_MARGIN_S = 0.006
-REPLY_LATE_SLACK_MS = 15
+REPLY_LATE_SLACK_MS = 25
 """How much longer than we took the firmware may report (its own delay reading the byte)."""
 
 
@@ -73,13 +73,9 @@ class SerialCart:
                 raise ValueError(f"SerialCart: {name} must be > 0, got {value}")
         if max_bad_frames < 0:
             raise ValueError(f"SerialCart: max_bad_frames must be >= 0, got {max_bad_frames}")
-        self.port = port
-        self.baudrate = baudrate
-        self.read_timeout_s = read_timeout_s
-        self.connect_timeout_s = connect_timeout_s
-        self.wake_interval_s = wake_interval_s
-        self.frame_gap_s = frame_gap_s
-        self.max_bad_frames = max_bad_frames
+        self.port, self.baudrate, self.max_bad_frames = port, baudrate, max_bad_frames
+        self.read_timeout_s, self.connect_timeout_s = read_timeout_s, connect_timeout_s
+        self.wake_interval_s, self.frame_gap_s = wake_interval_s, frame_gap_s
         self.tracker = tracker or FrameTracker()
         self._link: SerialLink | None = None
         self.last_command: int | None = None
@@ -102,6 +98,7 @@ class SerialCart:
         self._tentative_drain = False
         self._expect_late = False    # we let the window pass: the next error is 0x82 for sure
         self._previous_reply_ms: float | None = None  # how long we took to answer the previous status
+        self._drains_in_row = 0
 
     # -- lifecycle -------------------------------------------------------------------------
 
@@ -118,9 +115,10 @@ class SerialCart:
         with 0 here; the next read_status() also checks the link is in step (see module doc).
         """
         if self.is_connected:
-            raise CartError(f"{self.port}: already connected")
+            raise CartAlreadyConnectedError(f"{self.port}: already connected; disconnect() first")
         self._reset_exchange()
         self.tracker.reset()
+        self.bad_frames = self.drained_bytes = 0
         self._link = SerialLink(self.port, self.baudrate, self.frame_gap_s)
         try:
             status = self._first_status()
@@ -152,7 +150,7 @@ class SerialCart:
             status = self._take_burst(burst)
             if status is not None:
                 return status
-            bad += 1
+            bad, self.bad_frames = bad + 1, self.bad_frames + 1
             if bad > self.max_bad_frames:
                 self._fail(CartFrameError(f"{self.port}: {bad} garbled statuses during the handshake"))
             self._answer(STOP_COMMAND)
@@ -231,6 +229,7 @@ class SerialCart:
                 if reason is None and measured is not None and status.reply_ms > measured + REPLY_LATE_SLACK_MS:
                     reason = f"reply time {status.reply_ms} ms is far over the {measured:.1f} ms we took"
                 if reason is None:
+                    self._drains_in_row = 0
                     self.last_reading = self.tracker.accept(status, self._received_ns, skipped)
                     return self.last_reading
             skipped, bad = skipped + 1, bad + 1
@@ -251,6 +250,8 @@ class SerialCart:
             raise ValueError(f"command must be an int in 0..255, got {command!r}")
         self._require_link()
         if self._awaiting:
+            if time.perf_counter_ns() - self._received_ns > TIMEOUT_MS * 1_000_000:
+                self._expect_late = True  # the firmware timed out already; it will discard this byte
             self._answer(command)
         else:
             log.warning("%s: command %#04x sent with no status waiting; it will be applied a loop late", self.port, command)
@@ -275,6 +276,8 @@ class SerialCart:
                 return self.last_reading
             if status is not None:
                 code = status.error
+            else:
+                self.bad_frames += 1
             self._answer(ACKNOWLEDGE)
         if code is None:
             self._fail(CartFrameError(f"{self.port}: no whole status after acknowledging"))
@@ -310,7 +313,7 @@ class SerialCart:
             raise
 
     def _read_burst(self, timeout_s: float) -> bytes | None:
-        return self._guarded(self._require_link().read_burst, timeout_s)
+        return self._guarded(self._require_link().read_burst, timeout_s)  # None: nothing came
 
     def _take_burst(self, burst: bytes) -> Status | None:
         link = self._require_link()
@@ -319,8 +322,7 @@ class SerialCart:
         self._awaiting, self._received_ns, self._answered_ns = True, link.burst_started_ns, None
         frames, problem = split_burst(burst)
         if problem is not None:
-            self.bad_frames += 1
-            log.warning("%s: discarded burst: %s", self.port, problem)
+            log.warning("%s: %s", self.port, problem)
             return None
         if len(frames) > 1:
             self._previous_reply_ms = None  # byte 3 is about a status we never saw
@@ -336,9 +338,8 @@ class SerialCart:
                 self._unsure = False
                 log.info("%s: link in step (probe reported %d ms)", self.port, status.reply_ms)
                 return True
-            else:
-                self._drain_one()
-                return False
+            self._drain_one()
+            return False
         time.sleep(PROBE_DELAY_S)
         self._answer(self.last_command if self.last_command is not None else STOP_COMMAND)
         self._probe_sent = True
@@ -348,7 +349,8 @@ class SerialCart:
         """A queued byte answered the status now waiting: leave it unanswered (tentatively: if no
         status follows within LAG_CHECK_S, nothing was queued and it is answered after all)."""
         self.drained_bytes += 1
-        if self.drained_bytes > 8 * (self.max_bad_frames + 1):
+        self._drains_in_row += 1
+        if self._drains_in_row > 2 * (self.max_bad_frames + 1):
             self._fail(CartFrameError(f"{self.port}: cannot get the link in step (answers keep lagging)"))
         self._awaiting, self._tentative_drain = False, True
 
@@ -391,11 +393,7 @@ class SerialCart:
             self._fail(CartFrameError(f"{self.port}: {consecutive} bad statuses in a row; last: {reason}"))
 
     def _raise_firmware_error(self, code: int, detail: str = "") -> NoReturn:
-        message = f"{self.port}: firmware error {code:#04x} ({ERROR_NAMES.get(code, 'unknown')})"
-        message += f"; {detail}" if detail else ""
-        if code == ERROR_TIMEOUT:
-            self._fail(CartLateReplyError(message + "; the motor is stopped, call acknowledge()", code))
-        self._fail(CartPowerUpError(message + "; the device reset", code))
+        self._fail(firmware_error(self.port, code, detail))
 
     def _fail(self, error: CartError) -> NoReturn:
         """Command 0 while the port still works, then raise."""

@@ -8,7 +8,8 @@ recorded position after H steps. One-step error is the predicted minus recorded 
 The physics plant has hidden state (motor speed, chain slack, stiction, latency buffer) that a
 recorded (pos, vel, voltage) row does not hold. It is estimated by **warm-up**: the plant is run
 over the ``warmup`` recorded steps before k, pulled onto the recorded position after each step
-(an observer: the position error also corrects the motor speed by ``observer_gain``). Steps
+(an observer: the position error also corrects the motor speed by ``observer_gain``); the
+chain slack starts loaded on the side of the latest recorded motion. Steps
 before an episode's start are the recorded start at rest with zero command (the hardware let
 the wheel settle for half a second), so the warm-up never needs data the rollout could not have.
 The 1-NN and linear models are Markov in (pos, vel, voltage) and start from the recorded row.
@@ -44,6 +45,14 @@ class Episodes:
     approach: np.ndarray
     """Sign of the unrecorded move that brought the wheel to its start (0 if unknown)."""
     pad: int
+
+    def last_direction(self) -> np.ndarray:
+        """Sign of the latest recorded motion up to each column (the approach before any): the chain's loaded side."""
+        signs = np.sign(self.vel)
+        signs[:, 0] = self.approach
+        latest = np.where(signs != 0, np.arange(signs.shape[1]), 0)
+        latest = np.maximum.accumulate(latest, axis=1)
+        return np.take_along_axis(signs, latest, axis=1)
 
     @property
     def vel(self) -> np.ndarray:
@@ -102,7 +111,7 @@ def physics_rollout(params: PlantParams, episodes: Episodes, rows: np.ndarray, s
     start_pos = pos[rows, first]
     start_vel = vel[rows, first]
     in_episode = first > episodes.pad
-    direction = np.where(in_episode, np.sign(start_vel), episodes.approach[rows])
+    direction = episodes.last_direction()[rows, first] if co.backlash > 0 else 0.0
     state.reset(slice(None), start_pos, 0.5 * co.backlash * direction)
     state.motor_vel = np.where(in_episode, start_vel / co.period, 0.0)
     state.stuck = start_vel == 0

@@ -3,13 +3,14 @@
 The objective is open-loop prediction error: from sampled recorded states (hidden state from
 warm-up, see ``fidelity``) the plant replays the recorded voltages; residuals are position
 errors at several horizons, each divided by sqrt(horizon) so one-step and 50-step errors
-weigh comparably. Parameters are fitted in [0, 1]-normalised coordinates within ``FIT_RANGES``
+weigh comparably (the one-step residual a further ``ONE_STEP_WEIGHT`` times). Parameters are fitted in [0, 1]-normalised coordinates within ``FIT_RANGES``
 with scipy's bounded trust-region least squares (finite-difference Jacobian).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Iterable
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -18,13 +19,13 @@ from simulator.plant.effects import PlantParams
 from simulator.plant.fidelity import DEFAULT_WARMUP, Episodes, physics_rollout
 
 FIT_RANGES: dict[tuple[str, str], tuple[float, float]] = {
-    ("motor", "speed_per_volt"): (0.2, 6.0),
+    ("motor", "speed_per_volt"): (0.2, 20.0),
     ("motor", "time_constant_s"): (0.003, 0.4),
     ("motor", "electrical_time_constant_s"): (0.0, 0.1),
     ("dead_zone", "width"): (0.0, 0.6),
     ("coulomb_friction", "kinetic"): (0.0, 60.0),
     ("coulomb_friction", "breakaway"): (0.0, 60.0),  # fitted as the excess over kinetic
-    ("coulomb_friction", "stribeck_speed"): (0.0, 2.0),
+    ("coulomb_friction", "stribeck_speed"): (0.0, 10.0),
     ("viscous_friction", "coefficient"): (0.0, 60.0),
     ("backlash", "width"): (0.0, 0.03),
     ("saturation", "limit"): (0.3, 1.0),
@@ -48,6 +49,8 @@ EFFECT_FIT_PARAMS: dict[str, list[str]] = {
 encoder effects are chosen by search or from the data, not by least squares)."""
 
 SHORT_HORIZONS = (1, 2, 3, 5, 10)
+ONE_STEP_WEIGHT = 3.0
+"""Extra weight on the one-step residual: the learner's transitions are one step each."""
 LONG_HORIZONS = (15, 25, 35, 50)
 
 
@@ -64,10 +67,11 @@ class Objective:
     """Weighted rollout residuals of a parameter set on a fixed sample of recorded starts."""
 
     def __init__(self, episodes: Episodes, short_starts: int = 2000, long_starts: int = 1000, seed: int = 0,
-                 warmup: int = DEFAULT_WARMUP):
+                 warmup: int = DEFAULT_WARMUP, one_step_weight: float = ONE_STEP_WEIGHT):
         rng = np.random.default_rng(seed)
         self.episodes = episodes
         self.warmup = warmup
+        self.one_step_weight = one_step_weight
         self.samples = []
         for count, horizons in ((short_starts, SHORT_HORIZONS), (long_starts, LONG_HORIZONS)):
             rows, steps = episodes.starts(max(horizons))
@@ -88,7 +92,8 @@ class Objective:
         for rows, steps, horizons, truth in self.samples:
             predicted = physics_rollout(params, self.episodes, rows, steps, max(horizons), self.warmup, observer_gain)
             chosen = predicted[:, np.array(horizons) - 1]
-            out.append(((chosen - truth) / np.sqrt(np.array(horizons))).ravel())
+            weights = np.where(np.array(horizons) == 1, self.one_step_weight, 1.0) / np.sqrt(np.array(horizons))
+            out.append(((chosen - truth) * weights).ravel())
         return np.concatenate(out)
 
 
@@ -131,10 +136,15 @@ def _write(params: PlantParams, values: dict[tuple[str, str], float]) -> tuple[P
     return params.with_values(**changes), gain
 
 
-def fit(params: PlantParams, objective: Objective, observer_gain: float = 1.0, max_evaluations: int = 400,
-        fit_observer: bool = True) -> FitResult:
-    """Adjust the enabled effects' continuous parameters (and the observer gain) to the objective."""
-    names = free_parameters(params, fit_observer)
+def fit(params: PlantParams, objective: Objective, observer_gain: float = 1.0, max_evaluations: int = 40,
+        fit_observer: bool = True, fixed: Iterable[tuple[str, str]] = ()) -> FitResult:
+    """Adjust the enabled effects' continuous parameters (and the observer gain) to the objective.
+
+    ``max_evaluations`` bounds least squares' own evaluations; each Jacobian costs one more
+    rollout per free parameter. ``fixed`` names (group, parameter) pairs to leave as they are.
+    """
+    fixed = set(fixed)
+    names = [name for name in free_parameters(params, fit_observer) if name not in fixed]
     low = np.array([FIT_RANGES[n][0] for n in names])
     high = np.array([FIT_RANGES[n][1] for n in names])
     start = np.array([_read(params, observer_gain, n) for n in names])

@@ -7,9 +7,11 @@ Procedure (all on the files given; nothing else is read):
    standard deviation in counts is the jitter's).
 2. The recorded episodes are split into fitting episodes and validation episodes (every
    ``validation_every``-th episode); a candidate is judged on the validation episodes only.
-3. The base motor is fitted for each whole-step ``latency`` (0, 1, 2) and the best is kept.
-4. Forward selection: each candidate effect in turn is switched on and everything refitted;
-   it stays when the validation error drops by at least ``min_gain`` (relative).
+3. Every candidate effect is switched on and fitted; then backward elimination: each in turn
+   is switched off and everything refitted; it stays only when the validation error without it
+   is at least ``min_gain`` (relative) worse. (Effects interact - friction and load trade off -
+   so judging each against the others all present finds what forward selection misses.)
+4. An extra whole step (or two) of ``latency`` is tried last, kept on the same rule.
 5. The result is written as a parameter file whose ``notes`` record the selection.
 """
 
@@ -27,15 +29,16 @@ from simulator.plant.effects import EFFECTS, ParamsError, PlantParams
 from simulator.plant.fidelity import DEFAULT_OBSERVER_GAIN, build_episodes
 from simulator.plant.fitting import FitResult, Objective, fit
 
-CANDIDATES = ("dead_zone", "coulomb_friction", "spring_load", "backlash", "saturation", "viscous_friction", "cogging")
+CANDIDATES = ("coulomb_friction", "spring_load", "backlash", "saturation", "dead_zone")
 """Effects tried by default, in this order (thermal_drift needs whole-session heat history the
 1-second rollouts do not carry, so it is only tried when asked for with --effects)."""
 
 STARTING_VALUES = {
-    "motor": {"speed_per_volt": 2.5, "time_constant_s": 0.05},
-    "dead_zone": {"width": 0.2}, "coulomb_friction": {"kinetic": 2.0, "breakaway": 4.0, "stribeck_speed": 0.1},
-    "spring_load": {"stiffness": 10.0, "centre": 0.0}, "backlash": {"width": 0.003},
-    "saturation": {"limit": 0.95}, "viscous_friction": {"coefficient": 1.0},
+    # Where earlier fits to the shared sessions settled: a start in the right basin saves iterations.
+    "motor": {"speed_per_volt": 3.7, "time_constant_s": 0.1},
+    "dead_zone": {"width": 0.1}, "coulomb_friction": {"kinetic": 10.0, "breakaway": 14.0, "stribeck_speed": 0.6},
+    "spring_load": {"stiffness": 0.5, "centre": 0.0, "cubic": 60.0}, "backlash": {"width": 0.01},
+    "saturation": {"limit": 0.8}, "viscous_friction": {"coefficient": 1.0},
     "cogging": {"amplitude": 1.0, "phase": 0.0}, "thermal_drift": {"coefficient": 0.05},
 }
 
@@ -58,7 +61,7 @@ def encoder_effects(transitions: Transitions, params: PlantParams) -> tuple[Plan
 
 
 def identify(transitions: Transitions, candidates: tuple[str, ...] = CANDIDATES, min_gain: float = 0.01,
-             validation_every: int = 4, max_evaluations: int = 250, starts: int = 1500,
+             validation_every: int = 4, max_evaluations: int = 40, starts: int = 2000,
              latencies: tuple[int, ...] = (0, 1, 2), log=print) -> tuple[PlantParams, float]:
     """Identified parameters and the observer gain for warm-up (see the module docstring)."""
     episodes = build_episodes(transitions)
@@ -76,30 +79,39 @@ def identify(transitions: Transitions, candidates: tuple[str, ...] = CANDIDATES,
     def score(result: FitResult) -> float:
         return float(np.mean(check_objective.residuals(result.params, result.observer_gain) ** 2))
 
-    best: FitResult | None = None
-    best_score = np.inf
-    selection = []
-    for steps in latencies:
-        trial = params.with_values(latency={"enabled": steps > 0, "steps": steps})
-        result = fit(trial, fit_objective, DEFAULT_OBSERVER_GAIN, max_evaluations)
-        value = score(result)
-        log(f"identify: base motor, latency {steps} step(s): validation error {value:.4g}")
-        selection.append({"trial": f"latency.steps={steps}", "validation_error": value})
-        if value < best_score:
-            best, best_score = result, value
-    if best is None:
-        raise ValueError("identify: no latency to try (give at least one)")
-    chosen_latency = best.params.value("latency", "steps")
+    full = params.with_values(latency={"enabled": False, "steps": 0}).with_effects(on=candidates)
+    best = fit(full, fit_objective, DEFAULT_OBSERVER_GAIN, max_evaluations)
+    best_score = score(best)
+    log(f"identify: all candidates on ({', '.join(candidates) or 'none'}): validation error {best_score:.4g}")
+    selection = [{"trial": "all", "validation_error": best_score}]
+    # Backward elimination: an effect goes when the refit without it is not min_gain worse.
     for effect in candidates:
-        trial = best.params.with_effects(on=[effect])
+        trial = best.params.with_effects(off=[effect])
+        result = fit(trial, fit_objective, best.observer_gain, max_evaluations)
+        value = score(result)
+        loss = value / best_score - 1.0
+        kept = loss >= min_gain
+        log(f"identify: - {effect:<17} validation error {value:.4g} ({100 * loss:+.1f}% without it): "
+            f"{'kept' if kept else 'dropped'}")
+        selection.append({"trial": f"-{effect}", "validation_error": value, "relative_loss": loss, "kept": kept})
+        if not kept:
+            best, best_score = result, value
+    # Whole-step latency last: whether an extra step of delay fits better once the effects are in.
+    for steps in latencies:
+        if steps == 0:
+            continue
+        trial = best.params.with_values(latency={"enabled": True, "steps": steps, "fraction": 0.0})
         result = fit(trial, fit_objective, best.observer_gain, max_evaluations)
         value = score(result)
         gain = 1.0 - value / best_score
         kept = gain >= min_gain
-        log(f"identify: + {effect:<17} validation error {value:.4g} ({100 * gain:+.1f}%): {'kept' if kept else 'dropped'}")
-        selection.append({"trial": f"+{effect}", "validation_error": value, "relative_gain": gain, "kept": kept})
+        log(f"identify: latency {steps} step(s)   validation error {value:.4g} ({100 * gain:+.1f}%): "
+            f"{'kept' if kept else 'dropped'}")
+        selection.append({"trial": f"latency.steps={steps}", "validation_error": value, "relative_gain": gain,
+                          "kept": kept})
         if kept:
             best, best_score = result, value
+    chosen_latency = best.params.value("latency", "steps") if best.params.enabled("latency") else 0
     notes = {
         "identified_from": [Path(s).name for s in transitions.sources],
         "transitions": len(transitions),
@@ -127,9 +139,11 @@ def _parse(argv: list[str]) -> argparse.Namespace:
                         help=f"comma-separated candidate effects to try, in order (default {','.join(CANDIDATES)})")
     parser.add_argument("--latencies", default="0,1,2", help="whole-step latencies to try (default 0,1,2)")
     parser.add_argument("--min-gain", type=float, default=0.01,
-                        help="relative validation improvement an effect must bring to be kept (default 0.01)")
-    parser.add_argument("--max-evaluations", type=int, default=250, help="rollout evaluations per fit (default 250)")
-    parser.add_argument("--starts", type=int, default=1500, help="recorded starts per objective (default 1500)")
+                        help="relative validation loss without an effect for it to be kept (default 0.01)")
+    parser.add_argument("--max-evaluations", type=int, default=40,
+                        help="least-squares evaluations per fit, not counting the finite-difference Jacobian "
+                             "(default 40)")
+    parser.add_argument("--starts", type=int, default=2000, help="recorded starts per objective (default 2000)")
     args = parser.parse_args(argv)
     names = [name.strip() for name in args.effects.split(",") if name.strip()]
     fittable = set(EFFECTS) - {"latency", "quantization", "sensor_noise"}
@@ -144,8 +158,8 @@ def _parse(argv: list[str]) -> argparse.Namespace:
         parser.error(f"--latencies: expected comma-separated whole numbers, got {args.latencies!r}")
     if not args.latencies or min(args.latencies) < 0 or max(args.latencies) > 3:
         parser.error("--latencies: give one or more whole numbers in 0..3")
-    if args.max_evaluations < 10 or args.starts < 50:
-        parser.error("--max-evaluations must be >= 10 and --starts >= 50")
+    if args.max_evaluations < 1 or args.starts < 50:
+        parser.error("--max-evaluations must be >= 1 and --starts >= 50")
     return args
 
 

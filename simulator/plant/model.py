@@ -163,11 +163,14 @@ def integrate(state: WheelState, command: np.ndarray, duration: float, co: Coeff
             state.heat += heat_rate * (current * current - state.heat)
         else:
             drive = gain * u
+        if co.cog_amplitude > 0:  # cogging is on the motor side
+            drive = drive - co.cog_amplitude * np.sin(co.cog_frequency * x + co.cog_phase)
+        motor_drive = drive
         if co.spring > 0 or co.spring_cubic > 0:
             offset = state.wheel_pos - co.centre
             drive = drive - (co.spring + co.spring_cubic * offset * offset) * offset
-        if co.cog_amplitude > 0:
-            drive = drive - co.cog_amplitude * np.sin(co.cog_frequency * x + co.cog_phase)
+        if half_slack > 0:
+            x_before, w_before = x.copy(), w
         if co.stiction:
             w = _coulomb_step(state, w, drive, damping, decay, lag, dt, co)
         else:
@@ -175,6 +178,7 @@ def integrate(state: WheelState, command: np.ndarray, duration: float, co: Coeff
             x += target * dt + (w - target) * lag  # exact for the linear part
             w = target + (w - target) * decay
         if half_slack > 0:
+            w = _free_in_slack(state, x_before, w_before, w, motor_drive, half_slack, damping, decay, lag, dt)
             np.clip(state.wheel_pos, x - half_slack, x + half_slack, out=state.wheel_pos)
         else:
             state.wheel_pos[:] = x
@@ -184,27 +188,58 @@ def integrate(state: WheelState, command: np.ndarray, duration: float, co: Coeff
         state.coil = np.broadcast_to(command_now, w.shape).copy()
 
 
+def _free_in_slack(state: WheelState, x_before: np.ndarray, w_before: np.ndarray, w: np.ndarray,
+                   motor_drive: np.ndarray, half_slack: float, damping: float, decay: float, lag: float,
+                   dt: float) -> np.ndarray:
+    """Inside the chain slack the motor carries no wheel load (friction, spring): it runs free.
+
+    The chain is loaded when the motor sits at one end of the slack moving (or, at rest, driven)
+    outward; everywhere else this sub-step is redone without the load.
+    """
+    direction = np.sign(w_before)
+    at_rest = direction == 0
+    direction[at_rest] = np.sign(motor_drive[at_rest])
+    free = np.flatnonzero((x_before - state.wheel_pos) * direction < half_slack * (1.0 - 1e-9))
+    if free.size == 0:
+        return w
+    target = motor_drive[free] * (1.0 / damping)
+    difference = w_before[free] - target
+    state.motor_pos[free] = x_before[free] + target * dt + difference * lag
+    state.stuck[free] = False
+    w = w.copy()
+    w[free] = target + difference * decay
+    return w
+
+
 def _coulomb_step(state: WheelState, w: np.ndarray, drive: np.ndarray, damping: float, decay: float,
                   lag: float, dt: float, co: Coefficients) -> np.ndarray:
-    """One sub-step with kinetic friction and stiction: stop at zero speed unless the drive breaks away."""
-    stuck = state.stuck
+    """One sub-step with kinetic friction and stiction: stop at zero speed unless the drive breaks away.
+
+    A stuck wheel has zero speed, so friction opposes the motion, or at rest the drive.
+    """
     breaks = np.abs(drive) > co.breakaway
-    direction = np.where(stuck | (w == 0), np.sign(drive), np.sign(w))
-    friction = co.kinetic
+    direction = np.sign(w)
+    at_rest = direction == 0
+    direction[at_rest] = np.sign(drive[at_rest])
     if co.stribeck > 0:  # friction falls from breakaway to kinetic as the speed builds up
-        friction = co.kinetic + (co.breakaway - co.kinetic) * np.exp(-np.abs(w) / co.stribeck)
-    target = (drive - friction * direction) / damping
-    w_new = target + (w - target) * decay
+        friction = co.kinetic + (co.breakaway - co.kinetic) * np.exp(np.abs(w) * (-1.0 / co.stribeck))
+        target = (drive - friction * direction) * (1.0 / damping)
+    else:
+        target = (drive - co.kinetic * direction) * (1.0 / damping)
+    difference = w - target
+    w_new = target + difference * decay
+    travel = target * dt + difference * lag
     # Friction cannot reverse the motion: crossing zero means stopping (and sticking unless driven hard).
-    crossed = (direction * w_new < 0)
-    w_new = np.where(crossed, 0.0, w_new)
-    hold = (stuck & ~breaks) | (crossed & ~breaks)
-    w_new = np.where(hold, 0.0, w_new)
-    travel = target * dt + (w - target) * lag
-    # A wheel that stops within the sub-step travels about half as far as at its old speed.
-    travel = np.where(crossed, 0.5 * w * dt, travel)
-    state.motor_pos += np.where(hold & stuck, 0.0, travel)
-    state.stuck = hold | (w_new == 0) & ~breaks
+    crossed = direction * w_new < 0
+    hold = ~breaks & (state.stuck | crossed)
+    if crossed.any():
+        travel[crossed] = 0.5 * dt * w[crossed]  # stopped within the sub-step: about half the way
+        w_new[crossed] = 0.0
+    stay = hold & state.stuck
+    travel[stay] = 0.0
+    w_new[hold] = 0.0
+    state.motor_pos += travel
+    state.stuck = hold
     return w_new
 
 

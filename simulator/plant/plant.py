@@ -14,13 +14,14 @@ import numpy as np
 from simulator.dynamics import Dynamics, StepResult
 from simulator.plant.effects import PlantParams
 from simulator.plant.model import Coefficients, WheelState, integrate, read_encoder
+from simulator.plant.single import integrate_one
 
 
 class Plant:
     """One wheel: ``advance(voltage, duration_s)`` holds a normalised command, ``encoder_counts()`` reads it.
 
-    With ``latency`` on, a command reaches the motor ``steps * control_period_s`` seconds after
-    it was given (the command before the first one is 0).
+    With ``latency`` on, a command reaches the motor ``(steps + fraction) * control_period_s``
+    seconds after it was given (the command before the first one is 0).
     """
 
     def __init__(self, params: PlantParams, seed: int | None = None):
@@ -28,7 +29,7 @@ class Plant:
         self._co = Coefficients.from_params(params)
         self._rng = np.random.default_rng(seed)
         self._state = WheelState(1)
-        self._delay_s = self._co.latency_steps * self._co.period
+        self._delay_s = (self._co.latency_steps + self._co.latency_fraction) * self._co.period
         self._time = 0.0
         self._commands: deque[tuple[float, float]] = deque()
         self.reset()
@@ -79,7 +80,7 @@ class Plant:
             piece_end = end
             if len(self._commands) > 1:
                 piece_end = min(end, self._commands[1][0] + self._delay_s)
-            integrate(self._state, np.array([applied]), piece_end - self._time, self._co)
+            integrate_one(self._state, applied, piece_end - self._time, self._co)
             self._time = piece_end
 
 
@@ -100,7 +101,7 @@ class PlantDynamics(Dynamics):
         self._co = Coefficients.from_params(params)
         self._rng = np.random.default_rng(seed)
         self._state = WheelState(n)
-        self._buffer = np.zeros((n, self._co.latency_steps))
+        self._buffer = np.zeros((n, self._co.latency_steps + 2))
         self._remainder = np.zeros(n)  # true wheel position minus what the encoder last read
 
     def reset(self, index: np.ndarray, pos: np.ndarray, rng: np.random.Generator) -> None:
@@ -116,20 +117,26 @@ class PlantDynamics(Dynamics):
         states = np.asarray(states, dtype=np.float64)
         index = np.asarray(index)
         command = np.clip(states[:, 2], -1.0, 1.0)
-        if self._co.latency_steps:
-            buffer = self._buffer[index]
-            applied = buffer[:, 0].copy()
-            buffer[:, :-1] = buffer[:, 1:]
-            buffer[:, -1] = command
-            self._buffer[index] = buffer
-        else:
-            applied = command
+        # The commands of the last latency_steps + 2 steps, oldest first: the motor gets the one
+        # latency_steps back (column 1), and the one before it (column 0) for the latency fraction.
+        buffer = self._buffer[index]
+        buffer[:, :-1] = buffer[:, 1:]
+        buffer[:, -1] = command
+        self._buffer[index] = buffer
+        applied, earlier = buffer[:, 1].copy(), buffer[:, 0].copy()
+        if len(index) == 1:
+            applied, earlier = float(applied[0]), float(earlier[0])
         part = self._state.take(index)
         # The caller's position is the encoder's last reading; the true wheel is a remainder away.
         shift = states[:, 0] + self._remainder[index] - part.wheel_pos
         part.wheel_pos += shift
         part.motor_pos += shift
-        integrate(part, applied, self._co.period, self._co)
+        advance = integrate_one if len(index) == 1 else integrate  # floats beat numpy for one wheel
+        if self._co.latency_fraction > 0:
+            advance(part, earlier, self._co.latency_fraction * self._co.period, self._co)
+            advance(part, applied, (1.0 - self._co.latency_fraction) * self._co.period, self._co)
+        else:
+            advance(part, applied, self._co.period, self._co)
         reading = read_encoder(part.wheel_pos, self._co, self._rng)
         self._remainder[index] = part.wheel_pos - reading
         self._state.put(index, part)

@@ -229,6 +229,7 @@ class VirtualCart:
                 self._recorder.add("command", arrived_ns, loop=loop, byte=command,
                                    reply_ms=round((arrived_ns - sent_ns) / MS, 4), elapsed_ms=elapsed_ms, discarded=False)
                 next_top = top + PERIOD_MS * MS if elapsed_ms < PERIOD_MS else self._next_tick(arrived_ns)
+                next_top = self._skip_missed(next_top)
                 plant.advance(voltage, (next_top - plant_ns) / 1e9)
             else:
                 plant.advance(voltage, (timeout_at - plant_ns) / 1e9)
@@ -249,6 +250,15 @@ class VirtualCart:
             loop += 1
 
     # -- the hardware: clock and port ------------------------------------------------------
+
+    @staticmethod
+    def _skip_missed(next_top: int) -> int:
+        """Keep the 20 ms grid, but if this process was held up for whole periods, skip them
+        rather than send a burst of statuses to catch up."""
+        behind = time.perf_counter_ns() - next_top
+        if behind > PERIOD_MS * MS:
+            next_top += (behind // (PERIOD_MS * MS)) * PERIOD_MS * MS
+        return next_top
 
     def _next_tick(self, t_ns: int) -> int:
         """The first 1 ms tick of the device's clock strictly after ``t_ns``."""

@@ -4,12 +4,12 @@ Every record has ``event`` and ``t_ns`` (time.perf_counter_ns(), which is CLOCK_
 Linux, so another process on the same machine can compare its own times with these):
 
 - ``start``: port, seed, plant parameter file, effects switched off, fault plan
-- ``status``: one per loop top; ``loop``, ``counts``, ``error`` (code or null), ``reply_ms`` (the
-  figure byte 3 reports), ``voltage`` applied from this loop top, ``bytes`` actually sent (hex),
-  ``position_rev`` (the plant's true position)
+- ``status``: one per loop top; ``loop``, ``counts`` (the encoder, before the int16 wrap),
+  ``error`` (code or null), ``reply_ms`` (the figure byte 3 reports), ``voltage`` applied from
+  this loop top, ``bytes`` actually sent (hex), ``position_rev`` (the plant's true position)
 - ``command``: a byte consumed; ``loop``, ``byte``, ``reply_ms`` (arrival minus that loop's status
-  send, exact), ``elapsed_ms`` (the firmware's integer ms from the loop top), ``discarded``
-- ``timeout``: no command within 50 ms of a loop top; the motor was stopped
+  send, exact), ``elapsed_ms`` (the integer ms the firmware counts), ``discarded``
+- ``timeout``: no command within 50 ms of a status; the motor was stopped
 - ``fault``: ``kind`` = drop | corrupt | stall | unplug | overflow, with its details
 - ``end``: ``reason`` = duration | stopped | unplugged | error
 """

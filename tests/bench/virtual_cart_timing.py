@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
 
     result = summarise(records, driver_side)
     result["seconds"] = args.seconds
-    result["command"] = "tests/bench/virtual_cart_timing.py --seconds %g" % args.seconds
+    result["command"] = " ".join(["tests/bench/virtual_cart_timing.py", *(sys.argv[1:] if argv is None else argv)])
     print(json.dumps(result))
     return 0
 

@@ -1,0 +1,85 @@
+"""Shared fixtures: the real golf-cart recordings (skipped where absent), one torch thread, synthetic archives."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import pytest
+
+from protocol.golfcart import DEFAULT_DATA_DIR
+
+NO_DATA = f"the shared golf-cart recordings are not at {DEFAULT_DATA_DIR} (protocol.golfcart.DEFAULT_DATA_DIR)"
+
+
+def real_data_files() -> list[Path]:
+    """The shared .npz sessions, or [] where the folder is absent (tests then skip)."""
+    return sorted(DEFAULT_DATA_DIR.glob("*.npz")) if DEFAULT_DATA_DIR.is_dir() else []
+
+
+@pytest.fixture(scope="session", autouse=True)
+def one_torch_thread():
+    """The machine is shared: every test that trains uses one core."""
+    try:
+        import torch
+    except ImportError:  # a suite without torch still runs the numpy tests
+        yield
+        return
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="session")
+def data_dir() -> Path:
+    if not real_data_files():
+        pytest.skip(NO_DATA)
+    return DEFAULT_DATA_DIR
+
+
+@pytest.fixture(scope="session")
+def real_transitions(data_dir):
+    from protocol.golfcart import load_transitions
+    return load_transitions(data_dir)
+
+
+@pytest.fixture(scope="session")
+def knn(real_transitions):
+    """The paper's 1-NN simulator over every shared recording (built once, ~0.3 s)."""
+    from simulator.knn import KnnDynamics
+    return KnnDynamics(real_transitions)
+
+
+def valid_session_arrays(rows: int = 12, seed: int = 0) -> dict[str, np.ndarray]:
+    """A small, well-formed session in the shared format (two episodes), for bad-input tests."""
+    rng = np.random.default_rng(seed)
+    half = rows // 2
+    pos = rng.uniform(-0.3, 0.3, rows)
+    vel = rng.uniform(-0.01, 0.01, rows)
+    voltage = np.round(rng.uniform(-0.5, 0.5, rows), 1)
+    return {
+        "episode": np.repeat(np.arange(2, dtype=np.int32), [half, rows - half]),
+        "step": np.concatenate([np.arange(half), np.arange(rows - half)]).astype(np.int32),
+        "pos": pos, "vel": vel, "voltage": voltage,
+        "action": (np.arange(rows) % 2).astype(np.int8),
+        "cost": np.full(rows, 0.001),
+        "next_pos": pos + vel, "next_vel": vel, "next_voltage": voltage,
+        "failed": np.zeros(rows, dtype=bool),
+    }
+
+
+@pytest.fixture
+def write_session(tmp_path) -> Callable[..., Path]:
+    """Write a session .npz into tmp_path: ``write_session(name, drop=(...), **replaced_arrays)``."""
+
+    def write(name: str = "session.npz", drop: tuple[str, ...] = (), **arrays) -> Path:
+        content = {**valid_session_arrays(), **arrays}
+        for field in drop:
+            content.pop(field)
+        path = tmp_path / name
+        np.savez(path, **content)
+        return path
+
+    return write

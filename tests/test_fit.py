@@ -1,0 +1,177 @@
+"""Full-batch Rprop on stacked networks: hand-written gradients, convergence, frozen and independent lanes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from learner.fit import RpropSettings, StackedMLP, StackedRprop, fit
+from learner.network import ARCHITECTURES, init_weights
+
+torch.set_num_threads(1)
+
+
+def regression_problem(lanes: int, rows: list[int], seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(x, target, row_weight) for ``lanes`` lanes, lane i with rows[i] real rows and zero-weight padding."""
+    rng = np.random.default_rng(seed)
+    width = max(rows)
+    x = rng.uniform(-1, 1, (lanes, 4, width)).astype(np.float32)
+    # a smooth target in (0, 1) a small sigmoid net can approximate
+    target = (0.5 + 0.3 * np.tanh(x[:, 0] - 0.5 * x[:, 1] + x[:, 2] * x[:, 3])).astype(np.float32)
+    weight = np.zeros((lanes, width), np.float32)
+    for lane, count in enumerate(rows):
+        weight[lane, :count] = 1.0 / count
+        x[lane, :, count:] = 0.0
+        target[lane, count:] = 0.0
+    return torch.from_numpy(x), torch.from_numpy(target), torch.from_numpy(weight)
+
+
+def autograd_loss_and_gradients(layers, x, target, row_weight):
+    """The same loss through torch autograd, as the reference for the hand-written backward pass."""
+    params = []
+    for w, b in layers:
+        params.append(torch.tensor(np.swapaxes(w, 1, 2), dtype=torch.float64, requires_grad=True))
+        params.append(torch.tensor(np.swapaxes(b, 1, 2), dtype=torch.float64, requires_grad=True))
+    h = x.double()
+    for weight, bias in zip(params[::2], params[1::2]):
+        h = torch.sigmoid(bias + weight @ h)
+    loss = (row_weight.double() * (h[:, 0, :] - target.double()) ** 2).sum(dim=1)
+    loss.sum().backward()  # lanes do not share parameters, so one backward gives every lane's gradient
+    return loss.detach(), [p.grad for p in params]
+
+
+@pytest.mark.parametrize("parameters", sorted(ARCHITECTURES))
+def test_hand_written_gradients_match_autograd(parameters):
+    layers = init_weights(ARCHITECTURES[parameters], np.random.default_rng(parameters), lanes=3)
+    layers = [(w * 3, b * 3) for w, b in layers]  # away from the sigmoids' linear middle
+    x, target, row_weight = regression_problem(3, [40, 25, 33], seed=parameters)
+    loss, grads = StackedMLP(layers).loss_and_gradients(x, target, row_weight)
+    expected_loss, expected_grads = autograd_loss_and_gradients(layers, x, target, row_weight)
+    np.testing.assert_allclose(loss.numpy(), expected_loss.numpy(), rtol=1e-5)
+    assert len(grads) == len(expected_grads) == 2 * (len(ARCHITECTURES[parameters]) - 1)
+    for index, (grad, expected) in enumerate(zip(grads, expected_grads)):
+        assert grad.shape == expected.shape, f"parameter {index}"
+        np.testing.assert_allclose(grad.numpy(), expected.numpy(), rtol=1e-4, atol=1e-7, err_msg=f"parameter {index}")
+
+
+def test_padding_rows_do_not_count():
+    layers = init_weights(ARCHITECTURES[61], np.random.default_rng(0), lanes=1)
+    x, target, row_weight = regression_problem(1, [30], seed=1)
+    padded_x = torch.cat([x, torch.rand(1, 4, 20)], dim=2)  # junk rows of weight zero
+    padded_target = torch.cat([target, torch.rand(1, 20)], dim=1)
+    padded_weight = torch.cat([row_weight, torch.zeros(1, 20)], dim=1)
+    net = StackedMLP(layers)
+    loss, grads = net.loss_and_gradients(x, target, row_weight)
+    padded_loss, padded_grads = net.loss_and_gradients(padded_x, padded_target, padded_weight)
+    torch.testing.assert_close(loss, padded_loss)
+    for grad, padded in zip(grads, padded_grads):
+        torch.testing.assert_close(grad, padded)
+
+
+def test_rprop_fit_lowers_the_loss():
+    layers = init_weights(ARCHITECTURES[91], np.random.default_rng(4), lanes=2)
+    x, target, row_weight = regression_problem(2, [200, 150], seed=4)
+    net = StackedMLP(layers)
+    initial, _ = net.loss_and_gradients(x, target, row_weight)
+    settings = RpropSettings(max_epochs=200)
+    report = fit(net, StackedRprop(net, settings), x, target, row_weight, settings)
+    final, _ = net.loss_and_gradients(x, target, row_weight)
+    np.testing.assert_array_equal(report.epochs, [200, 200])
+    assert (final.numpy() < 0.25 * initial.numpy()).all(), (initial, final)
+    # the report's loss is that of the last epoch evaluated, before its update
+    assert (report.loss >= final.numpy() - 1e-6).all() and (report.loss < initial.numpy()).all()
+
+
+def test_each_lane_keeps_its_epoch_budget():
+    layers = init_weights(ARCHITECTURES[39], np.random.default_rng(5), lanes=3)
+    x, target, row_weight = regression_problem(3, [50, 50, 50], seed=5)
+    net = StackedMLP(layers)
+    settings = RpropSettings(max_epochs=30)
+    report = fit(net, StackedRprop(net, settings), x, target, row_weight, settings, max_epochs=np.array([1, 12, 30]))
+    np.testing.assert_array_equal(report.epochs, [1, 12, 30])
+    # a budget of one epoch evaluates the loss but never updates: that lane is untouched
+    for (w, b), (w0, b0) in zip(net.numpy_layers(), layers):
+        np.testing.assert_array_equal(w[0], w0[0])
+        np.testing.assert_array_equal(b[0], b0[0])
+        assert not np.array_equal(w[2], w0[2])
+
+
+def test_convergence_stops_a_lane_early():
+    layers = init_weights(ARCHITECTURES[61], np.random.default_rng(6), lanes=2)
+    x, target, row_weight = regression_problem(2, [80, 80], seed=6)
+    target[1] = 0.5  # lane 1 has an easy constant target
+    net = StackedMLP(layers)
+    settings = RpropSettings(max_epochs=400, tolerance=1e-3, window=5, min_epochs=10)
+    report = fit(net, StackedRprop(net, settings), x, target, row_weight, settings)
+    assert (report.epochs >= 10).all()
+    assert report.epochs[1] < 100 and report.epochs[0] > report.epochs[1], report.epochs  # the easy lane stops first
+    fixed = RpropSettings(max_epochs=25)
+    report = fit(net, StackedRprop(net, fixed), x, target, row_weight, fixed)
+    np.testing.assert_array_equal(report.epochs, [25, 25])  # tolerance 0: exactly max_epochs
+
+
+def test_a_frozen_lane_does_not_change():
+    layers = init_weights(ARCHITECTURES[121], np.random.default_rng(7), lanes=2)
+    x, target, row_weight = regression_problem(2, [60, 60], seed=7)
+    net = StackedMLP(layers)
+    optimizer = StackedRprop(net, RpropSettings())
+    active = torch.tensor([True, False])
+    for _ in range(10):
+        _, grads = net.loss_and_gradients(x, target, row_weight)
+        optimizer.update(grads, active)
+    after = net.numpy_layers()
+    for (w, b), (w0, b0) in zip(after, layers):
+        np.testing.assert_array_equal(w[1], w0[1])
+        np.testing.assert_array_equal(b[1], b0[1])
+        assert not np.array_equal(w[0], w0[0])
+    # its Rprop state did not move either
+    for step, previous in zip(optimizer.steps, optimizer.previous):
+        assert (step[1] == RpropSettings().initial_step).all() and (previous[1] == 0).all()
+
+
+def test_lanes_are_independent():
+    sizes = ARCHITECTURES[91]
+    lane_a = init_weights(sizes, np.random.default_rng(8), lanes=1)
+    lane_b = init_weights(sizes, np.random.default_rng(9), lanes=1)
+    x_a, t_a, w_a = regression_problem(1, [70], seed=8)
+    x_b, t_b, w_b = regression_problem(1, [120], seed=9)
+    settings = RpropSettings(max_epochs=60)
+
+    alone = StackedMLP(lane_a)
+    fit(alone, StackedRprop(alone, settings), x_a, t_a, w_a, settings)
+
+    # lane A beside lane B, padded to B's length
+    both = StackedMLP([(np.concatenate([wa, wb]), np.concatenate([ba, bb])) for (wa, ba), (wb, bb) in zip(lane_a, lane_b)])
+    pad = 120 - 70
+    x = torch.cat([torch.nn.functional.pad(x_a, (0, pad)), x_b])
+    target = torch.cat([torch.nn.functional.pad(t_a, (0, pad)), t_b])
+    weight = torch.cat([torch.nn.functional.pad(w_a, (0, pad)), w_b])
+    fit(both, StackedRprop(both, settings), x, target, weight, settings)
+
+    for (w_alone, b_alone), (w_both, b_both) in zip(alone.numpy_layers(), both.numpy_layers()):
+        np.testing.assert_allclose(w_both[0], w_alone[0], atol=1e-5)
+        np.testing.assert_allclose(b_both[0], b_alone[0], atol=1e-5)
+        assert not np.allclose(w_both[1], w_alone[0])
+
+
+def test_set_lanes_and_reset_lanes_touch_only_those_lanes():
+    sizes = ARCHITECTURES[61]
+    layers = init_weights(sizes, np.random.default_rng(10), lanes=3)
+    fresh = init_weights(sizes, np.random.default_rng(11), lanes=3)
+    net = StackedMLP(layers)
+    optimizer = StackedRprop(net, RpropSettings())
+    x, target, row_weight = regression_problem(3, [40, 40, 40], seed=10)
+    for _ in range(5):
+        _, grads = net.loss_and_gradients(x, target, row_weight)
+        optimizer.update(grads, torch.ones(3, dtype=torch.bool))
+    trained = net.numpy_layers()
+    net.set_lanes(np.array([1]), fresh)
+    optimizer.reset_lanes(np.array([1]))
+    for (w, b), (w_trained, _), (w_fresh, b_fresh) in zip(net.numpy_layers(), trained, fresh):
+        np.testing.assert_array_equal(w[1], w_fresh[1])
+        np.testing.assert_array_equal(b[1], b_fresh[1])
+        np.testing.assert_array_equal(w[[0, 2]], w_trained[[0, 2]])
+    for step, previous in zip(optimizer.steps, optimizer.previous):
+        assert (step[1] == RpropSettings().initial_step).all() and (previous[1] == 0).all()
+        assert not (step[0] == RpropSettings().initial_step).all()

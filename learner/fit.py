@@ -45,9 +45,24 @@ class StackedMLP:
     """
 
     def __init__(self, layers: list[tuple[np.ndarray, np.ndarray]]):
-        self.weights = [torch.tensor(np.swapaxes(w, 1, 2), dtype=torch.float32).contiguous() for w, _ in layers]
-        self.biases = [torch.tensor(np.swapaxes(b, 1, 2), dtype=torch.float32).contiguous() for _, b in layers]
-        self.lanes = self.weights[0].shape[0]
+        lanes = layers[0][0].shape[0]
+        shapes = [(w.shape[2], w.shape[1]) for w, _ in layers]  # (fan_out, fan_in)
+        total = sum(out * fan_in + out for out, fan_in in shapes)
+        # One flat (lanes, parameters) tensor holds everything, so an Rprop step is a few
+        # element-wise operations instead of a few per layer; weights and biases are views.
+        self.flat = torch.empty(lanes, total)
+        self.weights, self.biases = [], []
+        offset = 0
+        for (out, fan_in), (w, b) in zip(shapes, layers):
+            weight = self.flat[:, offset:offset + out * fan_in].unflatten(1, (out, fan_in))
+            offset += out * fan_in
+            bias = self.flat[:, offset:offset + out].unflatten(1, (out, 1))
+            offset += out
+            weight.copy_(torch.as_tensor(np.swapaxes(w, 1, 2)))
+            bias.copy_(torch.as_tensor(np.swapaxes(b, 1, 2)))
+            self.weights.append(weight)
+            self.biases.append(bias)
+        self.lanes = lanes
 
     def parameters(self) -> list[torch.Tensor]:
         return [p for pair in zip(self.weights, self.biases) for p in pair]
@@ -74,8 +89,8 @@ class StackedMLP:
 
     @torch.no_grad()
     def loss_and_gradients(self, x: torch.Tensor, target: torch.Tensor, row_weight: torch.Tensor
-                           ) -> tuple[torch.Tensor, list[torch.Tensor]]:
-        """Per-lane weighted squared error and its gradients, in ``parameters()`` order.
+                           ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-lane weighted squared error and its gradient, laid out like ``flat``.
 
         ``x`` is (lanes, fan_in, rows); ``row_weight`` is (lanes, rows): 1/n_lane on a lane's
         real rows, 0 on padding, so each lane's loss is its own mean squared error.
@@ -98,8 +113,8 @@ class StackedMLP:
             grads.append(torch.bmm(delta, below.transpose(1, 2)))      # weight (lanes, out, in)
             if layer:
                 delta = torch.bmm(self.weights[layer].transpose(1, 2), delta) * below * (1.0 - below)
-        grads.reverse()  # now (W0, b0, W1, b1, ...)
-        return loss, grads
+        grads.reverse()  # now (W0, b0, W1, b1, ...), the order of ``flat``
+        return loss, torch.cat([g.flatten(1) for g in grads], dim=1)
 
 
 class StackedRprop:
@@ -108,29 +123,25 @@ class StackedRprop:
     def __init__(self, net: StackedMLP, settings: RpropSettings):
         self.net = net
         self.settings = settings
-        self.steps = [torch.full_like(p, settings.initial_step) for p in net.parameters()]
-        self.previous = [torch.zeros_like(p) for p in net.parameters()]
+        self.steps = torch.full_like(net.flat, settings.initial_step)
+        self.previous = torch.zeros_like(net.flat)
 
     def reset_lanes(self, lanes: np.ndarray) -> None:
         index = torch.as_tensor(lanes, dtype=torch.long)
-        for step, previous in zip(self.steps, self.previous):
-            step[index] = self.settings.initial_step
-            previous[index] = 0.0
+        self.steps[index] = self.settings.initial_step
+        self.previous[index] = 0.0
 
     @torch.no_grad()
-    def update(self, grads: list[torch.Tensor], active: torch.Tensor) -> None:
-        """One Rprop step; lanes where ``active`` is false are left untouched."""
+    def update(self, grad: torch.Tensor, active: torch.Tensor) -> None:
+        """One Rprop step from the flat gradient; lanes where ``active`` is false are left untouched."""
         s = self.settings
-        shape = (-1,) + (1,) * (grads[0].dim() - 1)
-        live = active.view(shape).to(grads[0].dtype)
-        for param, grad, step, previous in zip(self.net.parameters(), grads, self.steps, self.previous):
-            grad = grad * live
-            sign = torch.sign(grad * previous)
-            factor = torch.where(sign > 0, s.eta_plus, torch.where(sign < 0, s.eta_minus, 1.0))
-            step.mul_(factor).clamp_(s.min_step, s.max_step)
-            grad = torch.where(sign < 0, torch.zeros_like(grad), grad)
-            param.sub_(torch.sign(grad) * step)
-            previous.copy_(grad)
+        grad = grad * active.view(-1, 1).to(grad.dtype)
+        agreement = grad * self.previous
+        factor = torch.where(agreement > 0, s.eta_plus, torch.where(agreement < 0, s.eta_minus, 1.0))
+        self.steps.mul_(factor).clamp_(s.min_step, s.max_step)
+        grad = torch.where(agreement < 0, torch.zeros_like(grad), grad)  # iRprop-: skip after a sign change
+        self.net.flat.sub_(torch.sign(grad) * self.steps)
+        self.previous.copy_(grad)
 
 
 @dataclass
@@ -151,7 +162,7 @@ def fit(net: StackedMLP, optimizer: StackedRprop, x: torch.Tensor, target: torch
     history: list[np.ndarray] = []
     last_loss = np.full(lanes, np.nan)
     for epoch in range(int(budget.max())):
-        loss, grads = net.loss_and_gradients(x, target, row_weight)
+        loss, grad = net.loss_and_gradients(x, target, row_weight)
         loss_np = loss.numpy()
         live = active.numpy()
         last_loss[live] = loss_np[live]
@@ -165,5 +176,5 @@ def fit(net: StackedMLP, optimizer: StackedRprop, x: torch.Tensor, target: torch
         if not still.any():
             break
         active = torch.from_numpy(still)
-        optimizer.update(grads, active)
+        optimizer.update(grad, active)
     return FitReport(epochs, last_loss)

@@ -60,9 +60,8 @@ def lane_weights(stacked: list[tuple[np.ndarray, np.ndarray]], lane: int) -> Wei
 
 
 def _sigmoid(x: np.ndarray) -> np.ndarray:
-    # exp of a large negative argument overflows to inf harmlessly (1/inf = 0); silence the warning
-    with np.errstate(over="ignore"):
-        return 1.0 / (1.0 + np.exp(-x))
+    # the tanh form never overflows, so no error-state juggling on the acting path
+    return 0.5 + 0.5 * np.tanh(0.5 * x)
 
 
 def forward_numpy(weights: Weights, inputs: np.ndarray) -> np.ndarray:

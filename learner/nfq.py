@@ -67,6 +67,8 @@ class NFQSettings:
     """Epochs over which convergence is judged."""
     min_epochs: int = 10
     """Epochs always run in an iteration before convergence may stop it."""
+    reset_epochs: int = 150
+    """Rprop epochs at most in the iteration right after a network reset (a fit from scratch)."""
     value_transform: str = "identity"
     """What the sigmoid output is fitted to: the Q value itself (the paper), its square root, or log(1+1000Q)."""
     input_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
@@ -82,7 +84,7 @@ class NFQSettings:
             raise ValueError(f"unknown value_transform '{self.value_transform}'; choose one of {', '.join(VALUE_TRANSFORMS)}")
         if self.starts not in STARTS:
             raise ValueError(f"unknown starts '{self.starts}'; choose one of {', '.join(STARTS)}")
-        if self.episodes < 1 or self.max_epochs < 1 or self.reset_every < 0 or not 0 <= self.hint_percent < 100:
+        if self.episodes < 1 or self.max_epochs < 1 or self.reset_epochs < 1 or self.reset_every < 0 or not 0 <= self.hint_percent < 100:
             raise ValueError(f"NFQSettings out of range: episodes={self.episodes}, max_epochs={self.max_epochs}, "
                              f"reset_every={self.reset_every}, hint_percent={self.hint_percent}")
         if not 0 < self.gamma <= 1:
@@ -91,7 +93,7 @@ class NFQSettings:
     @classmethod
     def faithful(cls, **changes) -> "NFQSettings":
         """The authors' fitting schedule: exactly 150 Rprop epochs in every iteration."""
-        return cls(**{"tolerance": 0.0, "min_epochs": 0, **changes})
+        return cls(**{"tolerance": 0.0, "min_epochs": 0, "reset_epochs": 150, **changes})
 
     def replace(self, **changes) -> "NFQSettings":
         known = {f.name for f in dataclasses.fields(self)}
@@ -247,7 +249,7 @@ def train_lanes(lane_settings: list[NFQSettings], dynamics: Dynamics, task: Task
     rngs = [np.random.default_rng(s.seed) for s in lane_settings]
     init_rngs = [np.random.default_rng([s.seed, 1]) for s in lane_settings]
     net = StackedMLP(_fresh_layers(sizes, init_rngs, np.arange(lanes)))
-    rprop = RpropSettings(max_epochs=max(s.max_epochs for s in lane_settings), tolerance=first.tolerance,
+    rprop = RpropSettings(max_epochs=max(max(s.max_epochs, s.reset_epochs) for s in lane_settings), tolerance=first.tolerance,
                           window=first.window, min_epochs=first.min_epochs)
     optimizer = StackedRprop(net, rprop)
     patterns = PatternSet(lanes, capacity=min(episodes, 400) * task.episode_steps)
@@ -278,7 +280,8 @@ def train_lanes(lane_settings: list[NFQSettings], dynamics: Dynamics, task: Task
             index = np.flatnonzero(reset)
             net.set_lanes(index, _fresh_layers(sizes, init_rngs, index, lanes))
             optimizer.reset_lanes(index)
-        report: FitReport = fit(net, optimizer, inputs, targets, row_weight, rprop, budget)
+        epochs_now = np.where(reset, [s.reset_epochs for s in lane_settings], budget)
+        report: FitReport = fit(net, optimizer, inputs, targets, row_weight, rprop, epochs_now)
         fitted = time.perf_counter()
 
         for lane, result in enumerate(results):

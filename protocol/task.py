@@ -116,16 +116,21 @@ def is_forbidden(pos, vel, task: TaskSettings = TaskSettings()) -> np.ndarray:
     return (np.abs(absolute) > task.forbidden_pos) | (np.abs(vel) > task.forbidden_vel)
 
 
-def cost(pos, vel, voltage, task: TaskSettings = TaskSettings()) -> np.ndarray:
-    """Cost of landing in state (pos, vel, voltage); pos is the error to the target.
+def classify(pos, vel, voltage, task: TaskSettings = TaskSettings()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(cost, forbidden, goal) of landing in state (pos, vel, voltage); pos is the error to the target.
 
     Forbidden is checked first, then goal, then the step cost, doubled when the applied
     command pushes the wheel further from the target (pos and voltage of the same sign).
     """
     pos = np.asarray(pos, dtype=np.float64)
     vel = np.asarray(vel, dtype=np.float64)
-    voltage = np.asarray(voltage, dtype=np.float64)
-    away = ((pos > 0) & (voltage > 0)) | ((pos < 0) & (voltage < 0))
+    forbidden = is_forbidden(pos, vel, task)
+    goal = is_goal(pos, vel, task)
+    away = pos * np.asarray(voltage, dtype=np.float64) > 0
     step = np.where(away, task.step_cost * task.away_factor, task.step_cost)
-    return np.where(is_forbidden(pos, vel, task), task.forbidden_cost,
-                    np.where(is_goal(pos, vel, task), 0.0, step))
+    return np.where(forbidden, task.forbidden_cost, np.where(goal, 0.0, step)), forbidden, goal
+
+
+def cost(pos, vel, voltage, task: TaskSettings = TaskSettings()) -> np.ndarray:
+    """Cost of landing in state (pos, vel, voltage); see ``classify``."""
+    return classify(pos, vel, voltage, task)[0]

@@ -24,7 +24,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from protocol.task import TaskSettings, cost as task_cost, is_forbidden, is_goal, ramp
+from protocol.task import TaskSettings, classify, ramp
 from simulator.dynamics import Dynamics
 
 
@@ -63,30 +63,34 @@ class GolfCartVecEnv:
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         """Advance live wheels; returns (obs, cost, terminated, truncated, info) arrays of length n."""
-        actions = np.broadcast_to(np.asarray(actions, dtype=np.int64), (self.n,))
+        actions = np.asarray(actions, dtype=np.int64).reshape(-1)
+        if actions.shape != (self.n,):
+            raise ValueError(f"GolfCartVecEnv.step: expected {self.n} actions, got {actions.shape[0]}")
         live = ~self.done
-        idx = self._index[live]
+        # all wheels running is the common case: plain slices instead of index arrays
+        idx = slice(None) if live.all() else np.flatnonzero(live)
         cost = np.zeros(self.n)
         distance = np.zeros(self.n)
         terminated = np.zeros(self.n, dtype=bool)
         truncated = np.zeros(self.n, dtype=bool)
-        if idx.size:
-            absolute = self.state[idx].copy()
-            absolute[:, 0] += self.task.target
-            result = self.dynamics.step(absolute, actions[idx], idx)
+        goal = np.zeros(self.n, dtype=bool)
+        if isinstance(idx, slice) or idx.size:
+            absolute = self.state[idx]
+            if self.task.target:
+                absolute = absolute.copy()
+                absolute[:, 0] += self.task.target
+            result = self.dynamics.step(absolute, actions[idx], self._index[idx])
             next_pos = result.next_pos - self.task.target
-            next_voltage = self.pending[idx]
+            next_voltage = self.pending[idx].copy()  # a slice is a view: the ramp below must not change it
             self.pending[idx] = ramp(next_voltage, actions[idx], self.task)
             self.state[idx, 0] = next_pos
             self.state[idx, 1] = result.next_vel
             self.state[idx, 2] = next_voltage
             self.steps[idx] += 1
-            cost[idx] = task_cost(next_pos, result.next_vel, next_voltage, self.task)
+            cost[idx], terminated[idx], goal[idx] = classify(next_pos, result.next_vel, next_voltage, self.task)
             distance[idx] = result.distance
-            terminated[idx] = is_forbidden(next_pos, result.next_vel, self.task)
             truncated[idx] = ~terminated[idx] & (self.steps[idx] >= self.task.episode_steps)
             self.done[idx] = terminated[idx] | truncated[idx]
-        goal = is_goal(self.state[:, 0], self.state[:, 1], self.task)
         return self.state.copy(), cost, terminated, truncated, {"distance": distance, "goal": goal}
 
 

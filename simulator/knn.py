@@ -51,7 +51,9 @@ class KnnDynamics(Dynamics):
     def query(self, states: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(next (pos, vel) of the neighbour, distance to it) for each (state, action) row."""
         states = np.atleast_2d(np.asarray(states, dtype=np.float64))
-        actions = np.broadcast_to(np.asarray(actions), (len(states),))
+        actions = np.asarray(actions).reshape(-1)
+        if len(actions) == 1 and len(states) > 1:
+            actions = np.full(len(states), actions[0])
         if len(states) == 1:  # the common single-wheel case, without masking overhead
             action = int(actions[0])
             distance, row = self._trees[action].query(states[0])

@@ -1,4 +1,8 @@
-"""Shared fixtures: the real golf-cart recordings (skipped where absent), one torch thread, synthetic archives."""
+"""Shared fixtures: the real golf-cart recordings (skipped where absent) and synthetic archives.
+
+Modules that run torch set it to one thread at their top (the machine is shared); this file
+imports no torch, so suites that never train do not pay for it.
+"""
 
 from __future__ import annotations
 
@@ -16,20 +20,6 @@ NO_DATA = f"the shared golf-cart recordings are not at {DEFAULT_DATA_DIR} (proto
 def real_data_files() -> list[Path]:
     """The shared .npz sessions, or [] where the folder is absent (tests then skip)."""
     return sorted(DEFAULT_DATA_DIR.glob("*.npz")) if DEFAULT_DATA_DIR.is_dir() else []
-
-
-@pytest.fixture(scope="session", autouse=True)
-def one_torch_thread():
-    """The machine is shared: every test that trains uses one core."""
-    try:
-        import torch
-    except ImportError:  # a suite without torch still runs the numpy tests
-        yield
-        return
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
 
 
 @pytest.fixture(scope="session")

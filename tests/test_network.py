@@ -12,6 +12,7 @@ from learner.fit import StackedMLP
 from learner.network import (ARCHITECTURES, INIT_RANGE, StackedGreedyPolicy, count_parameters, forward_numpy,
                              greedy_actions_numpy, init_weights, lane_weights, layer_sizes, q_values_numpy)
 
+torch.set_num_threads(1)
 SIZES = sorted(ARCHITECTURES)
 
 

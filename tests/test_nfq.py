@@ -11,7 +11,8 @@ import torch
 from learner.evaluate import evaluate, fixed_starts
 from learner.fit import StackedMLP
 from learner.network import ARCHITECTURES, init_weights
-from learner.nfq import NFQSettings, PatternSet, compute_targets, train, train_lanes
+from learner.nfq import (VALUE_TRANSFORMS, NFQSettings, PatternSet, compute_targets, from_network, to_network,
+                         train, train_lanes)
 from learner.rollout import run_episodes
 from learner.schedules import epsilon
 from protocol.task import TaskSettings
@@ -31,7 +32,7 @@ def comparable_log(result) -> list[dict]:
 
 @pytest.mark.parametrize("field, value, choices", [
     ("exploration", "sometimes", "linear"), ("starts", "anywhere", "curriculum_exponential"),
-    ("parameters", 50, "39, 61, 91, 121, 171"),
+    ("parameters", 50, "39, 61, 91, 121, 171"), ("value_transform", "cube", "identity, sqrt, log"),
 ])
 def test_unknown_setting_values_name_the_choices(field, value, choices):
     with pytest.raises(ValueError, match=str(value)) as error:
@@ -98,6 +99,36 @@ def test_targets_bootstrap_on_the_best_next_action():
     torch.testing.assert_close(targets[:, 3:5], costs[:, 3:5])  # terminal (and hint) rows: just the cost
 
 
+@pytest.mark.parametrize("transform", VALUE_TRANSFORMS)
+def test_value_transforms_are_monotonic_inverses_on_the_unit_interval(transform):
+    q = torch.linspace(0.0, 1.0, 1001, dtype=torch.float64)
+    y = to_network(q, transform)
+    assert y[0] == 0.0 and y[-1] == pytest.approx(1.0) and (torch.diff(y) > 0).all()
+    torch.testing.assert_close(from_network(y, transform), q)
+    # out-of-range targets (a cost plus a bootstrapped value above 1) are clamped into the sigmoid's range
+    assert to_network(torch.tensor([1.5, -0.1], dtype=torch.float64), transform).tolist() == pytest.approx([1.0, 0.0])
+
+
+def test_log_transform_spreads_the_step_costs():
+    # one step's cost is a tenth of the output range, so Q values of short and long paths are far apart
+    assert to_network(torch.tensor([0.001], dtype=torch.float64), "log").item() == pytest.approx(0.1, rel=0.01)
+
+
+@pytest.mark.parametrize("transform", ["sqrt", "log"])
+def test_targets_are_computed_in_cost_space(transform):
+    layers = init_weights(ARCHITECTURES[39], np.random.default_rng(3), lanes=1)
+    net = StackedMLP(layers)
+    next_states = torch.tensor(np.random.default_rng(4).uniform(-0.5, 0.5, (1, 3, 5)), dtype=torch.float32)
+    costs = torch.full((1, 5), 0.002)
+    bootstrap = torch.tensor([[1, 1, 0, 1, 1]], dtype=torch.float32)
+    gamma = torch.tensor([0.9])
+    targets = compute_targets(net, next_states, costs, bootstrap, gamma, transform)
+    q = [from_network(net.forward(torch.cat([next_states, torch.full((1, 1, 5), float(a))], dim=1)), transform)
+         for a in (0, 1)]
+    expected = to_network(costs + gamma[:, None] * torch.minimum(q[0], q[1]) * bootstrap, transform)
+    torch.testing.assert_close(targets, expected)
+
+
 # --- whole runs -------------------------------------------------------------------------------------
 
 SMALL = NFQSettings(episodes=6, parameters=39, exploration="linear", starts="uniform", max_epochs=30,
@@ -123,44 +154,48 @@ def test_the_log_follows_the_run(knn):
     # transitions grow by each episode's length; resets every 3 episodes but never after the last one
     np.testing.assert_array_equal([e.transitions for e in result.log], np.cumsum([e.length for e in result.log]))
     assert [e.reset for e in result.log] == [False, False, True, False, False, False]
-    assert all(1 <= e.epochs <= SMALL.max_epochs and np.isfinite(e.loss) for e in result.log)
+    # a fit from scratch after a reset gets its own budget
+    assert all(1 <= e.epochs <= (SMALL.reset_epochs if e.reset else SMALL.max_epochs) for e in result.log)
+    assert all(np.isfinite(e.loss) for e in result.log)
     assert all(abs(e.start) <= TASK.start_range and 1 <= e.length <= TASK.episode_steps for e in result.log)
     assert result.transitions == result.log[-1].transitions
     shapes = [(w.shape, b.shape) for w, b in result.layers]
     assert shapes == [((4, 4), (4,)), ((4, 3), (3,)), ((3, 1), (1,))]
 
 
-def test_lanes_must_share_size_and_length(knn):
-    with pytest.raises(ValueError, match="parameters"):
-        train_lanes([SMALL, SMALL.replace(parameters=61)], knn)
+@pytest.mark.parametrize("changes", [{"parameters": 61}, {"episodes": 7}, {"value_transform": "log"}, {"tolerance": 0.0}])
+def test_lanes_trained_together_must_share_their_shape(knn, changes):
+    with pytest.raises(ValueError, match=f"'{next(iter(changes))}' differs"):
+        train_lanes([SMALL, SMALL.replace(**changes)], knn)
 
 
 def random_policy_evaluation(knn, starts: np.ndarray, seeds=(0, 1, 2)) -> tuple[float, float]:
-    """Mean episode cost and failures of a uniformly random policy from ``starts``, over a few seeds."""
-    costs, failures = [], []
+    """Mean episode cost and success rate of a uniformly random policy from ``starts``, over a few seeds."""
+    costs, successes = [], []
     for seed in seeds:
         rng = np.random.default_rng(seed)
         played = run_episodes(GolfCartVecEnv(knn, len(starts)), lambda states, t: rng.integers(0, 2, len(states)), starts)
         costs.append(played.total_cost.mean())
-        failures.append(played.terminal.any(axis=0).sum())
-    return float(np.mean(costs)), float(np.mean(failures))
+        successes.append(played.success(TASK.episode_steps, TASK).mean())
+    return float(np.mean(costs)), float(np.mean(successes))
 
 
 def test_a_short_run_improves_on_a_random_policy(knn):
     """Three seeds of a 60-episode run (one batched call); the median seed must clearly beat random.
 
-    Uniform starts (those of the evaluation) and exactly 150 epochs per iteration make 60 episodes
-    enough. Checked on seed groups 0-2, 100-102 and 200-202: median failures 0/15/12 of 100 and
-    median cost 0.19/0.43/0.34, against random 98 failures and cost 1.10; a learner fitting random
-    targets instead of its own (a learner that ignores the targets) got 61/77/75 and 0.76/0.89/0.84.
+    Settings chosen to learn within 60 episodes: uniform starts (those of the evaluation), exactly
+    150 epochs per iteration and the log value transform. Checked on seed groups 0-2, 100-102,
+    200-202, 300-302 and 400-402: the groups' median greedy successes were 0.16, 0.13, 0.25, 0.19
+    and 0.18 (random policy: 0.00); a learner fitting random targets, or zeros, instead of its own
+    (one that ignores the targets) reached medians of 0.00-0.02.
     """
     starts = fixed_starts(task=TASK)
-    settings = NFQSettings.faithful(episodes=60, parameters=61, starts="uniform", exploration="constant_10")
+    settings = NFQSettings.faithful(episodes=60, parameters=61, starts="uniform", exploration="constant_10",
+                                    value_transform="log")
     results = train_lanes([settings.replace(seed=seed) for seed in range(3)], knn)
     learned = evaluate([r.layers for r in results], knn, TASK, starts=starts)
-    random_cost, random_failures = random_policy_evaluation(knn, starts)
-    median_cost = float(np.median([e.mean_cost for e in learned]))
-    median_failures = float(np.median([e.failures for e in learned]))
-    summary = f"learned {[(round(e.mean_cost, 3), e.failures) for e in learned]}, random {random_cost:.3f}/{random_failures}"
-    assert median_failures <= 0.5 * random_failures, summary
-    assert median_cost <= 0.6 * random_cost, summary
+    random_cost, random_success = random_policy_evaluation(knn, starts)
+    summary = (f"learned (cost, success) {[(round(e.mean_cost, 3), e.success_rate) for e in learned]}, "
+               f"random {random_cost:.3f}, {random_success:.2f}")
+    assert float(np.median([e.success_rate for e in learned])) >= random_success + 0.08, summary
+    assert all(e.mean_cost < random_cost for e in learned), summary

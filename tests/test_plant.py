@@ -199,17 +199,24 @@ def test_substeps_are_at_most_one_millisecond():
         bare(motor={"substep_s": 0.002})
 
 
-def test_plant_and_dynamics_agree_step_by_step():
+@pytest.mark.parametrize("latency", [None, {"steps": 1, "fraction": 0.0}, {"steps": 1, "fraction": 0.4}])
+@pytest.mark.parametrize("wheels", [1, 3])  # the float path for one wheel, numpy for several
+def test_plant_and_dynamics_agree_step_by_step(latency, wheels):
     params = load_params().with_effects(off=["sensor_noise", "quantization", "backlash"])
+    if latency:
+        params = params.with_effects(on=["latency"]).with_values(latency=latency)
     plant = Plant(params, seed=0)
     plant.reset(0.2)
-    dynamics = PlantDynamics(params, n=1, seed=0)
-    dynamics.reset(np.arange(1), np.array([0.2]), np.random.default_rng(0))
-    pos = 0.2
-    for command in [0.3, 0.5, 0.8, 0.8, 0.4, 0.0, -0.5, -0.9, -0.9, 0.0]:
+    dynamics = PlantDynamics(params, n=wheels, seed=0)
+    dynamics.reset(np.arange(wheels), np.full(wheels, 0.2), np.random.default_rng(0))
+    pos, excursion = np.full(wheels, 0.2), 0.0
+    for command in [0.3, 0.5, 0.8, 0.8, 0.4, 0.0, -0.5, -0.9, -0.9, 0.0, 0.0, 0.0]:
         plant.advance(command, 0.02)
-        pos = float(dynamics.step(np.array([[pos, 0.0, command]]), np.zeros(1, dtype=int), np.arange(1)).next_pos[0])
-        assert pos == pytest.approx(plant.position_rev, abs=1e-12)
+        excursion = max(excursion, abs(plant.position_rev - 0.2))
+        states = np.stack([pos, np.zeros(wheels), np.full(wheels, command)], axis=1)
+        pos = dynamics.step(states, np.zeros(wheels, dtype=int), np.arange(wheels)).next_pos
+        np.testing.assert_allclose(pos, plant.position_rev, rtol=0, atol=1e-12)
+    assert excursion > 0.01
 
 
 @pytest.mark.parametrize("effects", [["coulomb_friction", "spring_load", "backlash", "saturation", "dead_zone"],

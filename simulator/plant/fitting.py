@@ -32,7 +32,7 @@ FIT_RANGES: dict[tuple[str, str], tuple[float, float]] = {
     ("cogging", "amplitude"): (0.0, 30.0),
     ("cogging", "phase"): (-np.pi, np.pi),
     ("spring_load", "stiffness"): (0.0, 200.0),
-    ("spring_load", "centre"): (-0.3, 0.3),
+    ("spring_load", "centre"): (-0.3, 0.3),  # not fitted by default: see PRIOR_FIXED
     ("spring_load", "cubic"): (0.0, 500.0),
     ("thermal_drift", "coefficient"): (0.0, 0.5),
     ("latency", "fraction"): (0.0, 0.99),
@@ -47,6 +47,11 @@ EFFECT_FIT_PARAMS: dict[str, list[str]] = {
 }
 """Continuous parameters fitted for each enabled effect (latency, cogging frequency and the
 encoder effects are chosen by search or from the data, not by least squares)."""
+
+PRIOR_FIXED = (("spring_load", "centre"),)
+"""Held at their given values unless asked: position 0 is straight ahead, where the tyres'
+self-aligning pull vanishes; a fitted centre follows each session's own drift (sessions' mean
+positions differ by 0.1 rev) and made held-out sessions worse."""
 
 SHORT_HORIZONS = (1, 2, 3, 5, 10)
 ONE_STEP_WEIGHT = 3.0
@@ -137,11 +142,12 @@ def _write(params: PlantParams, values: dict[tuple[str, str], float]) -> tuple[P
 
 
 def fit(params: PlantParams, objective: Objective, observer_gain: float = 1.0, max_evaluations: int = 40,
-        fit_observer: bool = True, fixed: Iterable[tuple[str, str]] = ()) -> FitResult:
+        fit_observer: bool = True, fixed: Iterable[tuple[str, str]] = PRIOR_FIXED) -> FitResult:
     """Adjust the enabled effects' continuous parameters (and the observer gain) to the objective.
 
     ``max_evaluations`` bounds least squares' own evaluations; each Jacobian costs one more
-    rollout per free parameter. ``fixed`` names (group, parameter) pairs to leave as they are.
+    rollout per free parameter. ``fixed`` names (group, parameter) pairs to leave as they are
+    (by default ``PRIOR_FIXED``).
     """
     fixed = set(fixed)
     names = [name for name in free_parameters(params, fit_observer) if name not in fixed]

@@ -5,14 +5,15 @@ Procedure (all on the files given; nothing else is read):
 1. ``quantization`` is on when every recorded position is a whole number of encoder counts;
    ``sensor_noise`` is on when a wheel at rest with no command shows reading jitter (its
    standard deviation in counts is the jitter's).
-2. The recorded episodes are split into fitting episodes and validation episodes (every
-   ``validation_every``-th episode); a candidate is judged on the validation episodes only.
+2. The recorded episodes are split into fitting and validation episodes: with three or more
+   sessions the last session validates (sessions differ more than episodes within one),
+   otherwise every ``validation_every``-th episode; a candidate is judged on validation only.
 3. Every candidate effect is switched on and fitted; then backward elimination: each in turn
    is switched off and everything refitted; it stays only when the validation error without it
    is at least ``min_gain`` (relative) worse. (Effects interact - friction and load trade off -
    so judging each against the others all present finds what forward selection misses.)
 4. An extra whole step (or two) of ``latency`` is tried last, kept on the same rule.
-5. The result is written as a parameter file whose ``notes`` record the selection.
+5. The chosen effects are fitted once more on every episode, and the result is written as a parameter file whose ``notes`` record the selection.
 """
 
 from __future__ import annotations
@@ -27,18 +28,27 @@ import numpy as np
 from protocol.golfcart import DataError, Transitions, load_transitions
 from simulator.plant.effects import EFFECTS, ParamsError, PlantParams
 from simulator.plant.fidelity import DEFAULT_OBSERVER_GAIN, build_episodes
-from simulator.plant.fitting import FitResult, Objective, fit
+from simulator.plant.fitting import PRIOR_FIXED, FitResult, Objective, fit
 
 CANDIDATES = ("coulomb_friction", "spring_load", "backlash", "saturation", "dead_zone")
-"""Effects tried by default, in this order (thermal_drift needs whole-session heat history the
-1-second rollouts do not carry, so it is only tried when asked for with --effects)."""
+"""Effects tried by default, in this order. The others can be asked for with --effects but are
+left out by default, each for a reason found on the shared sessions:
+
+* viscous_friction: with a first-order motor it only adds to the back-EMF damping
+  (1/time_constant), so it cannot be told apart from the time constant (fits put it at 0);
+* cogging: a scan of one-step residuals against position over 0.5..80 cycles/rev shows no
+  periodic line, only the smooth load shape spring_load takes up;
+* thermal_drift: heating over minutes needs a whole-session heat history that one-second
+  rollouts from recorded states do not carry.
+(latency, quantization and sensor_noise are always identified, see the module docstring.)"""
 
 STARTING_VALUES = {
-    # Where earlier fits to the shared sessions settled: a start in the right basin saves iterations.
-    "motor": {"speed_per_volt": 3.7, "time_constant_s": 0.1},
-    "dead_zone": {"width": 0.1}, "coulomb_friction": {"kinetic": 10.0, "breakaway": 14.0, "stribeck_speed": 0.6},
-    "spring_load": {"stiffness": 0.5, "centre": 0.0, "cubic": 60.0}, "backlash": {"width": 0.01},
-    "saturation": {"limit": 0.8}, "viscous_friction": {"coefficient": 1.0},
+    # Where earlier fits to the shared training sessions settled: a start in the right basin
+    # saves iterations (the fit still moves every value; see the notes of the shipped file).
+    "motor": {"speed_per_volt": 4.0, "time_constant_s": 0.1},
+    "dead_zone": {"width": 0.1}, "coulomb_friction": {"kinetic": 8.5, "breakaway": 17.5, "stribeck_speed": 0.5},
+    "spring_load": {"stiffness": 3.0, "centre": 0.0, "cubic": 40.0}, "backlash": {"width": 0.01},
+    "saturation": {"limit": 0.75}, "viscous_friction": {"coefficient": 1.0},
     "cogging": {"amplitude": 1.0, "phase": 0.0}, "thermal_drift": {"coefficient": 0.05},
 }
 
@@ -66,7 +76,14 @@ def identify(transitions: Transitions, candidates: tuple[str, ...] = CANDIDATES,
     """Identified parameters and the observer gain for warm-up (see the module docstring)."""
     episodes = build_episodes(transitions)
     count = len(episodes.length)
-    validation = np.arange(count) % validation_every == validation_every - 1
+    session = transitions.session[transitions.episode_starts()]
+    if len(np.unique(session)) >= 3:
+        # Judge effects on a session the fit never saw: sessions differ more than episodes do.
+        validation = session == session.max()
+        validation_on = f"session {Path(transitions.sources[session.max()]).name}"
+    else:
+        validation = np.arange(count) % validation_every == validation_every - 1
+        validation_on = f"every {validation_every}th episode"
     if validation.all() or not validation.any():
         raise ValueError(f"need at least {validation_every} episodes to fit and validate, got {count}")
     fit_part, check_part = _split(episodes, ~validation), _split(episodes, validation)
@@ -112,6 +129,10 @@ def identify(transitions: Transitions, candidates: tuple[str, ...] = CANDIDATES,
         if kept:
             best, best_score = result, value
     chosen_latency = best.params.value("latency", "steps") if best.params.enabled("latency") else 0
+    # The values: one last fit of the chosen effects on every episode, validation ones included.
+    all_objective = Objective(episodes, short_starts=starts, long_starts=starts // 2, seed=3)
+    best = fit(best.params, all_objective, best.observer_gain, max_evaluations)
+    log(f"identify: final fit of {', '.join(best.params.enabled_effects)} on all {count} episodes")
     notes = {
         "identified_from": [Path(s).name for s in transitions.sources],
         "transitions": len(transitions),
@@ -120,6 +141,9 @@ def identify(transitions: Transitions, candidates: tuple[str, ...] = CANDIDATES,
         "selection": selection,
         "encoder": encoder_notes,
         "validation_error": best_score,
+        "validated_on": validation_on,
+        "fixed_by_prior": {f"{group}.{key}": value for group, key in PRIOR_FIXED
+                           for value in [best.params.value(group, key)]},
     }
     final = PlantParams(dict(best.params.motor), best.params.effects, notes)
     return final, best.observer_gain

@@ -106,12 +106,15 @@ def train_main(argv: list[str]) -> int:
     parser.add_argument("--out", default="runs/latest", help="folder for policy, log and figures")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    settings = NFQSettings.faithful() if args.faithful else NFQSettings()
-    if args.episodes is not None:
-        settings = settings.replace(episodes=args.episodes)
-    if args.seed is not None:
-        settings = settings.replace(seed=args.seed)
-    settings = parse_overrides(args.set, settings)
+    try:
+        settings = NFQSettings.faithful() if args.faithful else NFQSettings()
+        if args.episodes is not None:
+            settings = settings.replace(episodes=args.episodes)
+        if args.seed is not None:
+            settings = settings.replace(seed=args.seed)
+        settings = parse_overrides(args.set, settings)
+    except ValueError as error:
+        parser.error(str(error))
     task = TaskSettings()
     dynamics, description = make_dynamics(args)
     print(f"simulator: {description}")

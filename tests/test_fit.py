@@ -27,6 +27,11 @@ def regression_problem(lanes: int, rows: list[int], seed: int = 0) -> tuple[torc
     return torch.from_numpy(x), torch.from_numpy(target), torch.from_numpy(weight)
 
 
+def flat(values: torch.Tensor | list[torch.Tensor]) -> torch.Tensor:
+    """(lanes, parameters) from a flat tensor or from per-layer tensors in (W0, b0, W1, b1, ...) order."""
+    return values if isinstance(values, torch.Tensor) else torch.cat([v.flatten(1) for v in values], dim=1)
+
+
 def autograd_loss_and_gradients(layers, x, target, row_weight):
     """The same loss through torch autograd, as the reference for the hand-written backward pass."""
     params = []
@@ -49,10 +54,9 @@ def test_hand_written_gradients_match_autograd(parameters):
     loss, grads = StackedMLP(layers).loss_and_gradients(x, target, row_weight)
     expected_loss, expected_grads = autograd_loss_and_gradients(layers, x, target, row_weight)
     np.testing.assert_allclose(loss.numpy(), expected_loss.numpy(), rtol=1e-5)
-    assert len(grads) == len(expected_grads) == 2 * (len(ARCHITECTURES[parameters]) - 1)
-    for index, (grad, expected) in enumerate(zip(grads, expected_grads)):
-        assert grad.shape == expected.shape, f"parameter {index}"
-        np.testing.assert_allclose(grad.numpy(), expected.numpy(), rtol=1e-4, atol=1e-7, err_msg=f"parameter {index}")
+    got, expected = flat(grads), flat(expected_grads)
+    assert got.shape == (3, parameters)
+    np.testing.assert_allclose(got.numpy(), expected.numpy(), rtol=1e-4, atol=1e-7)
 
 
 def test_padding_rows_do_not_count():
@@ -65,8 +69,7 @@ def test_padding_rows_do_not_count():
     loss, grads = net.loss_and_gradients(x, target, row_weight)
     padded_loss, padded_grads = net.loss_and_gradients(padded_x, padded_target, padded_weight)
     torch.testing.assert_close(loss, padded_loss)
-    for grad, padded in zip(grads, padded_grads):
-        torch.testing.assert_close(grad, padded)
+    torch.testing.assert_close(flat(grads), flat(padded_grads))
 
 
 def test_rprop_fit_lowers_the_loss():
@@ -126,8 +129,7 @@ def test_a_frozen_lane_does_not_change():
         np.testing.assert_array_equal(b[1], b0[1])
         assert not np.array_equal(w[0], w0[0])
     # its Rprop state did not move either
-    for step, previous in zip(optimizer.steps, optimizer.previous):
-        assert (step[1] == RpropSettings().initial_step).all() and (previous[1] == 0).all()
+    assert (flat(optimizer.steps)[1] == RpropSettings().initial_step).all() and (flat(optimizer.previous)[1] == 0).all()
 
 
 def test_lanes_are_independent():
@@ -172,6 +174,6 @@ def test_set_lanes_and_reset_lanes_touch_only_those_lanes():
         np.testing.assert_array_equal(w[1], w_fresh[1])
         np.testing.assert_array_equal(b[1], b_fresh[1])
         np.testing.assert_array_equal(w[[0, 2]], w_trained[[0, 2]])
-    for step, previous in zip(optimizer.steps, optimizer.previous):
-        assert (step[1] == RpropSettings().initial_step).all() and (previous[1] == 0).all()
-        assert not (step[0] == RpropSettings().initial_step).all()
+    steps, previous = flat(optimizer.steps), flat(optimizer.previous)
+    assert (steps[1] == RpropSettings().initial_step).all() and (previous[1] == 0).all()
+    assert not (steps[0] == RpropSettings().initial_step).all() and not (previous[0] == 0).all()

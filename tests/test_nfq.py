@@ -10,7 +10,7 @@ import torch
 
 from learner.evaluate import evaluate, fixed_starts
 from learner.fit import StackedMLP
-from learner.network import ARCHITECTURES, init_weights
+from learner.network import ARCHITECTURES, init_weights, q_values_numpy
 from learner.nfq import (VALUE_TRANSFORMS, NFQSettings, PatternSet, compute_targets, from_network, to_network,
                          train, train_lanes)
 from learner.rollout import run_episodes
@@ -180,22 +180,36 @@ def random_policy_evaluation(knn, starts: np.ndarray, seeds=(0, 1, 2)) -> tuple[
     return float(np.mean(costs)), float(np.mean(successes))
 
 
-def test_a_short_run_improves_on_a_random_policy(knn):
-    """Three seeds of a 60-episode run (one batched call); the median seed must clearly beat random.
+def probe_states(rng: np.random.Generator, n: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    """States in the goal set, and states driven at full voltage just short of the forbidden edge."""
+    goal = np.column_stack([rng.uniform(-0.04, 0.04, n), rng.uniform(-0.005, 0.005, n),
+                            np.round(rng.uniform(-0.2, 0.2, n), 1)])
+    side = rng.choice([-1.0, 1.0], n)
+    doomed = np.column_stack([side * rng.uniform(0.6, 0.7, n), side * rng.uniform(0.02, 0.035, n), side])
+    return goal, doomed
 
-    Settings chosen to learn within 60 episodes: uniform starts (those of the evaluation), exactly
-    150 epochs per iteration and the log value transform. Checked on seed groups 0-2, 100-102,
-    200-202, 300-302 and 400-402: the groups' median greedy successes were 0.16, 0.13, 0.25, 0.19
-    and 0.18 (random policy: 0.00); a learner fitting random targets, or zeros, instead of its own
-    (one that ignores the targets) reached medians of 0.00-0.02.
+
+def test_a_short_run_improves_on_a_random_policy(knn):
+    """Three seeds of a 60-episode run (one batched call), judged by the median seed.
+
+    1. Its greedy policy costs clearly less than a uniformly random one from the same fixed starts.
+    2. Its Q values rank states about to fail far above goal states. At 60 episodes NFQ has mostly
+       learned to stay out of the forbidden set; a policy that merely holds the wheel still does
+       that too, and so does, now and then, a network fitted to random targets, so (1) alone would
+       not catch a learner that ignores its targets; (2) does.
+    Uniform starts (those of the evaluation) and exactly 150 epochs per iteration. Checked on seed
+    groups 0-2, 100-102, 200-202 and 300-302: median cost 0.30-0.67 against random 1.10, median gap
+    0.38-0.81; learners fitting random targets or zeros instead of their own: gaps <= 0.02.
     """
     starts = fixed_starts(task=TASK)
-    settings = NFQSettings.faithful(episodes=60, parameters=61, starts="uniform", exploration="constant_10",
-                                    value_transform="log")
+    settings = NFQSettings.faithful(episodes=60, parameters=61, starts="uniform", exploration="constant_10")
     results = train_lanes([settings.replace(seed=seed) for seed in range(3)], knn)
     learned = evaluate([r.layers for r in results], knn, TASK, starts=starts)
-    random_cost, random_success = random_policy_evaluation(knn, starts)
-    summary = (f"learned (cost, success) {[(round(e.mean_cost, 3), e.success_rate) for e in learned]}, "
-               f"random {random_cost:.3f}, {random_success:.2f}")
-    assert float(np.median([e.success_rate for e in learned])) >= random_success + 0.08, summary
-    assert all(e.mean_cost < random_cost for e in learned), summary
+    random_cost, _ = random_policy_evaluation(knn, starts)
+    goal, doomed = probe_states(np.random.default_rng(0))
+    gaps = [float(q_values_numpy(r.layers, doomed).min(axis=1).mean() - q_values_numpy(r.layers, goal).min(axis=1).mean())
+            for r in results]
+    summary = (f"learned (cost, failures, success) {[(round(e.mean_cost, 3), e.failures, e.success_rate) for e in learned]}, "
+               f"random cost {random_cost:.3f}, Q gaps {np.round(gaps, 3).tolist()}")
+    assert float(np.median([e.mean_cost for e in learned])) <= 0.8 * random_cost, summary
+    assert float(np.median(gaps)) >= 0.2, summary

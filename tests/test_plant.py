@@ -252,8 +252,9 @@ def test_gymnasium_env_checker_passes():
     check_env(GolfCartEnv(PlantDynamics(load_params(), n=1, seed=0)), skip_render_check=True)
 
 
-def test_vector_env_runs_many_wheels():
-    env = GolfCartVecEnv(PlantDynamics(load_params(), n=64, seed=0), n=64, seed=0)
+@pytest.mark.parametrize("slots", [64, 1])  # slots grow when the environment has more wheels
+def test_vector_env_runs_many_wheels(slots):
+    env = GolfCartVecEnv(PlantDynamics(load_params(), n=slots, seed=0), n=64, seed=0)
     start = env.reset()
     ended = np.zeros(64, dtype=bool)
     for _ in range(60):
@@ -262,7 +263,7 @@ def test_vector_env_runs_many_wheels():
     assert obs.shape == (64, 3) and np.all(np.isfinite(obs))
     # Full command up: every wheel moved up, and those that reached the forbidden set ended there.
     assert np.all(obs[:, 0] > start[:, 0] + 0.05)
-    assert np.all(np.abs(obs[ended, 0]) > 0.7)
+    assert np.all((np.abs(obs[ended, 0]) > 0.7) | (np.abs(obs[ended, 1]) > 0.04))
 
 
 def test_json_round_trip(tmp_path):

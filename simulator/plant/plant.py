@@ -90,7 +90,8 @@ class PlantDynamics(Dynamics):
     ``states[:, 2]`` is the command applied over the step (the environment's actuation delay);
     ``latency`` adds whole steps on top. The position returned is the encoder's reading
     (quantised/noisy as the effects say); hidden per slot: motor speed, chain slack, stiction,
-    heat, the latency buffer and the encoder's rounding remainder.
+    heat, the latency buffer and the encoder's rounding remainder. ``n`` is the initial number
+    of slots; more are added when an environment addresses them.
     """
 
     def __init__(self, params: PlantParams, n: int = 1, seed: int | None = None):
@@ -104,8 +105,21 @@ class PlantDynamics(Dynamics):
         self._buffer = np.zeros((n, self._co.latency_steps + 2))
         self._remainder = np.zeros(n)  # true wheel position minus what the encoder last read
 
+    def _ensure_slots(self, index: np.ndarray) -> None:
+        """Grow to hold slot ``max(index)``: an environment may step more wheels than ``n`` said."""
+        needed = int(index.max()) + 1 if index.size else 0
+        if needed <= self.n:
+            return
+        grown = WheelState(needed)
+        grown.put(np.arange(self.n), self._state.take(np.arange(self.n)))
+        self._state = grown
+        self._buffer = np.vstack([self._buffer, np.zeros((needed - self.n, self._buffer.shape[1]))])
+        self._remainder = np.r_[self._remainder, np.zeros(needed - self.n)]
+        self.n = needed
+
     def reset(self, index: np.ndarray, pos: np.ndarray, rng: np.random.Generator) -> None:
         index = np.asarray(index)
+        self._ensure_slots(index)
         pos = np.broadcast_to(np.asarray(pos, dtype=np.float64), index.shape)
         half = 0.5 * self._co.backlash
         gap = rng.uniform(-half, half, index.shape) if half > 0 else 0.0
@@ -116,6 +130,7 @@ class PlantDynamics(Dynamics):
     def step(self, states: np.ndarray, actions: np.ndarray, index: np.ndarray) -> StepResult:
         states = np.asarray(states, dtype=np.float64)
         index = np.asarray(index)
+        self._ensure_slots(index)
         command = np.clip(states[:, 2], -1.0, 1.0)
         # The commands of the last latency_steps + 2 steps, oldest first: the motor gets the one
         # latency_steps back (column 1), and the one before it (column 0) for the latency fraction.

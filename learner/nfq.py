@@ -12,6 +12,20 @@ One episode per lane, then one NFQ iteration per lane:
 5. full-batch Rprop on all rows, warm-started from the previous network, until the loss has
    converged or ``max_epochs`` (the faithful setting: exactly 150 epochs every time).
 
+Where this departs from the authors' code, and why (``NFQSettings.faithful()`` undoes the
+fitting changes):
+
+- hint-to-goal rows are ``hint_percent`` of the transitions, as the paper says (their code
+  adds a single row);
+- the sigmoid output is fitted to ``log(1 + 1000 Q) / log(1001)`` rather than to Q: the Q
+  values that decide the last steps into the goal are 0.001-0.02, below the floor (~0.015) a
+  small sigmoid network reaches when it must also output 1 for failures, so near the goal
+  both actions looked alike and greedy policies stalled there. The transform is monotonic,
+  so greedy actions are read off the outputs directly;
+- Rprop stops when the loss improves by less than 0.01 % over 10 epochs (after 20), and a
+  fit right after a reset may run to 300 epochs;
+- no reset after the last episode (it would hand back a network fitted once).
+
 A lane is one seed of one configuration; lanes that share the network size train together in
 one batched network pass (see ``learner.fit``).
 """
@@ -37,7 +51,7 @@ from simulator.env import GolfCartVecEnv
 
 @dataclass(frozen=True)
 class NFQSettings:
-    """One learning run; defaults are the paper's best simulation settings."""
+    """One learning run; defaults are the paper's best simulation settings with our fitting schedule."""
 
     episodes: int = 300
     """Episodes to learn for (one NFQ iteration after each)."""
@@ -61,15 +75,15 @@ class NFQSettings:
     """Discount factor (the authors' code: 1, a minimum-time task with a terminal failure)."""
     max_epochs: int = 150
     """Rprop epochs per NFQ iteration at most (the authors: exactly 150)."""
-    tolerance: float = 1e-3
+    tolerance: float = 1e-4
     """Stop Rprop when the loss fell by less than this fraction over ``window`` epochs; 0 = fixed epochs."""
-    window: int = 5
+    window: int = 10
     """Epochs over which convergence is judged."""
-    min_epochs: int = 10
+    min_epochs: int = 20
     """Epochs always run in an iteration before convergence may stop it."""
-    reset_epochs: int = 150
+    reset_epochs: int = 300
     """Rprop epochs at most in the iteration right after a network reset (a fit from scratch)."""
-    value_transform: str = "identity"
+    value_transform: str = "log"
     """What the sigmoid output is fitted to: the Q value itself (the paper), its square root, or log(1+1000Q)."""
     input_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
     """Factors on (pos, vel, voltage) before they enter the network (the paper: none)."""
@@ -93,7 +107,7 @@ class NFQSettings:
     @classmethod
     def faithful(cls, **changes) -> "NFQSettings":
         """The authors' fitting schedule: exactly 150 Rprop epochs in every iteration."""
-        return cls(**{"tolerance": 0.0, "min_epochs": 0, "reset_epochs": 150, **changes})
+        return cls(**{"tolerance": 0.0, "min_epochs": 0, "reset_epochs": 150, "value_transform": "identity", **changes})
 
     def replace(self, **changes) -> "NFQSettings":
         known = {f.name for f in dataclasses.fields(self)}

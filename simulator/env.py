@@ -66,7 +66,7 @@ class GolfCartVecEnv:
         actions = np.asarray(actions, dtype=np.int64).reshape(-1)
         if actions.shape != (self.n,):
             raise ValueError(f"GolfCartVecEnv.step: expected {self.n} actions, got {actions.shape[0]}")
-        if not np.isin(actions, (0, 1)).all():
+        if (actions >> 1).any():  # zero exactly for actions 0 and 1
             raise ValueError(f"GolfCartVecEnv.step: actions must be 0 or 1, got {np.unique(actions)}")
         live = ~self.done
         # all wheels running is the common case: plain slices instead of index arrays

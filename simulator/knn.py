@@ -54,7 +54,8 @@ class KnnDynamics(Dynamics):
         actions = np.asarray(actions).reshape(-1)
         if len(actions) == 1 and len(states) > 1:
             actions = np.full(len(states), actions[0])
-        if len(actions) != len(states) or not np.isin(actions, (0, 1)).all():
+        # (a >> 1) is zero exactly for 0 and 1, negatives included: the cheapest exact check
+        if len(actions) != len(states) or (actions.astype(np.int64) >> 1).any():
             raise ValueError(f"KnnDynamics.query: need one action (0 or 1) per state; got {len(actions)} "
                              f"action(s) {np.unique(actions)[:5]} for {len(states)} state(s)")
         if len(states) == 1:  # the common single-wheel case, without masking overhead

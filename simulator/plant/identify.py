@@ -13,7 +13,9 @@ Procedure (all on the files given; nothing else is read):
    is at least ``min_gain`` (relative) worse. (Effects interact - friction and load trade off -
    so judging each against the others all present finds what forward selection misses.)
 4. An extra whole step (or two) of ``latency`` is tried last, kept on the same rule.
-5. The chosen effects are fitted once more on every episode, and the result is written as a parameter file whose ``notes`` record the selection.
+5. The chosen effects are fitted once more on every episode (from two starting points, the
+   lower training cost wins), and the result is written as a parameter file whose ``notes``
+   record the selection.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ import numpy as np
 
 from protocol.golfcart import DataError, Transitions, load_transitions
 from simulator.plant.effects import EFFECTS, ParamsError, PlantParams
-from simulator.plant.fidelity import DEFAULT_OBSERVER_GAIN, build_episodes
+from simulator.plant.fidelity import DEFAULT_OBSERVER_GAIN, Episodes, build_episodes
 from simulator.plant.fitting import PRIOR_FIXED, FitResult, Objective, fit
 
 CANDIDATES = ("coulomb_friction", "spring_load", "backlash", "saturation", "dead_zone")
@@ -51,6 +53,10 @@ STARTING_VALUES = {
     "saturation": {"limit": 0.75}, "viscous_friction": {"coefficient": 1.0},
     "cogging": {"amplitude": 1.0, "phase": 0.0}, "thermal_drift": {"coefficient": 0.05},
 }
+
+
+SECOND_FRICTION_START = {"kinetic": 10.0, "breakaway": 14.0, "stribeck_speed": 0.05}
+"""A narrow-Stribeck start for the final fit: friction falling to kinetic soon after breakaway."""
 
 
 def encoder_effects(transitions: Transitions, params: PlantParams) -> tuple[PlantParams, dict]:
@@ -129,10 +135,16 @@ def identify(transitions: Transitions, candidates: tuple[str, ...] = CANDIDATES,
         if kept:
             best, best_score = result, value
     chosen_latency = best.params.value("latency", "steps") if best.params.enabled("latency") else 0
-    # The values: one last fit of the chosen effects on every episode, validation ones included.
+    # The values: one last fit of the chosen effects on every episode, validation ones included,
+    # from two starts (friction's Stribeck width has two basins); the lower cost wins.
     all_objective = Objective(episodes, short_starts=starts, long_starts=starts // 2, seed=3)
-    best = fit(best.params, all_objective, best.observer_gain, max_evaluations)
-    log(f"identify: final fit of {', '.join(best.params.enabled_effects)} on all {count} episodes")
+    starts_from = [best.params]
+    if best.params.enabled("coulomb_friction"):
+        starts_from.append(best.params.with_values(coulomb_friction=SECOND_FRICTION_START))
+    finals = [fit(start, all_objective, best.observer_gain, max_evaluations) for start in starts_from]
+    best = min(finals, key=lambda result: result.cost)
+    log(f"identify: final fit of {', '.join(best.params.enabled_effects)} on all {count} episodes "
+        f"(costs from {len(finals)} starts: {', '.join(f'{r.cost:.4g}' for r in finals)})")
     notes = {
         "identified_from": [Path(s).name for s in transitions.sources],
         "transitions": len(transitions),
@@ -149,8 +161,7 @@ def identify(transitions: Transitions, candidates: tuple[str, ...] = CANDIDATES,
     return final, best.observer_gain
 
 
-def _split(episodes, mask):
-    from simulator.plant.fidelity import Episodes
+def _split(episodes: Episodes, mask: np.ndarray) -> Episodes:
     return Episodes(episodes.pos[mask], episodes.voltage[mask], episodes.action[mask], episodes.length[mask],
                     episodes.approach[mask], episodes.pad)
 

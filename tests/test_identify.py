@@ -101,11 +101,9 @@ def test_shipped_parameters_beat_the_baselines_on_held_out_sessions():
     nearest = evaluate(lambda r, s, h: knn_rollout(knn, episodes, r, s, h), episodes, max_starts=None)
     for key in ("one_step_rmse", "rollout_10", "rollout_25", "rollout_50"):
         assert physics[key] < nearest[key], key
+        assert physics[key] < linear[key], key  # one step: 0.00192 vs 0.00195 rev/step, a thin margin
     for key in ("rollout_10", "rollout_25", "rollout_50"):
-        assert physics[key] < 0.7 * linear[key], key
-    # One step ahead the identified plant only ties the linear fit (0.00196 vs 0.00195 rev/step on
-    # all held-out starts; chain slack costs ~4% here and buys ~13% at 10 steps): hold it to that.
-    assert physics["one_step_rmse"] < 1.05 * linear["one_step_rmse"]
+        assert physics[key] < 0.7 * min(linear[key], nearest[key]), key
 
 
 @needs_data

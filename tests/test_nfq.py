@@ -163,7 +163,7 @@ def test_the_log_follows_the_run(knn):
     assert shapes == [((4, 4), (4,)), ((4, 3), (3,)), ((3, 1), (1,))]
 
 
-@pytest.mark.parametrize("changes", [{"parameters": 61}, {"episodes": 7}, {"value_transform": "log"}, {"tolerance": 0.0}])
+@pytest.mark.parametrize("changes", [{"parameters": 61}, {"episodes": 7}, {"value_transform": "sqrt"}, {"tolerance": 0.0}])
 def test_lanes_trained_together_must_share_their_shape(knn, changes):
     with pytest.raises(ValueError, match=f"'{next(iter(changes))}' differs"):
         train_lanes([SMALL, SMALL.replace(**changes)], knn)

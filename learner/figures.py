@@ -44,12 +44,7 @@ def plot_run(curves: dict[str, dict[str, np.ndarray]], path: str | os.PathLike, 
             axis.legend(fontsize=8)
     if title:
         figure.suptitle(title)
-    figure.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=110)
-    plt.close(figure)
-    return path
+    return _save(figure, path)
 
 
 def plot_trajectories(times: np.ndarray, positions: np.ndarray, path: str | os.PathLike, goal: float = 0.05,
@@ -60,6 +55,10 @@ def plot_trajectories(times: np.ndarray, positions: np.ndarray, path: str | os.P
     axis.axhspan(-goal, goal, color="green", alpha=0.15, label="goal")
     axis.set(xlabel="step", ylabel="position (rev)", title=title)
     axis.legend(loc="upper right")
+    return _save(figure, path)
+
+
+def _save(figure, path: str | os.PathLike) -> Path:
     figure.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -32,7 +32,6 @@ one batched network pass (see ``learner.fit``).
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -44,7 +43,7 @@ from learner.fit import FitReport, RpropSettings, StackedMLP, StackedRprop, fit
 from learner.network import StackedGreedyPolicy, init_weights, layer_sizes
 from learner.rollout import Episodes, run_episodes
 from learner.schedules import EXPLORATIONS, STARTS, epsilon, start_position
-from protocol.task import TaskSettings
+from protocol.task import TaskSettings, replace_fields
 from simulator.dynamics import Dynamics
 from simulator.env import GolfCartVecEnv
 
@@ -110,11 +109,8 @@ class NFQSettings:
         return cls(**{"tolerance": 0.0, "min_epochs": 0, "reset_epochs": 150, "value_transform": "identity", **changes})
 
     def replace(self, **changes) -> "NFQSettings":
-        known = {f.name for f in dataclasses.fields(self)}
-        unknown = sorted(set(changes) - known)
-        if unknown:
-            raise ValueError(f"unknown NFQ setting(s): {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-        return dataclasses.replace(self, **changes)
+        """A copy with some fields changed; unknown field names raise a clear error."""
+        return replace_fields(self, changes, "NFQ setting")
 
 
 @dataclass

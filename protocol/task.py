@@ -28,6 +28,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+def replace_fields(settings, changes: dict, what: str):
+    """``dataclasses.replace`` that names unknown fields and lists the known ones."""
+    known = {f.name for f in dataclasses.fields(settings)}
+    unknown = sorted(set(changes) - known)
+    if unknown:
+        raise ValueError(f"unknown {what}(s): {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    return dataclasses.replace(settings, **changes)
+
+
 ACTION_DOWN = 0
 ACTION_UP = 1
 N_ACTIONS = 2
@@ -80,11 +89,7 @@ class TaskSettings:
 
     def replace(self, **changes) -> "TaskSettings":
         """A copy with some fields changed; unknown field names raise a clear error."""
-        known = {f.name for f in dataclasses.fields(self)}
-        unknown = sorted(set(changes) - known)
-        if unknown:
-            raise ValueError(f"unknown TaskSettings field(s): {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-        return dataclasses.replace(self, **changes)
+        return replace_fields(self, changes, "TaskSettings field")
 
 
 def action_delta(action, task: TaskSettings = TaskSettings()) -> np.ndarray:

@@ -247,7 +247,7 @@ ProgressCallback = Callable[[int, list[LaneResult]], None]
 
 def train_lanes(lane_settings: list[NFQSettings], dynamics: Dynamics, task: TaskSettings = TaskSettings(),
                 progress: ProgressCallback | None = None) -> list[LaneResult]:
-    """Run NFQ for every lane; all lanes must share the network size and episode count."""
+    """Run NFQ for every lane; lanes share the network size, episode count and fitting schedule."""
     first = lane_settings[0]
     shared = ("parameters", "episodes", "value_transform", "tolerance", "window", "min_epochs")
     for name in shared:

@@ -6,6 +6,7 @@ imports no torch, so suites that never train do not pay for it.
 
 from __future__ import annotations
 
+import gc
 from pathlib import Path
 from typing import Callable
 
@@ -73,3 +74,17 @@ def write_session(tmp_path) -> Callable[..., Path]:
         return path
 
     return write
+
+
+@pytest.fixture
+def quiet_gc():
+    """No garbage-collector pauses during a real-time test.
+
+    The virtual cart and the driver share this process (the cart runs in a thread); a full
+    collection of what earlier tests left behind can stall both past the firmware's 50 ms
+    window, which would be the test's fault, not the code's.
+    """
+    gc.collect()
+    gc.disable()
+    yield
+    gc.enable()

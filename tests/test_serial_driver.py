@@ -20,6 +20,8 @@ from simulator.plant.effects import PlantParams
 from simulator.virtual_cart import FaultPlan, VirtualCart, reply_times_ms, status_periods_ms
 from simulator.virtual_cart.record import of_kind
 
+pytestmark = pytest.mark.usefixtures("quiet_gc")
+
 
 @pytest.fixture(scope="module")
 def params_file(tmp_path_factory: pytest.TempPathFactory) -> str:

@@ -21,6 +21,8 @@ from simulator.plant.effects import PlantParams
 from simulator.virtual_cart import FaultPlan, VirtualCart, read_records, status_periods_ms
 from simulator.virtual_cart.record import of_kind
 
+pytestmark = pytest.mark.usefixtures("quiet_gc")
+
 REPO = Path(__file__).resolve().parent.parent
 PYTHON = sys.executable
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from learner.evaluate import evaluate, fixed_starts, load_policy, save_policy
+from learner.evaluate import evaluate, greedy_episodes, load_policy, save_policy
 from learner.figures import plot_run, plot_trajectories
 from learner.nfq import LaneResult, NFQSettings, train
 from protocol.golfcart import DEFAULT_DATA_DIR
@@ -84,13 +84,7 @@ def write_run(out: Path, result: LaneResult, summary: dict, dynamics: Dynamics, 
     success = np.array([e.success for e in result.log], dtype=float)
     plot_run({"NFQ": {"loss": loss, "success": success}}, out / "training.png",
              title=f"NFQ, {result.settings.parameters} parameters, seed {result.settings.seed}")
-    from learner.network import StackedGreedyPolicy
-    from learner.rollout import run_episodes
-    from simulator.env import GolfCartVecEnv
-    starts = fixed_starts(task=task)
-    stacked = [(w[None], b[None, None]) for w, b in result.layers]
-    policy = StackedGreedyPolicy(stacked, np.array(result.settings.input_scale))
-    played = run_episodes(GolfCartVecEnv(dynamics, len(starts), task), lambda s, t: policy(s[None])[0], starts)
+    played = greedy_episodes([result.layers], dynamics, task, scales=[result.settings.input_scale])
     positions = np.where(played.live, played.next_states[..., 0], np.nan)
     plot_trajectories(np.arange(1, len(positions) + 1), positions, out / "trajectories.png")
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from learner.network import StackedGreedyPolicy, Weights
-from learner.rollout import run_episodes
+from learner.rollout import Episodes, run_episodes
 from protocol.task import TaskSettings
 from simulator.dynamics import Dynamics
 from simulator.env import GolfCartVecEnv
@@ -40,16 +40,24 @@ class Evaluation:
         return asdict(self)
 
 
-def evaluate(policies: list[Weights], dynamics: Dynamics, task: TaskSettings = TaskSettings(),
-             starts: np.ndarray | None = None, scales: list | None = None) -> list[Evaluation]:
-    """Run each policy greedily from every start at once; one Evaluation per policy."""
+def greedy_episodes(policies: list[Weights], dynamics: Dynamics, task: TaskSettings = TaskSettings(),
+                    starts: np.ndarray | None = None, scales: list | None = None) -> Episodes:
+    """Every policy run greedily from every start in one batch; wheel i*k + j is policy i, start j."""
     starts = fixed_starts(task=task) if starts is None else np.asarray(starts, dtype=np.float64)
     lanes, k = len(policies), len(starts)
     stacked = [(np.stack([p[layer][0] for p in policies]), np.stack([p[layer][1] for p in policies])[:, None, :])
                for layer in range(len(policies[0]))]
     policy = StackedGreedyPolicy(stacked, None if scales is None else np.asarray(scales, np.float32))
     env = GolfCartVecEnv(dynamics, lanes * k, task)
-    played = run_episodes(env, lambda states, t: policy(states.reshape(lanes, k, 3)).reshape(-1), np.tile(starts, lanes))
+    return run_episodes(env, lambda states, t: policy(states.reshape(lanes, k, 3)).reshape(-1), np.tile(starts, lanes))
+
+
+def evaluate(policies: list[Weights], dynamics: Dynamics, task: TaskSettings = TaskSettings(),
+             starts: np.ndarray | None = None, scales: list | None = None) -> list[Evaluation]:
+    """Run each policy greedily from every start at once; one Evaluation per policy."""
+    starts = fixed_starts(task=task) if starts is None else np.asarray(starts, dtype=np.float64)
+    lanes, k = len(policies), len(starts)
+    played = greedy_episodes(policies, dynamics, task, starts, scales)
     success = played.success(task.episode_steps, task).reshape(lanes, k)
     steps = played.steps_to_goal(task.episode_steps, task).reshape(lanes, k)
     cost = played.total_cost.reshape(lanes, k)

@@ -2,7 +2,9 @@
 
 The networks are tiny (at most 171 parameters) and the pattern sets large (up to ~10^5
 rows), so an epoch is a handful of batched matrix products and element-wise sigmoids; the
-autograd graph would only add overhead. Each lane (one network) has its own rows (padded
+autograd graph would only add overhead. Where the C compiler is available, the fused kernel
+(learner/fused.py) does the same pass block by block in L1, several times faster; the torch
+code here is the fallback and the reference. Each lane (one network) has its own rows (padded
 with zero-weight rows to a common length), its own loss and its own Rprop state, and stops
 on its own when its loss has converged.
 """
@@ -13,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+
+from learner import fused
 
 
 @dataclass(frozen=True)
@@ -63,6 +67,11 @@ class StackedMLP:
             self.weights.append(weight)
             self.biases.append(bias)
         self.lanes = lanes
+        self.sizes = (shapes[0][1], *(out for out, _ in shapes))
+        self._fused_shape = fused.Shape.of(self.sizes)  # None: sizes the kernel does not take
+
+    def _kernel(self) -> fused.Kernel | None:
+        return fused.kernel() if self._fused_shape is not None else None
 
     def parameters(self) -> list[torch.Tensor]:
         return [p for pair in zip(self.weights, self.biases) for p in pair]
@@ -79,15 +88,20 @@ class StackedMLP:
             w[index] = torch.as_tensor(np.swapaxes(new_w[lanes], 1, 2))
             b[index] = torch.as_tensor(np.swapaxes(new_b[lanes], 1, 2))
 
-    @torch.no_grad()
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(lanes, fan_in, rows) -> (lanes, rows) outputs."""
+        kernel = self._kernel()
+        if kernel is not None:
+            return kernel.forward(self._fused_shape, self.flat, x)
+        return self._torch_forward(x)
+
+    @torch.no_grad()  # only here: entering no_grad costs microseconds the kernel path need not pay
+    def _torch_forward(self, x: torch.Tensor) -> torch.Tensor:
         h = x
         for w, b in zip(self.weights, self.biases):
             h = torch.sigmoid(torch.baddbmm(b, w, h))
         return h[:, 0, :]
 
-    @torch.no_grad()
     def loss_and_gradients(self, x: torch.Tensor, target: torch.Tensor, row_weight: torch.Tensor
                            ) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-lane weighted squared error and its gradient, laid out like ``flat``.
@@ -95,6 +109,14 @@ class StackedMLP:
         ``x`` is (lanes, fan_in, rows); ``row_weight`` is (lanes, rows): 1/n_lane on a lane's
         real rows, 0 on padding, so each lane's loss is its own mean squared error.
         """
+        kernel = self._kernel()
+        if kernel is not None:
+            return kernel.loss_and_gradients(self._fused_shape, self.flat, x, target, row_weight)
+        return self._torch_loss_and_gradients(x, target, row_weight)
+
+    @torch.no_grad()
+    def _torch_loss_and_gradients(self, x: torch.Tensor, target: torch.Tensor, row_weight: torch.Tensor
+                                  ) -> tuple[torch.Tensor, torch.Tensor]:
         activations = [x]
         h = x
         for w, b in zip(self.weights, self.biases):
@@ -131,9 +153,18 @@ class StackedRprop:
         self.steps[index] = self.settings.initial_step
         self.previous[index] = 0.0
 
-    @torch.no_grad()
     def update(self, grad: torch.Tensor, active: torch.Tensor) -> None:
         """One Rprop step from the flat gradient; lanes where ``active`` is false are left untouched."""
+        s = self.settings
+        kernel = fused.kernel()
+        if kernel is not None:  # the same float32 operations in one call
+            kernel.rprop(self.net.flat, self.steps, self.previous, grad.contiguous(), active.contiguous(),
+                         s.eta_plus, s.eta_minus, s.min_step, s.max_step)
+        else:
+            self._torch_update(grad, active)
+
+    @torch.no_grad()
+    def _torch_update(self, grad: torch.Tensor, active: torch.Tensor) -> None:
         s = self.settings
         grad = grad * active.view(-1, 1).to(grad.dtype)
         agreement = grad * self.previous

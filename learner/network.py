@@ -90,29 +90,41 @@ def greedy_actions_numpy(weights: Weights, states: np.ndarray) -> np.ndarray:
 
 
 class StackedGreedyPolicy:
-    """Greedy actions of ``lanes`` networks in numpy: lane i acts on rows ``states[i]``."""
+    """Greedy actions of ``lanes`` networks in numpy: lane i acts on rows ``states[i]``.
+
+    Acting runs one state at a time, so the cost is numpy's per-call overhead, not
+    arithmetic. The layers are rewritten once so that each is a single ``tanh(t @ A + c)``
+    on t = tanh(z / 2) = 2 sigmoid(z) - 1, and the first layer's action input becomes a
+    per-action offset: half the calls of the plain forward pass, the same function.
+    """
 
     def __init__(self, stacked: list[tuple[np.ndarray, np.ndarray]], scale: np.ndarray | None = None):
-        self.layers = [(np.ascontiguousarray(w, dtype=np.float32), np.ascontiguousarray(b, dtype=np.float32))
-                       for w, b in stacked]
-        self.lanes = stacked[0][0].shape[0]
-        # per-lane factors on (pos, vel, voltage), shape (lanes, 1, 1, 3)
-        self.scale = (np.ones((self.lanes, 3), np.float32) if scale is None
-                      else np.broadcast_to(np.asarray(scale, np.float32), (self.lanes, 3)))[:, None, None, :]
+        layers = [(np.asarray(w, dtype=np.float64), np.asarray(b, dtype=np.float64)) for w, b in stacked]
+        self.lanes = layers[0][0].shape[0]
+        scale = (np.ones((self.lanes, 3)) if scale is None
+                 else np.broadcast_to(np.asarray(scale, np.float64), (self.lanes, 3)))
+        w0, b0 = layers[0]                                    # (lanes, 4, h), (lanes, 1, h)
+        # 0.5 z0 = 0.5 (scale * s) @ W0[:3] + 0.5 (b0 + a W0[3])
+        self.first = np.ascontiguousarray(0.5 * w0[:, :3, :] * scale[:, :, None], dtype=np.float32)
+        self.offsets = np.ascontiguousarray(0.5 * (b0 + np.stack([np.zeros_like(w0[:, 3, :]), w0[:, 3, :]], axis=1)),
+                                            dtype=np.float32)[:, None, :, :]          # (lanes, 1, 2, h)
+        # sigmoid(z) = 0.5 + 0.5 t, so 0.5 z' = t @ (0.25 W) + 0.5 b + 0.25 sum_rows(W)
+        self.rest = [(np.ascontiguousarray(0.25 * w, dtype=np.float32)[:, None, :, :],
+                      np.ascontiguousarray(0.5 * b + 0.25 * w.sum(axis=1, keepdims=True), dtype=np.float32)[:, None, :, :])
+                     for w, b in layers[1:]]
+
+    def _output_tanh(self, states: np.ndarray) -> np.ndarray:
+        """(lanes, k, 2) of tanh(z_out / 2) for (lanes, k, 3) states; monotonic in Q."""
+        t = np.tanh((np.asarray(states, dtype=np.float32) @ self.first)[:, :, None, :] + self.offsets)
+        for a, c in self.rest:
+            t = np.tanh(t @ a + c)
+        return t[..., 0]
 
     def q_values(self, states: np.ndarray) -> np.ndarray:
         """(lanes, k, 2) Q values for (lanes, k, 3) states."""
-        lanes, k, _ = states.shape
-        inputs = np.empty((lanes, k, 2, 4), dtype=np.float32)
-        inputs[:, :, :, :3] = states[:, :, None, :] * self.scale
-        inputs[:, :, 0, 3] = 0.0
-        inputs[:, :, 1, 3] = 1.0
-        h = inputs.reshape(lanes, 2 * k, 4)
-        for w, b in self.layers:
-            h = _sigmoid(h @ w + b)
-        return h.reshape(lanes, k, 2)
+        return 0.5 + 0.5 * self._output_tanh(states)
 
     def __call__(self, states: np.ndarray) -> np.ndarray:
         """(lanes, k) greedy actions for (lanes, k, 3) states (ties go to action 0)."""
-        q = self.q_values(states)
-        return (q[..., 1] < q[..., 0]).astype(np.int64)
+        t = self._output_tanh(states)
+        return (t[..., 1] < t[..., 0]).astype(np.int64)

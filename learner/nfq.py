@@ -41,6 +41,7 @@ import torch
 
 from learner.fit import FitReport, RpropSettings, StackedMLP, StackedRprop, fit
 from learner.network import StackedGreedyPolicy, init_weights, layer_sizes
+from learner.patterns import PatternSet
 from learner.rollout import Episodes, run_episodes
 from learner.schedules import EXPLORATIONS, STARTS, epsilon, start_position
 from protocol.task import TaskSettings, replace_fields
@@ -64,6 +65,8 @@ class NFQSettings:
     """Exploration schedule: none, constant_2, constant_10, linear or exponential."""
     reset_every: int = 50
     """Re-initialise network and optimiser every this many episodes (0: never)."""
+    reset_until: float = 1.0
+    """No resets after this fraction of the run (1: reset all along, as the paper)."""
     starts: str = "curriculum_exponential"
     """Start positions: gaussian_0.15, gaussian_0.3, uniform, curriculum_linear, curriculum_exponential."""
     curriculum_full_at: float = 2 / 3
@@ -82,6 +85,10 @@ class NFQSettings:
     """Epochs always run in an iteration before convergence may stop it."""
     reset_epochs: int = 300
     """Rprop epochs at most in the iteration right after a network reset (a fit from scratch)."""
+    iterations: int = 1
+    """NFQ iterations (new targets, then a fit) after each episode (the paper: 1)."""
+    action_gap: float = 0.0
+    """Advantage-learning factor in [0, 1): the worse action's target rises by this share of its gap (0: plain NFQ)."""
     value_transform: str = "log"
     """What the sigmoid output is fitted to: the Q value itself (the paper), its square root, or log(1+1000Q)."""
     input_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
@@ -97,9 +104,11 @@ class NFQSettings:
             raise ValueError(f"unknown value_transform '{self.value_transform}'; choose one of {', '.join(VALUE_TRANSFORMS)}")
         if self.starts not in STARTS:
             raise ValueError(f"unknown starts '{self.starts}'; choose one of {', '.join(STARTS)}")
-        if self.episodes < 1 or self.max_epochs < 1 or self.reset_epochs < 1 or self.reset_every < 0 or not 0 <= self.hint_percent < 100:
-            raise ValueError(f"NFQSettings out of range: episodes={self.episodes}, max_epochs={self.max_epochs}, "
+        if self.episodes < 1 or self.iterations < 1 or self.max_epochs < 1 or self.reset_epochs < 1 or self.reset_every < 0 or not 0 <= self.hint_percent < 100:
+            raise ValueError(f"NFQSettings out of range: episodes={self.episodes}, iterations={self.iterations}, max_epochs={self.max_epochs}, "
                              f"reset_every={self.reset_every}, hint_percent={self.hint_percent}")
+        if not 0 <= self.action_gap < 1:
+            raise ValueError(f"NFQSettings.action_gap must lie in [0, 1), got {self.action_gap}")
         if not 0 < self.gamma <= 1:
             raise ValueError(f"NFQSettings.gamma must lie in (0, 1], got {self.gamma}")
 
@@ -149,56 +158,6 @@ class LaneResult:
         return self.log[-1].transitions if self.log else 0
 
 
-class PatternSet:
-    """Each lane's growing batch: transitions and hint rows, feature-major, padded to a common length."""
-
-    def __init__(self, lanes: int, capacity: int):
-        self.capacity = capacity
-        self.inputs = torch.zeros(lanes, 4, capacity)      # pos, vel, voltage, action
-        self.next_states = torch.zeros(lanes, 3, capacity)
-        self.costs = torch.zeros(lanes, capacity)
-        self.bootstrap = torch.zeros(lanes, capacity)      # 0 on terminal and hint rows
-        self.rows = np.zeros(lanes, dtype=np.int64)
-        self.transitions = np.zeros(lanes, dtype=np.int64)
-        self.hints = np.zeros(lanes, dtype=np.int64)
-
-    def _grow(self, needed: int) -> None:
-        if needed <= self.capacity:
-            return
-        new = max(needed, int(self.capacity * 1.5))
-        for name in ("inputs", "next_states", "costs", "bootstrap"):
-            old = getattr(self, name)
-            grown = torch.zeros(old.shape[:-1] + (new,))
-            grown[..., :self.capacity] = old
-            setattr(self, name, grown)
-        self.capacity = new
-
-    def append(self, lane: int, inputs: np.ndarray, next_states: np.ndarray, costs: np.ndarray,
-               bootstrap: np.ndarray, hint: bool = False) -> None:
-        count = len(costs)
-        start = int(self.rows[lane])
-        self._grow(start + count)
-        rows = slice(start, start + count)
-        self.inputs[lane, :, rows] = torch.from_numpy(np.ascontiguousarray(inputs.T, dtype=np.float32))
-        self.next_states[lane, :, rows] = torch.from_numpy(np.ascontiguousarray(next_states.T, dtype=np.float32))
-        self.costs[lane, rows] = torch.from_numpy(costs.astype(np.float32))
-        self.bootstrap[lane, rows] = torch.from_numpy(bootstrap.astype(np.float32))
-        self.rows[lane] += count
-        if hint:
-            self.hints[lane] += count
-        else:
-            self.transitions[lane] += count
-
-    def view(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(inputs, next_states, costs, bootstrap, row_weight) trimmed to the longest lane."""
-        used = int(self.rows.max())
-        weight = torch.zeros(len(self.rows), used)
-        for lane, rows in enumerate(self.rows):
-            weight[lane, :rows] = 1.0 / max(int(rows), 1)
-        return (self.inputs[..., :used], self.next_states[..., :used], self.costs[:, :used],
-                self.bootstrap[:, :used], weight)
-
-
 VALUE_TRANSFORMS = ("identity", "sqrt", "log")
 LOG_SPREAD = 1000.0
 """The log transform maps Q in [0, 1] to log(1 + 1000 Q) / log(1001): one step's cost (0.001) to 0.1."""
@@ -225,7 +184,8 @@ def from_network(y: torch.Tensor, transform: str) -> torch.Tensor:
 
 @torch.no_grad()
 def compute_targets(net: StackedMLP, next_states: torch.Tensor, costs: torch.Tensor,
-                    bootstrap: torch.Tensor, gamma: torch.Tensor, transform: str = "identity") -> torch.Tensor:
+                    bootstrap: torch.Tensor, gamma: torch.Tensor, transform: str = "identity",
+                    inputs: torch.Tensor | None = None, action_gap: float = 0.0) -> torch.Tensor:
     """c + gamma * min_b Q(s', b), both actions in one network pass; just c where not bootstrapped.
 
     Returned in the network's output space (see ``to_network``); the transforms are monotonic,
@@ -239,7 +199,18 @@ def compute_targets(net: StackedMLP, next_states: torch.Tensor, costs: torch.Ten
     both[:, 3, rows:] = 1.0
     q = net.forward(both)
     best_next = from_network(torch.minimum(q[:, :rows], q[:, rows:]), transform)
-    return to_network(costs + gamma.view(-1, 1) * best_next * bootstrap, transform)
+    target = costs + gamma.view(-1, 1) * best_next * bootstrap
+    if action_gap and inputs is not None:
+        # advantage learning (Baird 1999; Bellemare et al. 2016): push Q(s, a) of the worse
+        # action up by a fraction of its gap to the best action, so that the fitted network's
+        # errors flip fewer greedy choices. Hint and terminal rows keep their plain targets.
+        both[:, :3, :rows] = inputs[:, :3]
+        both[:, :3, rows:] = inputs[:, :3]
+        here = from_network(net.forward(both), transform)
+        own = torch.where(inputs[:, 3] > 0.5, here[:, rows:], here[:, :rows])
+        gap = own - torch.minimum(here[:, :rows], here[:, rows:])
+        target = target + action_gap * gap * bootstrap
+    return to_network(target, transform)
 
 
 ProgressCallback = Callable[[int, list[LaneResult]], None]
@@ -249,7 +220,7 @@ def train_lanes(lane_settings: list[NFQSettings], dynamics: Dynamics, task: Task
                 progress: ProgressCallback | None = None) -> list[LaneResult]:
     """Run NFQ for every lane; lanes share the network size, episode count and fitting schedule."""
     first = lane_settings[0]
-    shared = ("parameters", "episodes", "value_transform", "tolerance", "window", "min_epochs")
+    shared = ("parameters", "episodes", "value_transform", "tolerance", "window", "min_epochs", "iterations", "action_gap")
     for name in shared:
         if any(getattr(s, name) != getattr(first, name) for s in lane_settings):
             raise ValueError(f"lanes trained together must share {', '.join(shared)}; '{name}' differs")
@@ -282,22 +253,27 @@ def train_lanes(lane_settings: list[NFQSettings], dynamics: Dynamics, task: Task
             _collect(patterns, lane, played, lane_settings[lane], rngs[lane], task, scale[lane])
 
         inputs, next_states, costs, bootstrap, row_weight = patterns.view()
-        targets = compute_targets(net, next_states, costs, bootstrap, gamma, first.value_transform)
         # never after the last episode: that would hand back a network fitted only once
         reset = np.array([s.reset_every > 0 and (episode + 1) % s.reset_every == 0 and episode + 1 < episodes
-                          for s in lane_settings])
-        if reset.any():
-            index = np.flatnonzero(reset)
-            net.set_lanes(index, _fresh_layers(sizes, init_rngs, index, lanes))
-            optimizer.reset_lanes(index)
-        epochs_now = np.where(reset, [s.reset_epochs for s in lane_settings], budget)
-        report: FitReport = fit(net, optimizer, inputs, targets, row_weight, rprop, epochs_now)
+                          and episode + 1 <= s.reset_until * episodes for s in lane_settings])
+        epochs_run = np.zeros(lanes, dtype=np.int64)
+        for iteration in range(first.iterations):
+            targets = compute_targets(net, next_states, costs, bootstrap, gamma, first.value_transform,
+                                      inputs, first.action_gap)
+            restart = reset & (iteration == 0)  # the targets above still come from the old network
+            if restart.any():
+                index = np.flatnonzero(restart)
+                net.set_lanes(index, _fresh_layers(sizes, init_rngs, index, lanes))
+                optimizer.reset_lanes(index)
+            epochs_now = np.where(restart, [s.reset_epochs for s in lane_settings], budget)
+            report: FitReport = fit(net, optimizer, inputs, targets, row_weight, rprop, epochs_now)
+            epochs_run += report.epochs
         fitted = time.perf_counter()
 
         for lane, result in enumerate(results):
             result.log.append(EpisodeLog(
                 episode=episode, length=int(played.length[lane]), cost=float(played.total_cost[lane]),
-                success=bool(successes[lane]), loss=float(report.loss[lane]), epochs=int(report.epochs[lane]),
+                success=bool(successes[lane]), loss=float(report.loss[lane]), epochs=int(epochs_run[lane]),
                 transitions=int(patterns.transitions[lane]), start=float(starts[lane]), epsilon=float(eps[lane]),
                 reset=bool(reset[lane]), act_s=acted - began, fit_s=fitted - acted))
         if progress is not None:

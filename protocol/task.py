@@ -110,6 +110,14 @@ def ramp(voltage, action, task: TaskSettings = TaskSettings()) -> np.ndarray:
     return np.round(np.round(new / task.voltage_step) * task.voltage_step, 12) + 0.0  # + 0.0 turns -0.0 into 0.0
 
 
+def ramp_one(voltage: float, action: int, task: TaskSettings = TaskSettings()) -> float:
+    """``ramp`` for one wheel in plain floats (the single-wheel acting path; equal to ``ramp``)."""
+    step = task.voltage_step if action == ACTION_UP else -task.voltage_step
+    new = min(max(voltage + step, -task.max_voltage), task.max_voltage)
+    # numpy's round(x, 12) is rint(x * 1e12) / 1e12, and Python's round() is rint
+    return round(round(new / task.voltage_step) * task.voltage_step * 1e12) / 1e12 + 0.0
+
+
 def is_goal(pos, vel, task: TaskSettings = TaskSettings()) -> np.ndarray:
     """Goal set on the error to the target: |pos| < goal_pos and |vel| < goal_vel (strict)."""
     return (np.abs(pos) < task.goal_pos) & (np.abs(vel) < task.goal_vel)
@@ -134,6 +142,17 @@ def classify(pos, vel, voltage, task: TaskSettings = TaskSettings()) -> tuple[np
     away = pos * np.asarray(voltage, dtype=np.float64) > 0
     step = np.where(away, task.step_cost * task.away_factor, task.step_cost)
     return np.where(forbidden, task.forbidden_cost, np.where(goal, 0.0, step)), forbidden, goal
+
+
+def classify_one(pos: float, vel: float, voltage: float, task: TaskSettings = TaskSettings()) -> tuple[float, bool, bool]:
+    """``classify`` for one wheel in plain floats (the single-wheel acting path; equal to ``classify``)."""
+    forbidden = abs(pos + task.target) > task.forbidden_pos or abs(vel) > task.forbidden_vel
+    goal = abs(pos) < task.goal_pos and abs(vel) < task.goal_vel
+    if forbidden:
+        return task.forbidden_cost, True, goal
+    if goal:
+        return 0.0, False, True
+    return (task.step_cost * task.away_factor if pos * voltage > 0 else task.step_cost), False, False
 
 
 def cost(pos, vel, voltage, task: TaskSettings = TaskSettings()) -> np.ndarray:

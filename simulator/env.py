@@ -24,7 +24,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from protocol.task import TaskSettings, classify, ramp
+from protocol.task import TaskSettings, classify, classify_one, ramp, ramp_one
 from simulator.dynamics import Dynamics
 
 
@@ -68,6 +68,8 @@ class GolfCartVecEnv:
             raise ValueError(f"GolfCartVecEnv.step: expected {self.n} actions, got {actions.shape[0]}")
         if (actions >> 1).any():  # zero exactly for actions 0 and 1
             raise ValueError(f"GolfCartVecEnv.step: actions must be 0 or 1, got {np.unique(actions)}")
+        if self.n == 1 and not self.done[0]:
+            return self._step_one(actions)
         live = ~self.done
         # all wheels running is the common case: plain slices instead of index arrays
         idx = slice(None) if live.all() else np.flatnonzero(live)
@@ -94,6 +96,23 @@ class GolfCartVecEnv:
             truncated[idx] = ~terminated[idx] & (self.steps[idx] >= self.task.episode_steps)
             self.done[idx] = terminated[idx] | truncated[idx]
         return self.state.copy(), cost, terminated, truncated, {"distance": distance, "goal": goal}
+
+    def _step_one(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+        """``step`` for a single running wheel in plain floats: a tenth of the numpy overhead."""
+        task = self.task
+        absolute = self.state if not task.target else self.state + np.array([task.target, 0.0, 0.0])
+        result = self.dynamics.step(absolute, actions, self._index)
+        next_pos = float(result.next_pos[0]) - task.target
+        next_vel = float(result.next_vel[0])
+        next_voltage = float(self.pending[0])
+        self.pending[0] = ramp_one(next_voltage, int(actions[0]), task)
+        self.state[0] = (next_pos, next_vel, next_voltage)
+        self.steps[0] += 1
+        cost, terminated, goal = classify_one(next_pos, next_vel, next_voltage, task)
+        truncated = not terminated and self.steps[0] >= task.episode_steps
+        self.done[0] = terminated or truncated
+        return (self.state.copy(), np.array([cost]), np.array([terminated]), np.array([truncated]),
+                {"distance": np.array([float(result.distance[0])]), "goal": np.array([goal])})
 
 
 class GolfCartEnv(gym.Env):

@@ -20,6 +20,10 @@ from protocol.task import N_ACTIONS
 from simulator.dynamics import Dynamics, StepResult
 
 
+MEMO_LIMIT = 200_000
+"""Cached single-wheel queries at most (about 80 MB); the cache starts over beyond it."""
+
+
 class KnnDynamics(Dynamics):
     """1-NN dynamics; stateless, so any number of wheels can share it."""
 
@@ -39,6 +43,9 @@ class KnnDynamics(Dynamics):
             # successors; a query at a recorded state is always at distance 0.
             self._trees.append(cKDTree(states[rows], balanced_tree=True, compact_nodes=True))
             self._next.append(np.stack([transitions.next_pos[rows], transitions.next_vel[rows]], axis=1))
+        # Single-wheel queries repeat (a deterministic model revisits recorded states), and a
+        # dict lookup is ~50x cheaper than a tree query; bounded so memory cannot run away.
+        self._memo: dict[tuple[bytes, int], tuple[np.ndarray, np.ndarray]] = {}
 
     @classmethod
     def from_files(cls, data: str | os.PathLike | Iterable[str | os.PathLike] | None = None) -> "KnnDynamics":
@@ -59,9 +66,8 @@ class KnnDynamics(Dynamics):
             raise ValueError(f"KnnDynamics.query: need one action (0 or 1) per state; got {len(actions)} "
                              f"action(s) {np.unique(actions)[:5]} for {len(states)} state(s)")
         if len(states) == 1:  # the common single-wheel case, without masking overhead
-            action = int(actions[0])
-            distance, row = self._trees[action].query(states[0])
-            return self._next[action][row][None, :], np.array([distance])
+            nxt, distance = self._lookup(states[0], int(actions[0]))
+            return nxt.copy(), distance.copy()
         out = np.empty((len(states), 2))
         distance = np.empty(len(states))
         for action in range(N_ACTIONS):
@@ -71,6 +77,23 @@ class KnnDynamics(Dynamics):
                 out[mask] = self._next[action][rows]
         return out, distance
 
+    def _lookup(self, state: np.ndarray, action: int) -> tuple[np.ndarray, np.ndarray]:
+        """Memoised single query; the cached arrays are read-only, so no caller can corrupt them."""
+        key = (state.tobytes(), action)
+        hit = self._memo.get(key)
+        if hit is None:
+            distance, row = self._trees[action].query(state)
+            if len(self._memo) >= MEMO_LIMIT:
+                self._memo.clear()
+            nxt, dist = self._next[action][row][None, :], np.array([distance])
+            nxt.setflags(write=False)
+            dist.setflags(write=False)
+            hit = self._memo[key] = (nxt, dist)
+        return hit
+
     def step(self, states: np.ndarray, actions: np.ndarray, index: np.ndarray) -> StepResult:
+        if len(states) == 1:  # the environment has checked the action already
+            nxt, distance = self._lookup(np.asarray(states[0], dtype=np.float64), int(actions[0]))
+            return StepResult(nxt[:, 0], nxt[:, 1], distance)
         nxt, distance = self.query(states, actions)
         return StepResult(nxt[:, 0], nxt[:, 1], distance)

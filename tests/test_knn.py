@@ -73,6 +73,18 @@ def test_batched_query_equals_single_queries(knn):
         assert single_distance[0] == batched_distance[row]
 
 
+def test_repeated_single_queries_come_from_the_memo_unchanged(knn):
+    state = np.array([0.123, -0.004, 0.3])
+    first, first_distance = knn.query(state, 0)
+    first[0, 0] = 99.0  # a caller writing into its answer must not change later answers
+    again, again_distance = knn.query(state.copy(), 0)
+    tree_distance, row = knn._trees[0].query(state)
+    np.testing.assert_array_equal(again[0], knn._next[0][row])
+    assert again_distance[0] == tree_distance == first_distance[0]
+    other, _ = knn.query(state, 1)  # the action is part of the key
+    np.testing.assert_array_equal(other[0], knn._next[1][knn._trees[1].query(state)[1]])
+
+
 def test_one_action_broadcasts_over_a_batch(knn):
     queries = np.array([[0.1, 0.0, 0.0], [-0.2, 0.01, 0.3]])
     together, _ = knn.query(queries, 1)

@@ -11,8 +11,9 @@ import torch
 from learner.evaluate import evaluate, fixed_starts
 from learner.fit import StackedMLP
 from learner.network import ARCHITECTURES, init_weights, q_values_numpy
-from learner.nfq import (VALUE_TRANSFORMS, NFQSettings, PatternSet, compute_targets, from_network, to_network,
+from learner.nfq import (VALUE_TRANSFORMS, NFQSettings, compute_targets, from_network, to_network,
                          train, train_lanes)
+from learner.patterns import PatternSet
 from learner.rollout import run_episodes
 from learner.schedules import epsilon
 from protocol.task import TaskSettings
@@ -84,6 +85,33 @@ def test_pattern_set_grows_and_keeps_its_rows():
     assert list(patterns.transitions) == [8, 0] and list(patterns.hints) == [0, 2]
 
 
+def test_pattern_set_merges_repeated_rows_into_counts():
+    rng = np.random.default_rng(3)
+    inputs, next_states = rng.uniform(-1, 1, (4, 4)), rng.uniform(-1, 1, (4, 3))
+    costs, bootstrap = np.full(4, 0.001), np.ones(4)
+    merged, full = PatternSet(lanes=1, capacity=2), PatternSet(lanes=1, capacity=2)
+    order = [0, 1, 0, 2, 0, 1, 3]
+    merged.append(0, inputs[order], next_states[order], costs[order], bootstrap[order])
+    # the same input with another next state (another pending command) is a distinct row
+    other = next_states[[1]] + 0.25
+    merged.append(0, inputs[[1]], other, costs[[1]], bootstrap[[1]])
+    for index in order:
+        full.append(0, inputs[[index]], next_states[[index]], costs[[index]], bootstrap[[index]])
+    full.append(0, inputs[[1]], other, costs[[1]], bootstrap[[1]])
+    assert merged.rows[0] == 5 and full.rows[0] == 5 and merged.transitions[0] == 8
+    x, nxt, _, _, weight = merged.view()
+    np.testing.assert_allclose(weight[0].numpy(), [3 / 8, 2 / 8, 1 / 8, 1 / 8, 1 / 8], rtol=1e-6)
+    np.testing.assert_allclose(nxt[0, :, 4].numpy(), other[0], rtol=1e-6)
+    # the weighted loss over distinct rows equals the plain mean over every transition
+    net = StackedMLP(init_weights(ARCHITECTURES[61], np.random.default_rng(4), lanes=1))
+    target = torch.rand(1, 5)
+    loss, grad = net.loss_and_gradients(x, target, weight)
+    rows = torch.as_tensor([0, 1, 0, 2, 0, 1, 3, 4])
+    expanded_loss, expanded_grad = net.loss_and_gradients(x[..., rows], target[:, rows], torch.full((1, 8), 1 / 8))
+    torch.testing.assert_close(loss, expanded_loss)
+    torch.testing.assert_close(grad, expanded_grad)
+
+
 def test_targets_bootstrap_on_the_best_next_action():
     layers = init_weights(ARCHITECTURES[61], np.random.default_rng(1), lanes=2)
     net = StackedMLP(layers)
@@ -129,6 +157,24 @@ def test_targets_are_computed_in_cost_space(transform):
     torch.testing.assert_close(targets, expected)
 
 
+def test_action_gap_raises_only_the_worse_actions_target():
+    net = StackedMLP(init_weights(ARCHITECTURES[61], np.random.default_rng(5), lanes=1))
+    rng = np.random.default_rng(6)
+    next_states = torch.tensor(rng.uniform(-0.5, 0.5, (1, 3, 8)), dtype=torch.float32)
+    inputs = torch.tensor(np.vstack([rng.uniform(-0.5, 0.5, (3, 8)), [[0, 1, 0, 1, 0, 1, 0, 1]]]), dtype=torch.float32)[None]
+    costs = torch.full((1, 8), 0.001)
+    bootstrap = torch.tensor([[1, 1, 1, 1, 1, 1, 0, 0]], dtype=torch.float32)
+    gamma = torch.tensor([1.0])
+    plain = compute_targets(net, next_states, costs, bootstrap, gamma)
+    widened = compute_targets(net, next_states, costs, bootstrap, gamma, inputs=inputs, action_gap=0.5)
+    q = [net.forward(torch.cat([inputs[:, :3], torch.full((1, 1, 8), float(a))], dim=1)) for a in (0, 1)]
+    own = torch.where(inputs[:, 3] > 0.5, q[1], q[0])
+    gap = own - torch.minimum(q[0], q[1])
+    torch.testing.assert_close(widened, plain + 0.5 * gap * bootstrap)
+    assert (gap[bootstrap > 0] > 0).any() and (gap == 0).any()  # some rows hold the better action
+    torch.testing.assert_close(widened[:, 6:], plain[:, 6:])    # terminal rows: unchanged
+
+
 # --- whole runs -------------------------------------------------------------------------------------
 
 SMALL = NFQSettings(episodes=6, parameters=39, exploration="linear", starts="uniform", max_epochs=30,
@@ -163,7 +209,21 @@ def test_the_log_follows_the_run(knn):
     assert shapes == [((4, 4), (4,)), ((4, 3), (3,)), ((3, 1), (1,))]
 
 
-@pytest.mark.parametrize("changes", [{"parameters": 61}, {"episodes": 7}, {"value_transform": "sqrt"}, {"tolerance": 0.0}])
+def test_resets_stop_after_reset_until_and_iterations_add_fits(knn):
+    once = train(SMALL.replace(seed=2, reset_until=0.5), knn)
+    assert [e.reset for e in once.log] == [False, False, True, False, False, False]
+    never = train(SMALL.replace(seed=2, reset_until=0.4), knn)
+    assert not any(e.reset for e in never.log)
+    twice = train(SMALL.replace(seed=2, iterations=2, tolerance=0.0, reset_every=0), knn)
+    assert all(e.epochs == 2 * SMALL.max_epochs for e in twice.log)  # two full fits per episode
+    with pytest.raises(ValueError, match="iterations"):
+        SMALL.replace(iterations=0)
+    with pytest.raises(ValueError, match="action_gap"):
+        SMALL.replace(action_gap=1.0)
+
+
+@pytest.mark.parametrize("changes", [{"parameters": 61}, {"episodes": 7}, {"value_transform": "sqrt"}, {"tolerance": 0.0},
+                                     {"iterations": 2}, {"action_gap": 0.5}])
 def test_lanes_trained_together_must_share_their_shape(knn, changes):
     with pytest.raises(ValueError, match=f"'{next(iter(changes))}' differs"):
         train_lanes([SMALL, SMALL.replace(**changes)], knn)

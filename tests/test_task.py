@@ -147,3 +147,24 @@ def test_replace_rejects_unknown_fields():
 def test_invalid_settings_are_refused(changes, field):
     with pytest.raises(ValueError, match=field):
         TaskSettings(**changes)
+
+
+def test_single_wheel_forms_equal_the_array_forms():
+    from protocol.task import classify, classify_one, ramp_one
+    rng = np.random.default_rng(5)
+    grid = np.round(np.arange(-10, 11) * 0.1, 12)
+    voltages = np.concatenate([grid, rng.uniform(-1.2, 1.2, 50), [1.0, -1.0, 0.95, -0.05]])
+    for task in (TASK, TASK.replace(voltage_step=0.25, max_voltage=0.5)):
+        for voltage in voltages:
+            for action in (ACTION_DOWN, ACTION_UP):
+                expected = ramp(voltage, action, task)
+                got = ramp_one(float(voltage), action, task)
+                assert got == expected and np.signbit(got) == np.signbit(expected), (voltage, action)
+    edges = [0.0, 0.05, -0.05, 0.7, -0.7, 0.01, -0.01, 0.04, -0.04]
+    pos = np.concatenate([edges, rng.uniform(-0.8, 0.8, 200)])
+    vel = np.concatenate([edges[::-1], rng.uniform(-0.05, 0.05, 200)])
+    volt = np.concatenate([np.zeros(len(edges)), rng.choice(grid, 200)])
+    for task in (TASK, TASK.replace(target=0.3)):
+        costs, forbidden, goal = classify(pos, vel, volt, task)
+        for i in range(len(pos)):
+            assert classify_one(float(pos[i]), float(vel[i]), float(volt[i]), task) == (costs[i], forbidden[i], goal[i])

@@ -1,0 +1,86 @@
+"""NFQ's growing batch: every lane's transitions and hint rows, with repeated rows merged.
+
+A deterministic simulator (the 1-NN model) sends the wheel through the same recorded states
+again and again: at the end of a 300-episode run almost half of the transitions repeat one
+seen before, with the same input, next state, cost and terminal flag. Such a row enters the
+fit once, weighted by how often it occurred, so the loss, its gradient and the targets are
+exactly those of the full batch while an epoch touches only the distinct rows.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+
+class PatternSet:
+    """Each lane's pattern set, feature-major, padded to a common length; duplicates carry a count."""
+
+    def __init__(self, lanes: int, capacity: int):
+        self.capacity = capacity
+        self.inputs = torch.zeros(lanes, 4, capacity)      # pos, vel, voltage, action
+        self.next_states = torch.zeros(lanes, 3, capacity)
+        self.costs = torch.zeros(lanes, capacity)
+        self.bootstrap = torch.zeros(lanes, capacity)      # 0 on terminal and hint rows
+        self.counts = torch.zeros(lanes, capacity)         # how often each distinct row occurred
+        self.rows = np.zeros(lanes, dtype=np.int64)
+        """Distinct rows per lane (the length the fit runs over)."""
+        self.transitions = np.zeros(lanes, dtype=np.int64)
+        """Transitions collected per lane, repeats included."""
+        self.hints = np.zeros(lanes, dtype=np.int64)
+        self._seen: list[dict[bytes, int]] = [{} for _ in range(lanes)]
+
+    def _grow(self, needed: int) -> None:
+        if needed <= self.capacity:
+            return
+        new = max(needed, int(self.capacity * 1.5))
+        for name in ("inputs", "next_states", "costs", "bootstrap", "counts"):
+            old = getattr(self, name)
+            grown = torch.zeros(old.shape[:-1] + (new,))
+            grown[..., :self.capacity] = old
+            setattr(self, name, grown)
+        self.capacity = new
+
+    def append(self, lane: int, inputs: np.ndarray, next_states: np.ndarray, costs: np.ndarray,
+               bootstrap: np.ndarray, hint: bool = False) -> None:
+        """Add rows to one lane; a row equal (in float32, as stored) to an earlier one raises its count."""
+        rows = np.concatenate([inputs, next_states, costs[:, None], bootstrap[:, None]], axis=1).astype(np.float32)
+        seen = self._seen[lane]
+        fresh: list[int] = []
+        repeats: list[int] = []
+        for i, key in enumerate(map(bytes, rows)):
+            row = seen.get(key)
+            if row is None:
+                seen[key] = int(self.rows[lane]) + len(fresh)
+                fresh.append(i)
+            else:
+                repeats.append(row)
+        if fresh:
+            start = int(self.rows[lane])
+            self._grow(start + len(fresh))
+            new = torch.from_numpy(np.ascontiguousarray(rows[fresh].T))
+            span = slice(start, start + len(fresh))
+            self.inputs[lane, :, span] = new[0:4]
+            self.next_states[lane, :, span] = new[4:7]
+            self.costs[lane, span] = new[7]
+            self.bootstrap[lane, span] = new[8]
+            self.counts[lane, span] = 1.0
+            self.rows[lane] += len(fresh)
+        if repeats:  # after the fresh rows are written: a repeat may be of a row new in this call
+            self.counts[lane].index_add_(0, torch.as_tensor(repeats), torch.ones(len(repeats)))
+        if hint:
+            self.hints[lane] += len(rows)
+        else:
+            self.transitions[lane] += len(rows)
+
+    def view(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(inputs, next_states, costs, bootstrap, row_weight) trimmed to the longest lane.
+
+        ``row_weight`` is count / (rows collected, repeats included): each lane's loss is the
+        mean squared error over its whole pattern set; padding weighs 0.
+        """
+        used = int(self.rows.max())
+        counts = self.counts[:, :used]
+        weight = counts / counts.sum(dim=1, keepdim=True).clamp_min(1.0)
+        return (self.inputs[..., :used], self.next_states[..., :used], self.costs[:, :used],
+                self.bootstrap[:, :used], weight)

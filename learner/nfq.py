@@ -5,6 +5,8 @@ One episode per lane, then one NFQ iteration per lane:
 1. act for an episode: greedy on the current Q network, epsilon-random by the schedule;
 2. add its transitions to the lane's pattern set (growing batch), and hint-to-goal rows
    (random goal states, any action, target 0) up to ``hint_percent`` of the transitions;
+   a row that repeats an earlier one exactly is kept once with a count (``learner.patterns``:
+   the same loss over fewer rows);
 3. targets ``c + gamma * min_b Q(s', b)`` for both actions in one pass, just ``c`` where s'
    is forbidden (terminal), 0 for hint rows;
 4. every ``reset_every`` episodes, re-initialise the network and Rprop state (the targets
@@ -25,6 +27,9 @@ fitting changes):
 - Rprop stops when the loss improves by less than 0.01 % over 10 epochs (after 20), and a
   fit right after a reset may run to 300 epochs;
 - no reset after the last episode (it would hand back a network fitted once).
+
+Off by default, for experiments (measured in the README; none raised greedy success):
+``iterations`` NFQ iterations per episode, ``action_gap`` (advantage learning), ``reset_until``.
 
 A lane is one seed of one configuration; lanes that share the network size train together in
 one batched network pass (see ``learner.fit``).

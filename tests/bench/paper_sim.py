@@ -1,6 +1,6 @@
 """The paper's 300-episode best-settings run in the 1-NN simulator built from all shared sessions.
 
-    python tests/bench/paper_sim.py [--episodes N] [--seed S] [--faithful] [--data DIR]
+    python tests/bench/paper_sim.py [--episodes N] [--seed S | --seeds S ...] [--faithful] [--authors DIR] [--data DIR]
 
 Prints progress, then one JSON object as the last line: episodes, wall_s, train_successes,
 greedy_success_rate (100 fixed starts), mean_steps_to_goal, transitions, seed, epochs, and the
@@ -22,8 +22,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
+import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from learner import fused  # noqa: E402
 from learner.commands import summarize  # noqa: E402
 from learner.nfq import NFQSettings, train  # noqa: E402
 from protocol.golfcart import DEFAULT_DATA_DIR  # noqa: E402
@@ -46,10 +48,27 @@ def run_authors(directory: Path, data: str, episodes: int, seed: int) -> dict:
     return json.loads(completed.stdout.strip().splitlines()[-1])
 
 
+def mean_report(reports: list[dict]) -> dict:
+    """Means of the numeric fields over seeds (a single seed's report is returned as it is)."""
+    if len(reports) == 1:
+        return dict(reports[0])
+    keys = [k for k, v in reports[0].items() if isinstance(v, (int, float)) and not isinstance(v, bool) and k != "seed"]
+    merged = {}
+    for k in keys:
+        values = np.array([r[k] for r in reports], dtype=np.float64)
+        finite = values[np.isfinite(values)]  # steps to goal is NaN for a seed that never succeeded
+        merged[k] = round(float(finite.mean()), 4) if finite.size else None
+    merged["seeds"] = [r["seed"] for r in reports]
+    merged["per_seed"] = reports
+    return merged
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--episodes", type=int, default=300)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seeds", type=int, nargs="+", default=None,
+                        help="several seeds, each learner run per seed in turn; figures are means (overrides --seed)")
     parser.add_argument("--data", default=str(DEFAULT_DATA_DIR))
     parser.add_argument("--faithful", action="store_true", help="also time the fixed 150-epoch schedule")
     parser.add_argument("--threads", type=int, default=1)
@@ -60,21 +79,29 @@ def main() -> int:
         print(json.dumps({"skipped": f"no golf-cart data at {args.data}"}))
         return 0
     torch.set_num_threads(args.threads)
+    kernel = fused.kernel()  # built (once per machine, ~7 s) before any clock starts
     task = TaskSettings()
     dynamics = KnnDynamics.from_files(args.data)
-    fast = NFQSettings(episodes=args.episodes, seed=args.seed)
-    report = run(fast, dynamics, task)
-    print(f"fast: {report}", file=sys.stderr)
+    seeds = args.seeds or [args.seed]
+    runs: dict[str, list[dict]] = {"fast": [], "faithful": [], "authors": []}
+    for seed in seeds:  # per seed, every learner in turn: load drift on the machine hits all alike
+        runs["fast"].append(run(NFQSettings(episodes=args.episodes, seed=seed), dynamics, task))
+        print(f"fast: {runs['fast'][-1]}", file=sys.stderr)
+        if args.faithful:
+            runs["faithful"].append(run(NFQSettings.faithful(episodes=args.episodes, seed=seed), dynamics, task))
+            print(f"faithful: {runs['faithful'][-1]}", file=sys.stderr)
+        if args.authors:
+            runs["authors"].append(run_authors(Path(args.authors), args.data, args.episodes, seed))
+            print(f"authors: {runs['authors'][-1]}", file=sys.stderr)
+    report = mean_report(runs["fast"])
     if args.faithful:
-        faithful = run(NFQSettings.faithful(episodes=args.episodes, seed=args.seed), dynamics, task)
-        print(f"faithful: {faithful}", file=sys.stderr)
-        report["faithful"] = faithful
-        report["faithful_over_fast_wall"] = round(faithful["wall_s"] / report["wall_s"], 2)
+        report["faithful"] = mean_report(runs["faithful"])
+        report["faithful_over_fast_wall"] = round(report["faithful"]["wall_s"] / report["wall_s"], 2)
     if args.authors:
-        report["authors"] = run_authors(Path(args.authors), args.data, args.episodes, args.seed)
-        for key in ("wall_s",):
-            report[f"authors_over_fast_{key}"] = round(report["authors"][key] / report["wall_s"], 2)
+        report["authors"] = mean_report(runs["authors"])
+        report["authors_over_fast_wall_s"] = round(report["authors"]["wall_s"] / report["wall_s"], 2)
     report["threads"] = args.threads
+    report["fit_kernel"] = "fused C" if kernel is not None else "torch"
     print(json.dumps(report))
     return 0
 

@@ -19,7 +19,6 @@ from protocol.golfcart import Transitions, load_transitions
 from protocol.task import N_ACTIONS
 from simulator.dynamics import Dynamics, StepResult
 
-
 MEMO_LIMIT = 200_000
 """Cached single-wheel queries at most (about 80 MB); the cache starts over beyond it."""
 

@@ -8,6 +8,7 @@ import torch
 
 from learner.fit import RpropSettings, StackedMLP, StackedRprop, fit
 from learner.network import ARCHITECTURES, init_weights
+from tests.autograd_reference import autograd_reference
 
 torch.set_num_threads(1)
 
@@ -32,27 +33,13 @@ def flat(values: torch.Tensor | list[torch.Tensor]) -> torch.Tensor:
     return values if isinstance(values, torch.Tensor) else torch.cat([v.flatten(1) for v in values], dim=1)
 
 
-def autograd_loss_and_gradients(layers, x, target, row_weight):
-    """The same loss through torch autograd, as the reference for the hand-written backward pass."""
-    params = []
-    for w, b in layers:
-        params.append(torch.tensor(np.swapaxes(w, 1, 2), dtype=torch.float64, requires_grad=True))
-        params.append(torch.tensor(np.swapaxes(b, 1, 2), dtype=torch.float64, requires_grad=True))
-    h = x.double()
-    for weight, bias in zip(params[::2], params[1::2]):
-        h = torch.sigmoid(bias + weight @ h)
-    loss = (row_weight.double() * (h[:, 0, :] - target.double()) ** 2).sum(dim=1)
-    loss.sum().backward()  # lanes do not share parameters, so one backward gives every lane's gradient
-    return loss.detach(), [p.grad for p in params]
-
-
 @pytest.mark.parametrize("parameters", sorted(ARCHITECTURES))
 def test_hand_written_gradients_match_autograd(parameters):
     layers = init_weights(ARCHITECTURES[parameters], np.random.default_rng(parameters), lanes=3)
     layers = [(w * 3, b * 3) for w, b in layers]  # away from the sigmoids' linear middle
     x, target, row_weight = regression_problem(3, [40, 25, 33], seed=parameters)
     loss, grads = StackedMLP(layers).loss_and_gradients(x, target, row_weight)
-    expected_loss, expected_grads = autograd_loss_and_gradients(layers, x, target, row_weight)
+    _, expected_loss, expected_grads = autograd_reference(layers, x, target, row_weight)
     np.testing.assert_allclose(loss.numpy(), expected_loss.numpy(), rtol=1e-5)
     got, expected = flat(grads), flat(expected_grads)
     assert got.shape == (3, parameters)

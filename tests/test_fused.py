@@ -12,6 +12,7 @@ import torch
 from learner import fused
 from learner.fit import RpropSettings, StackedMLP, StackedRprop
 from learner.network import ARCHITECTURES, init_weights
+from tests.autograd_reference import autograd_reference
 
 torch.set_num_threads(1)
 SIZES = sorted(ARCHITECTURES)
@@ -53,17 +54,8 @@ def problem(parameters: int | tuple[int, ...], rows: list[int], seed: int, width
 
 def reference(layers, x, target, row_weight):
     """Outputs, loss and flat gradient through float64 autograd."""
-    params = []
-    for w, b in layers:
-        params.append(torch.tensor(np.swapaxes(w, 1, 2), dtype=torch.float64, requires_grad=True))
-        params.append(torch.tensor(np.swapaxes(b, 1, 2), dtype=torch.float64, requires_grad=True))
-    h = x.double()
-    for weight, bias in zip(params[::2], params[1::2]):
-        h = torch.sigmoid(bias + weight @ h)
-    out = h[:, 0, :]
-    loss = (row_weight.double() * (out - target.double()) ** 2).sum(dim=1)
-    loss.sum().backward()
-    return out.detach(), loss.detach(), torch.cat([p.grad.flatten(1) for p in params], dim=1)
+    out, loss, grads = autograd_reference(layers, x, target, row_weight)
+    return out, loss, torch.cat([g.flatten(1) for g in grads], dim=1)
 
 
 def assert_matches(loss, grad, expected_loss, expected_grad, rtol=2e-5):

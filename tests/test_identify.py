@@ -81,7 +81,8 @@ def test_identify_selects_the_effects_a_known_plant_has():
     assert not params.enabled("dead_zone")
     assert params.enabled("quantization")
     trials = [entry["trial"] for entry in params.notes["selection"]]
-    assert trials == ["all", "-spring_load", "-dead_zone", "latency.steps=1"]
+    assert trials == ["all", "-spring_load", "-dead_zone", "-spring_load.windup", "latency.steps=1"]
+    assert params.value("spring_load", "windup_stiffness") == 0.0  # the known plant has no tyre wind-up
 
 
 @needs_data
@@ -101,7 +102,7 @@ def test_shipped_parameters_beat_the_baselines_on_held_out_sessions():
     nearest = evaluate(lambda r, s, h: knn_rollout(knn, episodes, r, s, h), episodes, max_starts=None)
     for key in ("one_step_rmse", "rollout_10", "rollout_25", "rollout_50"):
         assert physics[key] < nearest[key], key
-        assert physics[key] < linear[key], key  # one step: 0.00192 vs 0.00195 rev/step, a thin margin
+        assert physics[key] < linear[key], key  # one step: 0.00163 vs 0.00195 rev/step
     for key in ("rollout_10", "rollout_25", "rollout_50"):
         assert physics[key] < 0.7 * min(linear[key], nearest[key]), key
 

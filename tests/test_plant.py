@@ -84,6 +84,29 @@ def test_spring_load_pulls_toward_centre_with_zero_command():
     assert travel(spring.with_effects(off=["spring_load"]), 0.0, 0.5, start=0.3) == 0.0
 
 
+def test_tyre_windup_springs_the_wheel_back_by_its_slide_free_twist():
+    # Limit 2 rev/s^2 at stiffness 200 /s^2: the contact patch slides after 0.01 rev of twist.
+    windup = bare().with_effects(on=["spring_load"]).with_values(
+        spring_load={"stiffness": 0.0, "cubic": 0.0, "windup_stiffness": 200.0, "windup_limit": 2.0})
+    for params, spring_back in ((windup, 0.01), (windup.with_values(spring_load={"windup_stiffness": 0.0}), 0.0)):
+        plant = Plant(params, seed=0)
+        plant.advance(0.5, 0.5)  # turned about 0.4 rev: the patch slid along behind the wheel
+        peak = plant.position_rev
+        for _ in range(200):  # released: the twist pulls the wheel back to the last grip point
+            plant.advance(0.0, 0.01)
+            peak = max(peak, plant.position_rev)
+        assert peak - plant.position_rev == pytest.approx(spring_back, abs=0.002)
+
+
+def test_parameter_file_without_windup_keys_reads_them_as_off(tmp_path):
+    data = load_params().to_dict()
+    for key in ("windup_stiffness", "windup_limit"):
+        del data["effects"]["spring_load"][key]
+    path = tmp_path / "older.json"
+    path.write_text(json.dumps(data))
+    assert load_params(path).value("spring_load", "windup_stiffness") == 0.0
+
+
 def test_backlash_delays_the_wheel_after_a_reversal():
     slack = bare().with_effects(on=["backlash"]).with_values(backlash={"width": 0.02})
     for params, expect_still in ((slack, True), (bare(), False)):
@@ -224,7 +247,8 @@ def test_plant_and_dynamics_agree_step_by_step(latency, wheels):
 def test_one_wheel_float_path_matches_the_numpy_path(effects):
     params = load_params().with_effects(only=effects).with_values(
         motor={"electrical_time_constant_s": 0.004}, coulomb_friction={"stribeck_speed": 0.5},
-        cogging={"amplitude": 3.0, "cycles_per_rev": 12.0}, thermal_drift={"coefficient": 0.2, "time_constant_s": 0.5})
+        cogging={"amplitude": 3.0, "cycles_per_rev": 12.0}, thermal_drift={"coefficient": 0.2, "time_constant_s": 0.5},
+        spring_load={"windup_stiffness": 400.0, "windup_limit": 5.0})
     co = Coefficients.from_params(params)
     batch, single = WheelState(1), WheelState(1)
     for state in (batch, single):
@@ -232,7 +256,7 @@ def test_one_wheel_float_path_matches_the_numpy_path(effects):
     for command in [0.4, 0.9, 0.9, 0.2, -0.3, -1.0, -0.6, 0.0, 0.0, 0.5, 0.1, -0.1]:
         integrate(batch, np.array([command]), 0.0207, co)
         integrate_one(single, command, 0.0207, co)
-        for name in ("motor_pos", "motor_vel", "wheel_pos", "heat"):
+        for name in ("motor_pos", "motor_vel", "wheel_pos", "heat", "grip"):
             assert getattr(single, name)[0] == pytest.approx(getattr(batch, name)[0], rel=1e-9, abs=1e-12), name
         assert single.stuck[0] == batch.stuck[0]
 

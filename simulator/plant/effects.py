@@ -67,6 +67,10 @@ EFFECTS: dict[str, dict[str, tuple[float, float, float, str]]] = {
         "stiffness": (1.0, 0.0, 1e4, "self-aligning pull toward centre per rev of offset, 1/s^2"),
         "centre": (0.0, -1.0, 1.0, "wheel position the load pulls toward, rev"),
         "cubic": (0.0, 0.0, 1e5, "stiffening pull per rev^3 of offset (steering lock), 1/(s^2 rev^2)"),
+        "windup_stiffness": (0.0, 0.0, 1e5, "tyre twist: pull back toward where the tyres' contact patch last "
+                                            "gripped, per rev of twist, 1/s^2 (0 = none)"),
+        "windup_limit": (0.0, 0.0, 1e3, "twist pull at which the contact patch slides and the grip point "
+                                        "follows the wheel, rev/s^2"),
     },
     "quantization": {
         "counts_per_rev": (11208, 1, 10_000_000, "encoder counts per wheel revolution"),
@@ -82,6 +86,8 @@ EFFECTS: dict[str, dict[str, tuple[float, float, float, str]]] = {
 """Effect name -> parameter name -> (default, lower, upper, meaning)."""
 
 INTEGER_PARAMS = {("latency", "steps"), ("quantization", "counts_per_rev")}
+OPTIONAL_PARAMS = {("spring_load", "windup_stiffness"), ("spring_load", "windup_limit")}
+"""Added after files were first written: a file without them reads them as their defaults (off)."""
 
 
 class ParamsError(ValueError):
@@ -176,6 +182,10 @@ def load_params(path: str | os.PathLike | None = None) -> PlantParams:
         data = json.loads(text)
     except json.JSONDecodeError as error:
         raise ParamsError(f"{path}: not valid JSON ({error})") from error
+    effects = data.get("effects") if isinstance(data, dict) else None
+    for effect, key in OPTIONAL_PARAMS:
+        if isinstance(effects, dict) and isinstance(effects.get(effect), dict):
+            effects[effect].setdefault(key, EFFECTS[effect][key][0])
     _validate(data, str(path))
     return PlantParams(dict(data["motor"]), copy.deepcopy(data["effects"]), dict(data.get("notes", {})))
 

@@ -46,6 +46,19 @@ class Episodes:
     """Sign of the unrecorded move that brought the wheel to its start (0 if unknown)."""
     pad: int
 
+    def grip_track(self, travel: float) -> np.ndarray:
+        """Where the tyres last gripped at each column, for a slide-free twist of ``travel`` rev.
+
+        The recorded positions drag the grip point along (a play operator); before the start the
+        tyres are taken as fully twisted by the approach move.
+        """
+        grips = np.empty_like(self.pos)
+        grip = self.pos[:, 0] - self.approach * travel
+        for column in range(self.pos.shape[1]):
+            grip = np.clip(grip, self.pos[:, column] - travel, self.pos[:, column] + travel)
+            grips[:, column] = grip
+        return grips
+
     def last_direction(self) -> np.ndarray:
         """Sign of the latest recorded motion up to each column (the approach before any): the chain's loaded side."""
         signs = np.sign(self.vel)
@@ -115,6 +128,8 @@ def physics_rollout(params: PlantParams, episodes: Episodes, rows: np.ndarray, s
     state.reset(slice(None), start_pos, 0.5 * co.backlash * direction)
     state.motor_vel = np.where(in_episode, start_vel / co.period, 0.0)
     state.stuck = start_vel == 0
+    if co.windup > 0:
+        state.grip = episodes.grip_track(co.windup_travel)[rows, first]
     period = co.period
     out = np.empty((len(rows), horizon))
     for offset in range(warmup + horizon):
@@ -126,6 +141,9 @@ def physics_rollout(params: PlantParams, episodes: Episodes, rows: np.ndarray, s
             state.wheel_pos += error
             state.motor_pos += error
             state.motor_vel = state.motor_vel + observer_gain * error / period
+            if co.windup > 0:
+                np.clip(state.grip, state.wheel_pos - co.windup_travel, state.wheel_pos + co.windup_travel,
+                        out=state.grip)
             moving = state.motor_vel != 0
             state.stuck = state.stuck & ~moving
         else:

@@ -34,6 +34,8 @@ FIT_RANGES: dict[tuple[str, str], tuple[float, float]] = {
     ("spring_load", "stiffness"): (0.0, 200.0),
     ("spring_load", "centre"): (-0.3, 0.3),  # not fitted by default: see PRIOR_FIXED
     ("spring_load", "cubic"): (0.0, 500.0),
+    ("spring_load", "windup_stiffness"): (0.0, 20000.0),
+    ("spring_load", "windup_limit"): (0.0, 40.0),
     ("thermal_drift", "coefficient"): (0.0, 0.5),
     ("latency", "fraction"): (0.0, 0.99),
     ("observer", "gain"): (0.0, 3.0),
@@ -43,7 +45,7 @@ FIT_RANGES: dict[tuple[str, str], tuple[float, float]] = {
 EFFECT_FIT_PARAMS: dict[str, list[str]] = {
     "dead_zone": ["width"], "coulomb_friction": ["kinetic", "breakaway", "stribeck_speed"], "viscous_friction": ["coefficient"],
     "backlash": ["width"], "latency": ["fraction"], "saturation": ["limit"], "cogging": ["amplitude", "phase"],
-    "spring_load": ["stiffness", "centre", "cubic"], "thermal_drift": ["coefficient"],
+    "spring_load": ["stiffness", "centre", "cubic", "windup_stiffness", "windup_limit"], "thermal_drift": ["coefficient"],
 }
 """Continuous parameters fitted for each enabled effect (latency, cogging frequency and the
 encoder effects are chosen by search or from the data, not by least squares)."""
@@ -52,6 +54,9 @@ PRIOR_FIXED = (("spring_load", "centre"),)
 """Held at their given values unless asked: position 0 is straight ahead, where the tyres'
 self-aligning pull vanishes; a fitted centre follows each session's own drift (sessions' mean
 positions differ by 0.1 rev) and made held-out sessions worse."""
+
+WINDUP = (("spring_load", "windup_stiffness"), ("spring_load", "windup_limit"))
+"""The tyre wind-up inside spring_load: fitted only when its stiffness starts above 0 (0 = left out)."""
 
 SHORT_HORIZONS = (1, 2, 3, 5, 10)
 ONE_STEP_WEIGHT = 3.0
@@ -103,13 +108,15 @@ class Objective:
 
 
 def free_parameters(params: PlantParams, fit_observer: bool = True) -> list[tuple[str, str]]:
-    """The (group, key) pairs least squares adjusts for the enabled effects."""
+    """The (group, key) pairs least squares adjusts for the enabled effects (and motor coil lag / tyre
+    wind-up when they start above 0)."""
     names = [("motor", "speed_per_volt"), ("motor", "time_constant_s")]
+    windup_on = params.value("spring_load", "windup_stiffness") > 0
     if params.motor["electrical_time_constant_s"] > 0:
         names.append(("motor", "electrical_time_constant_s"))
     for effect, keys in EFFECT_FIT_PARAMS.items():
         if params.enabled(effect):
-            names.extend((effect, key) for key in keys)
+            names.extend((effect, key) for key in keys if (effect, key) not in WINDUP or windup_on)
     if fit_observer:
         names.append(("observer", "gain"))
     return names

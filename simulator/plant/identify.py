@@ -12,6 +12,8 @@ Procedure (all on the files given; nothing else is read):
    is switched off and everything refitted; it stays only when the validation error without it
    is at least ``min_gain`` (relative) worse. (Effects interact - friction and load trade off -
    so judging each against the others all present finds what forward selection misses.)
+   The tyre wind-up inside ``spring_load`` (a twist toward where the contact patch last
+   gripped, released when the patch slides) is then judged on its own by the same rule.
 4. An extra whole step (or two) of ``latency`` is tried last, kept on the same rule.
 5. The chosen effects are fitted once more on every episode (from two starting points, the
    lower training cost wins), and the result is written as a parameter file whose ``notes``
@@ -48,14 +50,15 @@ STARTING_VALUES = {
     # Where earlier fits to the shared training sessions settled: a start in the right basin
     # saves iterations (the fit still moves every value; see the notes of the shipped file).
     "motor": {"speed_per_volt": 4.0, "time_constant_s": 0.1},
-    "dead_zone": {"width": 0.1}, "coulomb_friction": {"kinetic": 8.5, "breakaway": 17.5, "stribeck_speed": 0.5},
-    "spring_load": {"stiffness": 3.0, "centre": 0.0, "cubic": 40.0}, "backlash": {"width": 0.01},
+    "dead_zone": {"width": 0.1}, "coulomb_friction": {"kinetic": 5.0, "breakaway": 15.0, "stribeck_speed": 0.5},
+    "spring_load": {"stiffness": 3.0, "centre": 0.0, "cubic": 40.0, "windup_stiffness": 300.0, "windup_limit": 6.0},
+    "backlash": {"width": 0.01},
     "saturation": {"limit": 0.75}, "viscous_friction": {"coefficient": 1.0},
     "cogging": {"amplitude": 1.0, "phase": 0.0}, "thermal_drift": {"coefficient": 0.05},
 }
 
 
-SECOND_FRICTION_START = {"kinetic": 10.0, "breakaway": 14.0, "stribeck_speed": 0.05}
+SECOND_FRICTION_START = {"kinetic": 5.0, "breakaway": 10.0, "stribeck_speed": 0.05}
 """A narrow-Stribeck start for the final fit: friction falling to kinetic soon after breakaway."""
 
 
@@ -107,18 +110,26 @@ def identify(transitions: Transitions, candidates: tuple[str, ...] = CANDIDATES,
     best_score = score(best)
     log(f"identify: all candidates on ({', '.join(candidates) or 'none'}): validation error {best_score:.4g}")
     selection = [{"trial": "all", "validation_error": best_score}]
-    # Backward elimination: an effect goes when the refit without it is not min_gain worse.
-    for effect in candidates:
-        trial = best.params.with_effects(off=[effect])
-        result = fit(trial, fit_objective, best.observer_gain, max_evaluations)
+    def drop_if_unneeded(trial_params, label: str, trial: str) -> None:
+        """Refit without something; it goes when the refit is not min_gain worse on validation."""
+        nonlocal best, best_score
+        result = fit(trial_params, fit_objective, best.observer_gain, max_evaluations)
         value = score(result)
         loss = value / best_score - 1.0
         kept = loss >= min_gain
-        log(f"identify: - {effect:<17} validation error {value:.4g} ({100 * loss:+.1f}% without it): "
+        log(f"identify: - {label:<17} validation error {value:.4g} ({100 * loss:+.1f}% without it): "
             f"{'kept' if kept else 'dropped'}")
-        selection.append({"trial": f"-{effect}", "validation_error": value, "relative_loss": loss, "kept": kept})
+        selection.append({"trial": trial, "validation_error": value, "relative_loss": loss, "kept": kept})
         if not kept:
             best, best_score = result, value
+
+    # Backward elimination, one effect at a time.
+    for effect in candidates:
+        drop_if_unneeded(best.params.with_effects(off=[effect]), effect, f"-{effect}")
+    # The tyre wind-up inside spring_load is judged on its own, by the same rule.
+    if best.params.enabled("spring_load") and best.params.value("spring_load", "windup_stiffness") > 0:
+        drop_if_unneeded(best.params.with_values(spring_load={"windup_stiffness": 0.0, "windup_limit": 0.0}),
+                         "spring_load wind-up", "-spring_load.windup")
     # Whole-step latency last: whether an extra step of delay fits better once the effects are in.
     for steps in latencies:
         if steps == 0:

@@ -6,16 +6,20 @@ State of each wheel (arrays of length n):
 * ``wheel_pos``: the wheel and its encoder, which follow the motor through the chain slack
   (``backlash``): the wheel moves only once the motor has taken up the slack;
 * ``stuck``: held by stiction (``coulomb_friction``) until the drive exceeds the breakaway;
-* ``heat``: low-passed squared coil current, which sags the motor gain (``thermal_drift``).
+* ``heat``: low-passed squared coil current, which sags the motor gain (``thermal_drift``);
+* ``grip``: where the tyres' contact patch last gripped the ground (``spring_load`` wind-up):
+  the twisted tyre pulls the wheel back toward it, and the grip point is dragged along once
+  the pull exceeds ``windup_limit`` (the patch slides).
 
 Equation of motion on the motor side (accelerations in rev/s^2), with u the effective
 command after ``saturation`` and ``dead_zone``::
 
-    dw/dt = (K g u - w) / tau - b w - c sign(w) - k (wheel - centre) - a sin(2 pi f motor + phase)
+    dw/dt = (K g u - w) / tau - b w - c sign(w) - k (wheel - centre) - k_w (wheel - grip)
+            - a sin(2 pi f motor + phase)
 
 K speed_per_volt, tau time_constant_s, g = 1 - thermal coefficient * heat, b viscous, c kinetic
-Coulomb, k spring_load, a/f cogging. Each sub-step (<= 1 ms) integrates the linear part
-exactly (exponential), so no time constant makes it unstable.
+Coulomb, k spring_load (plus its cubic term), k_w its tyre wind-up, a/f cogging. Each sub-step
+(<= 1 ms) integrates the linear part exactly (exponential), so no time constant makes it unstable.
 """
 
 from __future__ import annotations
@@ -53,6 +57,9 @@ class Coefficients:
     spring: float
     spring_cubic: float
     centre: float
+    windup: float
+    windup_travel: float
+    """Twist at which the contact patch slides (windup_limit / windup_stiffness), rev."""
     quantize: bool
     counts_per_rev: int
     noise_counts: float
@@ -83,6 +90,9 @@ class Coefficients:
             spring=v("spring_load", "stiffness") if on("spring_load") else 0.0,
             spring_cubic=v("spring_load", "cubic") if on("spring_load") else 0.0,
             centre=v("spring_load", "centre"),
+            windup=v("spring_load", "windup_stiffness") if on("spring_load") else 0.0,
+            windup_travel=(v("spring_load", "windup_limit") / v("spring_load", "windup_stiffness")
+                           if on("spring_load") and v("spring_load", "windup_stiffness") > 0 else 0.0),
             quantize=on("quantization"), counts_per_rev=int(v("quantization", "counts_per_rev")),
             noise_counts=v("sensor_noise", "std_counts") if on("sensor_noise") else 0.0,
             thermal=v("thermal_drift", "coefficient") if on("thermal_drift") else 0.0,
@@ -100,6 +110,8 @@ class Coefficients:
 class WheelState:
     """Hidden continuous state of n wheels (see the module docstring)."""
 
+    FIELDS = ("motor_pos", "motor_vel", "wheel_pos", "stuck", "heat", "coil", "grip")
+
     def __init__(self, n: int):
         self.motor_pos = np.zeros(n)
         self.motor_vel = np.zeros(n)
@@ -107,10 +119,12 @@ class WheelState:
         self.stuck = np.ones(n, dtype=bool)
         self.heat = np.zeros(n)
         self.coil = np.zeros(n)
+        self.grip = np.zeros(n)
 
     def reset(self, index: np.ndarray | slice, pos: np.ndarray, gap: np.ndarray | float = 0.0) -> None:
-        """At rest at wheel position ``pos``, the motor ``gap`` rev ahead within the slack."""
+        """At rest at wheel position ``pos``, the motor ``gap`` rev ahead within the slack, the tyres untwisted."""
         self.wheel_pos[index] = pos
+        self.grip[index] = pos
         self.motor_pos[index] = pos + gap
         self.motor_vel[index] = 0.0
         self.stuck[index] = True
@@ -119,12 +133,12 @@ class WheelState:
 
     def take(self, index: np.ndarray) -> "WheelState":
         part = WheelState(0)
-        for name in ("motor_pos", "motor_vel", "wheel_pos", "stuck", "heat", "coil"):
+        for name in self.FIELDS:
             setattr(part, name, getattr(self, name)[index].copy())
         return part
 
     def put(self, index: np.ndarray, part: "WheelState") -> None:
-        for name in ("motor_pos", "motor_vel", "wheel_pos", "stuck", "heat", "coil"):
+        for name in self.FIELDS:
             getattr(self, name)[index] = getattr(part, name)
 
 
@@ -169,6 +183,8 @@ def integrate(state: WheelState, command: np.ndarray, duration: float, co: Coeff
         if co.spring > 0 or co.spring_cubic > 0:
             offset = state.wheel_pos - co.centre
             drive = drive - (co.spring + co.spring_cubic * offset * offset) * offset
+        if co.windup > 0:
+            drive = drive - co.windup * (state.wheel_pos - state.grip)
         if half_slack > 0:
             x_before, w_before = x.copy(), w
         if co.stiction:
@@ -182,6 +198,9 @@ def integrate(state: WheelState, command: np.ndarray, duration: float, co: Coeff
             np.clip(state.wheel_pos, x - half_slack, x + half_slack, out=state.wheel_pos)
         else:
             state.wheel_pos[:] = x
+        if co.windup > 0:  # the contact patch slides once the twist exceeds its limit
+            np.clip(state.grip, state.wheel_pos - co.windup_travel, state.wheel_pos + co.windup_travel,
+                    out=state.grip)
     state.motor_vel = w
     state.motor_pos = x
     if co.tau_coil == 0:

@@ -146,6 +146,7 @@ class PlantDynamics(Dynamics):
         shift = states[:, 0] + self._remainder[index] - part.wheel_pos
         part.wheel_pos += shift
         part.motor_pos += shift
+        part.grip += shift
         advance = integrate_one if len(index) == 1 else integrate  # floats beat numpy for one wheel
         if self._co.latency_fraction > 0:
             advance(part, earlier, self._co.latency_fraction * self._co.period, self._co)

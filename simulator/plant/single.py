@@ -39,6 +39,7 @@ def integrate_one(state: WheelState, command: float, duration: float, co: Coeffi
     coil_decay = math.exp(-dt / co.tau_coil) if co.tau_coil > 0 else 0.0
     x, w, p = float(state.motor_pos[0]), float(state.motor_vel[0]), float(state.wheel_pos[0])
     stuck, heat, coil = bool(state.stuck[0]), float(state.heat[0]), float(state.coil[0])
+    grip = float(state.grip[0])
     for _ in range(steps):
         if co.tau_coil > 0:
             coil = command_now + (coil - command_now) * coil_decay
@@ -55,6 +56,8 @@ def integrate_one(state: WheelState, command: float, duration: float, co: Coeffi
         if co.spring > 0 or co.spring_cubic > 0:
             offset = p - co.centre
             drive = drive - (co.spring + co.spring_cubic * offset * offset) * offset
+        if co.windup > 0:
+            drive = drive - co.windup * (p - grip)
         x_before, w_before = x, w
         if co.stiction:
             x, w, stuck = _coulomb_one(x, w, stuck, drive, damping, decay, lag, dt, co)
@@ -73,8 +76,10 @@ def integrate_one(state: WheelState, command: float, duration: float, co: Coeffi
             p = min(max(p, x - half_slack), x + half_slack)
         else:
             p = x
+        if co.windup > 0:
+            grip = min(max(grip, p - co.windup_travel), p + co.windup_travel)
     state.motor_pos[0], state.motor_vel[0], state.wheel_pos[0] = x, w, p
-    state.stuck[0], state.heat[0] = stuck, heat
+    state.stuck[0], state.heat[0], state.grip[0] = stuck, heat, grip
     state.coil[0] = coil if co.tau_coil > 0 else command_now
 
 

@@ -88,18 +88,24 @@ def main(argv: list[str] | None = None) -> int:
     base = evaluate(physics(params), episodes, max_starts=args.ablation_starts)
     ablation = {}
     print("\nablation (held-out, that effect switched off, no refit; change vs all identified effects on):")
-    print(f"{'effect':<18}{'value':<48}" + "".join(f"{k:>15}" for k in keys))
+    print(f"{'effect':<20}{'value':<48}" + "".join(f"{k:>15}" for k in keys))
     for effect in params.enabled_effects:
         values = {k: v for k, v in params.effects[effect].items() if k != "enabled"}
         described = ", ".join(f"{k}={v:.4g}" for k, v in values.items())
         if effect in ROUTINE_EFFECTS:
-            print(f"{effect:<18}{described:<48}  (encoder reading only: no effect on true-position rollouts)")
+            print(f"{effect:<20}{described:<48}  (encoder reading only: no effect on true-position rollouts)")
             continue
-        off = evaluate(physics(params.with_effects(off=[effect])), episodes, max_starts=args.ablation_starts)
-        change = {k: (off[k] - base[k]) / base[k] for k in keys}
-        ablation[effect] = {"values": values, **{f"{k}_off": off[k] for k in keys},
-                            **{f"{k}_worsening": change[k] for k in keys}}
-        print(f"{effect:<18}{described:<48}" + "".join(f"{100 * change[k]:>14.1f}%" for k in keys))
+        trials = [(effect, described, params.with_effects(off=[effect]))]
+        if effect == "spring_load" and params.value(effect, "windup_stiffness") > 0:
+            # The tyre wind-up on its own: the rest of the load (centring pull, lock) stays on.
+            trials.append(("spring_load.windup", "windup_stiffness=0 (centring pull kept)",
+                           params.with_values(spring_load={"windup_stiffness": 0.0})))
+        for name, text, trial in trials:
+            off = evaluate(physics(trial), episodes, max_starts=args.ablation_starts)
+            change = {k: (off[k] - base[k]) / base[k] for k in keys}
+            ablation[name] = {"values": values, **{f"{k}_off": off[k] for k in keys},
+                              **{f"{k}_worsening": change[k] for k in keys}}
+            print(f"{name:<20}{text:<48}" + "".join(f"{100 * change[k]:>14.1f}%" for k in keys))
 
     result = {k: {model: scores[model][k] for model in scores} for k in keys}
     result.update({

@@ -98,13 +98,25 @@ def test_tyre_windup_springs_the_wheel_back_by_its_slide_free_twist():
         assert peak - plant.position_rev == pytest.approx(spring_back, abs=0.002)
 
 
-def test_parameter_file_without_windup_keys_reads_them_as_off(tmp_path):
+def test_steering_lock_pushes_back_only_beyond_its_position():
+    lock = bare().with_effects(on=["spring_load"]).with_values(
+        spring_load={"stiffness": 0.0, "cubic": 0.0, "lock_position": 0.4, "lock_stiffness": 300.0})
+    # 0.2 command drives 0.2 * 2 / 0.05 = 8 rev/s^2: the stop balances it 8 / 300 rev past 0.4.
+    assert travel(lock, 0.2, 3.0, start=0.3) + 0.3 == pytest.approx(0.4 + 8.0 / 300.0, abs=2e-3)
+    assert travel(lock, 0.0, 0.5, start=0.3) == 0.0  # inside the lock: no pull
+    assert travel(lock, 0.0, 0.5, start=-0.6) > 0.1  # beyond it on the other side: pushed back
+    assert travel(lock.with_values(spring_load={"lock_stiffness": 0.0}), 0.2, 3.0, start=0.3) > 1.0
+
+
+@pytest.mark.parametrize("keys", [("windup_stiffness", "windup_limit"), ("lock_position", "lock_stiffness")])
+def test_parameter_file_without_newer_spring_keys_reads_them_as_off(tmp_path, keys):
     data = load_params().to_dict()
-    for key in ("windup_stiffness", "windup_limit"):
+    for key in keys:
         del data["effects"]["spring_load"][key]
     path = tmp_path / "older.json"
     path.write_text(json.dumps(data))
-    assert load_params(path).value("spring_load", "windup_stiffness") == 0.0
+    stiffness = next(key for key in keys if key.endswith("stiffness"))
+    assert load_params(path).value("spring_load", stiffness) == 0.0
 
 
 def test_backlash_delays_the_wheel_after_a_reversal():
@@ -145,6 +157,21 @@ def test_thermal_drift_sags_speed_as_the_coil_heats():
     cold = Plant(loaded, seed=0)
     cold.advance(1.0, 5.0)
     assert cold.motor_velocity_rev_s == pytest.approx(1.0, rel=1e-3)
+
+
+def test_thermal_sag_never_reverses_the_drive():
+    # A reversal at full command makes the squared current 4: with coefficient 2 the gain would
+    # be 1 - 2 * heat < 0 and drive the wheel on forward; it stops at 0 (the drive is cut).
+    hot = bare().with_effects(on=["thermal_drift"]).with_values(thermal_drift={"coefficient": 2.0, "time_constant_s": 0.1})
+    plant = Plant(hot, seed=0)
+    plant.advance(1.0, 1.0)
+    before = plant.motor_velocity_rev_s
+    fastest = before
+    for _ in range(50):
+        plant.advance(-1.0, 0.02)
+        fastest = max(fastest, plant.motor_velocity_rev_s)
+    assert before > 1.5 and fastest == before  # only slowed down, never pushed on
+    assert abs(plant.motor_velocity_rev_s) < 0.1  # the cut drive leaves the wheel stopped
 
 
 def test_quantization_gives_whole_counts():
@@ -238,7 +265,9 @@ def test_plant_and_dynamics_agree_step_by_step(latency, wheels):
         excursion = max(excursion, abs(plant.position_rev - 0.2))
         states = np.stack([pos, np.zeros(wheels), np.full(wheels, command)], axis=1)
         pos = dynamics.step(states, np.zeros(wheels, dtype=int), np.arange(wheels)).next_pos
-        np.testing.assert_allclose(pos, plant.position_rev, rtol=0, atol=1e-12)
+        # 1e-9 rev = 1e-5 counts: the shipped file's latency fraction (a few 1e-6) adds a sub-step
+        # far shorter than the others, whose rounding the two faces accumulate in different order.
+        np.testing.assert_allclose(pos, plant.position_rev, rtol=0, atol=1e-9)
     assert excursion > 0.01
 
 
@@ -248,7 +277,7 @@ def test_one_wheel_float_path_matches_the_numpy_path(effects):
     params = load_params().with_effects(only=effects).with_values(
         motor={"electrical_time_constant_s": 0.004}, coulomb_friction={"stribeck_speed": 0.5},
         cogging={"amplitude": 3.0, "cycles_per_rev": 12.0}, thermal_drift={"coefficient": 0.2, "time_constant_s": 0.5},
-        spring_load={"windup_stiffness": 400.0, "windup_limit": 5.0})
+        spring_load={"windup_stiffness": 400.0, "windup_limit": 5.0, "lock_position": 0.25, "lock_stiffness": 200.0})
     co = Coefficients.from_params(params)
     batch, single = WheelState(1), WheelState(1)
     for state in (batch, single):

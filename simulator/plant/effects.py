@@ -71,6 +71,8 @@ EFFECTS: dict[str, dict[str, tuple[float, float, float, str]]] = {
                                             "gripped, per rev of twist, 1/s^2 (0 = none)"),
         "windup_limit": (0.0, 0.0, 1e3, "twist pull at which the contact patch slides and the grip point "
                                         "follows the wheel, rev/s^2"),
+        "lock_position": (0.5, 0.0, 1.0, "offset from centre beyond which the steering lock (end stop) pushes back, rev"),
+        "lock_stiffness": (0.0, 0.0, 1e5, "end-stop pull per rev beyond lock_position, 1/s^2 (0 = none)"),
     },
     "quantization": {
         "counts_per_rev": (11208, 1, 10_000_000, "encoder counts per wheel revolution"),
@@ -79,14 +81,16 @@ EFFECTS: dict[str, dict[str, tuple[float, float, float, str]]] = {
         "std_counts": (0.5, 0.0, 1e4, "standard deviation of encoder reading noise, counts"),
     },
     "thermal_drift": {
-        "coefficient": (0.1, 0.0, 0.95, "fraction of gain lost at full heat (heat = mean squared current)"),
+        "coefficient": (0.1, 0.0, 3.0, "gain lost per unit of heat (heat = low-passed squared current; 1 = "
+                                       "stalled at full command); the gain stops at 0"),
         "time_constant_s": (60.0, 0.1, 1e5, "coil heating/cooling time constant, s"),
     },
 }
 """Effect name -> parameter name -> (default, lower, upper, meaning)."""
 
 INTEGER_PARAMS = {("latency", "steps"), ("quantization", "counts_per_rev")}
-OPTIONAL_PARAMS = {("spring_load", "windup_stiffness"), ("spring_load", "windup_limit")}
+OPTIONAL_PARAMS = {("spring_load", "windup_stiffness"), ("spring_load", "windup_limit"),
+                   ("spring_load", "lock_position"), ("spring_load", "lock_stiffness")}
 """Added after files were first written: a file without them reads them as their defaults (off)."""
 
 

@@ -36,7 +36,10 @@ FIT_RANGES: dict[tuple[str, str], tuple[float, float]] = {
     ("spring_load", "cubic"): (0.0, 500.0),
     ("spring_load", "windup_stiffness"): (0.0, 20000.0),
     ("spring_load", "windup_limit"): (0.0, 40.0),
-    ("thermal_drift", "coefficient"): (0.0, 0.5),
+    ("spring_load", "lock_position"): (0.2, 0.9),
+    ("spring_load", "lock_stiffness"): (0.0, 2000.0),
+    ("thermal_drift", "time_constant_s"): (0.1, 30.0),
+    ("thermal_drift", "coefficient"): (0.0, 2.0),
     ("latency", "fraction"): (0.0, 0.99),
     ("observer", "gain"): (0.0, 3.0),
 }
@@ -45,7 +48,8 @@ FIT_RANGES: dict[tuple[str, str], tuple[float, float]] = {
 EFFECT_FIT_PARAMS: dict[str, list[str]] = {
     "dead_zone": ["width"], "coulomb_friction": ["kinetic", "breakaway", "stribeck_speed"], "viscous_friction": ["coefficient"],
     "backlash": ["width"], "latency": ["fraction"], "saturation": ["limit"], "cogging": ["amplitude", "phase"],
-    "spring_load": ["stiffness", "centre", "cubic", "windup_stiffness", "windup_limit"], "thermal_drift": ["coefficient"],
+    "spring_load": ["stiffness", "centre", "cubic", "windup_stiffness", "windup_limit", "lock_position", "lock_stiffness"],
+    "thermal_drift": ["coefficient", "time_constant_s"],
 }
 """Continuous parameters fitted for each enabled effect (latency, cogging frequency and the
 encoder effects are chosen by search or from the data, not by least squares)."""
@@ -57,6 +61,9 @@ positions differ by 0.1 rev) and made held-out sessions worse."""
 
 WINDUP = (("spring_load", "windup_stiffness"), ("spring_load", "windup_limit"))
 """The tyre wind-up inside spring_load: fitted only when its stiffness starts above 0 (0 = left out)."""
+
+LOCK = (("spring_load", "lock_position"), ("spring_load", "lock_stiffness"))
+"""The steering lock's end stop inside spring_load: likewise fitted only when its stiffness starts above 0."""
 
 SHORT_HORIZONS = (1, 2, 3, 5, 10)
 ONE_STEP_WEIGHT = 3.0
@@ -112,11 +119,13 @@ def free_parameters(params: PlantParams, fit_observer: bool = True) -> list[tupl
     wind-up when they start above 0)."""
     names = [("motor", "speed_per_volt"), ("motor", "time_constant_s")]
     windup_on = params.value("spring_load", "windup_stiffness") > 0
+    lock_on = params.value("spring_load", "lock_stiffness") > 0
     if params.motor["electrical_time_constant_s"] > 0:
         names.append(("motor", "electrical_time_constant_s"))
     for effect, keys in EFFECT_FIT_PARAMS.items():
         if params.enabled(effect):
-            names.extend((effect, key) for key in keys if (effect, key) not in WINDUP or windup_on)
+            names.extend((effect, key) for key in keys
+                         if ((effect, key) not in WINDUP or windup_on) and ((effect, key) not in LOCK or lock_on))
     if fit_observer:
         names.append(("observer", "gain"))
     return names

@@ -13,7 +13,8 @@ Procedure (all on the files given; nothing else is read):
    is at least ``min_gain`` (relative) worse. (Effects interact - friction and load trade off -
    so judging each against the others all present finds what forward selection misses.)
    The tyre wind-up inside ``spring_load`` (a twist toward where the contact patch last
-   gripped, released when the patch slides) is then judged on its own by the same rule.
+   gripped, released when the patch slides) is then judged on its own by the same rule, and
+   so is its steering-lock end stop (a stiff pull beyond ``lock_position``).
 4. An extra whole step (or two) of ``latency`` is tried last, kept on the same rule.
 5. The chosen effects are fitted once more on every episode (from two starting points, the
    lower training cost wins), and the result is written as a parameter file whose ``notes``
@@ -34,7 +35,7 @@ from simulator.plant.effects import EFFECTS, ParamsError, PlantParams
 from simulator.plant.fidelity import DEFAULT_OBSERVER_GAIN, Episodes, build_episodes
 from simulator.plant.fitting import PRIOR_FIXED, FitResult, Objective, fit
 
-CANDIDATES = ("coulomb_friction", "spring_load", "backlash", "saturation", "dead_zone")
+CANDIDATES = ("coulomb_friction", "spring_load", "backlash", "saturation", "dead_zone", "thermal_drift")
 """Effects tried by default, in this order. The others can be asked for with --effects but are
 left out by default, each for a reason found on the shared sessions:
 
@@ -42,8 +43,6 @@ left out by default, each for a reason found on the shared sessions:
   (1/time_constant), so it cannot be told apart from the time constant (fits put it at 0);
 * cogging: a scan of one-step residuals against position over 0.5..80 cycles/rev shows no
   periodic line, only the smooth load shape spring_load takes up;
-* thermal_drift: heating over minutes needs a whole-session heat history that one-second
-  rollouts from recorded states do not carry.
 (latency, quantization and sensor_noise are always identified, see the module docstring.)"""
 
 STARTING_VALUES = {
@@ -51,10 +50,11 @@ STARTING_VALUES = {
     # saves iterations (the fit still moves every value; see the notes of the shipped file).
     "motor": {"speed_per_volt": 4.0, "time_constant_s": 0.1},
     "dead_zone": {"width": 0.1}, "coulomb_friction": {"kinetic": 5.0, "breakaway": 15.0, "stribeck_speed": 0.5},
-    "spring_load": {"stiffness": 3.0, "centre": 0.0, "cubic": 40.0, "windup_stiffness": 300.0, "windup_limit": 6.0},
+    "spring_load": {"stiffness": 3.0, "centre": 0.0, "cubic": 40.0, "windup_stiffness": 300.0, "windup_limit": 6.0,
+                    "lock_position": 0.55, "lock_stiffness": 100.0},
     "backlash": {"width": 0.01},
     "saturation": {"limit": 0.75}, "viscous_friction": {"coefficient": 1.0},
-    "cogging": {"amplitude": 1.0, "phase": 0.0}, "thermal_drift": {"coefficient": 0.05},
+    "cogging": {"amplitude": 1.0, "phase": 0.0}, "thermal_drift": {"coefficient": 0.5, "time_constant_s": 0.5},
 }
 
 
@@ -130,6 +130,10 @@ def identify(transitions: Transitions, candidates: tuple[str, ...] = CANDIDATES,
     if best.params.enabled("spring_load") and best.params.value("spring_load", "windup_stiffness") > 0:
         drop_if_unneeded(best.params.with_values(spring_load={"windup_stiffness": 0.0, "windup_limit": 0.0}),
                          "spring_load wind-up", "-spring_load.windup")
+    # So is the steering lock's end stop inside spring_load.
+    if best.params.enabled("spring_load") and best.params.value("spring_load", "lock_stiffness") > 0:
+        drop_if_unneeded(best.params.with_values(spring_load={"lock_stiffness": 0.0}),
+                         "spring_load lock", "-spring_load.lock")
     # Whole-step latency last: whether an extra step of delay fits better once the effects are in.
     for steps in latencies:
         if steps == 0:

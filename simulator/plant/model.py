@@ -15,10 +15,12 @@ Equation of motion on the motor side (accelerations in rev/s^2), with u the effe
 command after ``saturation`` and ``dead_zone``::
 
     dw/dt = (K g u - w) / tau - b w - c sign(w) - k (wheel - centre) - k_w (wheel - grip)
+            - k_l sign(wheel - centre) max(|wheel - centre| - lock_position, 0)
             - a sin(2 pi f motor + phase)
 
-K speed_per_volt, tau time_constant_s, g = 1 - thermal coefficient * heat, b viscous, c kinetic
-Coulomb, k spring_load (plus its cubic term), k_w its tyre wind-up, a/f cogging. Each sub-step
+K speed_per_volt, tau time_constant_s, g = max(0, 1 - thermal coefficient * heat), b viscous,
+c kinetic Coulomb, k spring_load (plus its cubic term), k_w its tyre wind-up, k_l its steering
+lock's end stop, a/f cogging. Each sub-step
 (<= 1 ms) integrates the linear part exactly (exponential), so no time constant makes it unstable.
 """
 
@@ -60,6 +62,8 @@ class Coefficients:
     windup: float
     windup_travel: float
     """Twist at which the contact patch slides (windup_limit / windup_stiffness), rev."""
+    lock_position: float
+    lock: float
     quantize: bool
     counts_per_rev: int
     noise_counts: float
@@ -93,6 +97,8 @@ class Coefficients:
             windup=v("spring_load", "windup_stiffness") if on("spring_load") else 0.0,
             windup_travel=(v("spring_load", "windup_limit") / v("spring_load", "windup_stiffness")
                            if on("spring_load") and v("spring_load", "windup_stiffness") > 0 else 0.0),
+            lock_position=v("spring_load", "lock_position"),
+            lock=v("spring_load", "lock_stiffness") if on("spring_load") else 0.0,
             quantize=on("quantization"), counts_per_rev=int(v("quantization", "counts_per_rev")),
             noise_counts=v("sensor_noise", "std_counts") if on("sensor_noise") else 0.0,
             thermal=v("thermal_drift", "coefficient") if on("thermal_drift") else 0.0,
@@ -172,7 +178,7 @@ def integrate(state: WheelState, command: np.ndarray, duration: float, co: Coeff
             state.coil = command_now + (state.coil - command_now) * coil_decay
             u = state.coil
         if co.thermal > 0:
-            drive = gain * (1.0 - co.thermal * state.heat) * u
+            drive = gain * np.maximum(1.0 - co.thermal * state.heat, 0.0) * u  # a sag cannot reverse the drive
             current = u - w / co.speed
             state.heat += heat_rate * (current * current - state.heat)
         else:
@@ -183,6 +189,9 @@ def integrate(state: WheelState, command: np.ndarray, duration: float, co: Coeff
         if co.spring > 0 or co.spring_cubic > 0:
             offset = state.wheel_pos - co.centre
             drive = drive - (co.spring + co.spring_cubic * offset * offset) * offset
+        if co.lock > 0:  # the steering lock's end stop
+            offset = state.wheel_pos - co.centre
+            drive = drive - co.lock * np.sign(offset) * np.maximum(np.abs(offset) - co.lock_position, 0.0)
         if co.windup > 0:
             drive = drive - co.windup * (state.wheel_pos - state.grip)
         if half_slack > 0:

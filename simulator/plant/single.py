@@ -45,7 +45,7 @@ def integrate_one(state: WheelState, command: float, duration: float, co: Coeffi
             coil = command_now + (coil - command_now) * coil_decay
             u = coil
         if co.thermal > 0:
-            drive = gain * (1.0 - co.thermal * heat) * u
+            drive = gain * max(1.0 - co.thermal * heat, 0.0) * u
             current = u - w / co.speed
             heat += heat_rate * (current * current - heat)
         else:
@@ -56,6 +56,11 @@ def integrate_one(state: WheelState, command: float, duration: float, co: Coeffi
         if co.spring > 0 or co.spring_cubic > 0:
             offset = p - co.centre
             drive = drive - (co.spring + co.spring_cubic * offset * offset) * offset
+        if co.lock > 0:
+            offset = p - co.centre
+            beyond = abs(offset) - co.lock_position
+            if beyond > 0:
+                drive = drive - co.lock * math.copysign(beyond, offset)
         if co.windup > 0:
             drive = drive - co.windup * (p - grip)
         x_before, w_before = x, w

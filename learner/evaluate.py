@@ -48,7 +48,7 @@ def greedy_episodes(policies: list[Weights], dynamics: Dynamics, task: TaskSetti
     stacked = [(np.stack([p[layer][0] for p in policies]), np.stack([p[layer][1] for p in policies])[:, None, :])
                for layer in range(len(policies[0]))]
     policy = StackedGreedyPolicy(stacked, None if scales is None else np.asarray(scales, np.float32))
-    env = GolfCartVecEnv(dynamics, lanes * k, task)
+    env = GolfCartVecEnv(dynamics, lanes * k, task, seed=EVAL_SEED)  # the same noise for every evaluation
     return run_episodes(env, lambda states, t: policy(states.reshape(lanes, k, 3)).reshape(-1), np.tile(starts, lanes))
 
 

@@ -240,7 +240,8 @@ def train_lanes(lane_settings: list[NFQSettings], dynamics: Dynamics, task: Task
     optimizer = StackedRprop(net, rprop)
     patterns = PatternSet(lanes, capacity=min(episodes, 400) * task.episode_steps)
     gamma = torch.tensor([s.gamma for s in lane_settings])
-    env = GolfCartVecEnv(dynamics, lanes, task)
+    # seeded from the lanes' seeds: a stochastic simulator (the plant's sensor noise) replays too
+    env = GolfCartVecEnv(dynamics, lanes, task, seed=int(np.random.SeedSequence([s.seed for s in lane_settings]).generate_state(1)[0]))
     results = [LaneResult(s) for s in lane_settings]
     budget = np.array([s.max_epochs for s in lane_settings])
     scale = np.array([s.input_scale for s in lane_settings], dtype=np.float32)  # (lanes, 3)

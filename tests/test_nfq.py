@@ -193,6 +193,18 @@ def test_a_seeded_run_reproduces_itself(knn):
     assert not np.array_equal(other.layers[0][0], first.layers[0][0])
 
 
+def test_a_seeded_run_on_the_noisy_plant_reproduces_itself():
+    from simulator.plant import PlantDynamics, load_params
+    settings = SMALL.replace(seed=3, episodes=3)
+    first = train(settings, PlantDynamics(load_params()))
+    second = train(settings, PlantDynamics(load_params()))
+    assert comparable_log(first) == comparable_log(second)
+    np.testing.assert_array_equal(first.layers[0][0], second.layers[0][0])
+    plant = PlantDynamics(load_params())
+    once, again = evaluate([first.layers], plant)[0], evaluate([first.layers], plant)[0]
+    assert once == again  # the evaluation's noise is its own, whatever ran before
+
+
 def test_the_log_follows_the_run(knn):
     result = train(SMALL.replace(seed=2), knn)
     assert [e.episode for e in result.log] == list(range(SMALL.episodes))

@@ -118,6 +118,9 @@ class PlantDynamics(Dynamics):
         self.n = needed
 
     def reset(self, index: np.ndarray, pos: np.ndarray, rng: np.random.Generator) -> None:
+        """Wheels at rest at ``pos``; from now on their noise comes from ``rng``, the environment's
+        generator, so a seeded environment replays exactly whatever ran before it."""
+        self._rng = rng
         index = np.asarray(index)
         self._ensure_slots(index)
         pos = np.broadcast_to(np.asarray(pos, dtype=np.float64), index.shape)

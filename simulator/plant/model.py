@@ -239,6 +239,17 @@ def _free_in_slack(state: WheelState, x_before: np.ndarray, w_before: np.ndarray
     return w
 
 
+def sliding_target(w, drive, direction, damping: float, co: Coefficients, exp):
+    """The speed the wheel settles toward while it slides: drive minus friction, over the damping.
+
+    Friction falls from breakaway to kinetic as the speed builds up (Stribeck). Works on arrays
+    (``exp=np.exp``, the batched plant) and on floats (``exp=math.exp``, the single wheel) alike.
+    """
+    friction = (co.kinetic + (co.breakaway - co.kinetic) * exp(abs(w) * (-1.0 / co.stribeck)) if co.stribeck > 0
+                else co.kinetic)
+    return (drive - friction * direction) * (1.0 / damping)
+
+
 def _coulomb_step(state: WheelState, w: np.ndarray, drive: np.ndarray, damping: float, decay: float,
                   lag: float, dt: float, co: Coefficients) -> np.ndarray:
     """One sub-step with kinetic friction and stiction: stop at zero speed unless the drive breaks away.
@@ -249,11 +260,7 @@ def _coulomb_step(state: WheelState, w: np.ndarray, drive: np.ndarray, damping: 
     direction = np.sign(w)
     at_rest = direction == 0
     direction[at_rest] = np.sign(drive[at_rest])
-    if co.stribeck > 0:  # friction falls from breakaway to kinetic as the speed builds up
-        friction = co.kinetic + (co.breakaway - co.kinetic) * np.exp(np.abs(w) * (-1.0 / co.stribeck))
-        target = (drive - friction * direction) * (1.0 / damping)
-    else:
-        target = (drive - co.kinetic * direction) * (1.0 / damping)
+    target = sliding_target(w, drive, direction, damping, co, np.exp)
     difference = w - target
     w_new = target + difference * decay
     travel = target * dt + difference * lag

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 
-from simulator.plant.model import Coefficients, WheelState
+from simulator.plant.model import Coefficients, WheelState, sliding_target
 
 
 def _sign(value: float) -> float:
@@ -92,11 +92,7 @@ def _coulomb_one(x: float, w: float, stuck: bool, drive: float, damping: float, 
                  dt: float, co: Coefficients) -> tuple[float, float, bool]:
     breaks = abs(drive) > co.breakaway
     direction = _sign(w) or _sign(drive)
-    if co.stribeck > 0:
-        friction = co.kinetic + (co.breakaway - co.kinetic) * math.exp(abs(w) * (-1.0 / co.stribeck))
-        target = (drive - friction * direction) * (1.0 / damping)
-    else:
-        target = (drive - co.kinetic * direction) * (1.0 / damping)
+    target = sliding_target(w, drive, direction, damping, co, math.exp)
     difference = w - target
     w_new = target + difference * decay
     travel = target * dt + difference * lag

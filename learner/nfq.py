@@ -33,6 +33,10 @@ Off by default, for experiments (measured in the README; none raised greedy succ
 
 A lane is one seed of one configuration; lanes that share the network size train together in
 one batched network pass (see ``learner.fit``).
+
+``NFQ`` is the learner itself, with no episode loop of its own (rows in, iterations, snapshots
+out, every schedule counted over episodes received); ``train_lanes`` is the synchronous driver
+above, and the learner process (``learner.service``) drives the same object from the wire.
 """
 
 from __future__ import annotations
@@ -48,7 +52,7 @@ from learner.fit import FitReport, RpropSettings, StackedMLP, StackedRprop, fit
 from learner.network import StackedGreedyPolicy, init_weights, layer_sizes
 from learner.patterns import PatternSet
 from learner.rollout import Episodes, run_episodes
-from learner.schedules import EXPLORATIONS, STARTS, epsilon, start_position
+from learner.schedules import EXPLORATIONS, STARTS, epsilon, start_limit, start_position
 from protocol.task import TaskSettings, replace_fields
 from simulator.dynamics import Dynamics
 from simulator.env import GolfCartVecEnv
@@ -218,74 +222,199 @@ def compute_targets(net: StackedMLP, next_states: torch.Tensor, costs: torch.Ten
     return to_network(target, transform)
 
 
+@dataclass
+class IterationReport:
+    """What one call of ``NFQ.iterate`` did, per lane."""
+
+    epochs: np.ndarray
+    """Rprop epochs run, summed over the iterations of this call."""
+    loss: np.ndarray
+    """Each lane's training loss at its last epoch."""
+    reset: np.ndarray
+    """The lane's network and optimiser were re-initialised before this fit."""
+
+
+class NFQ:
+    """The NFQ learner, without an episode loop: rows come in from any source, iterations go out.
+
+    Two drivers use it: ``train_lanes`` below (act for an episode, add it, iterate: the paper's
+    synchronous loop) and the learner process (``learner.service``: rows arrive from actors over
+    the wire, iterations run back to back). Everything that depends on the run's progress
+    (exploration, start positions, resets) is counted over *episodes received*, so both
+    drivers follow the same schedule whatever the order in which data arrive.
+
+    Each lane owns a generator seeded by its settings; the learner draws its hint rows from it,
+    and the synchronous driver draws its starts and exploration from it too, so a seed replays.
+    """
+
+    def __init__(self, lane_settings: list[NFQSettings], task: TaskSettings = TaskSettings(),
+                 capacity: int | None = None):
+        first = lane_settings[0]
+        shared = ("parameters", "episodes", "value_transform", "tolerance", "window", "min_epochs", "iterations", "action_gap")
+        for name in shared:
+            if any(getattr(s, name) != getattr(first, name) for s in lane_settings):
+                raise ValueError(f"lanes trained together must share {', '.join(shared)}; '{name}' differs")
+        self.settings = list(lane_settings)
+        self.task = task
+        self.lanes = len(lane_settings)
+        self.sizes = layer_sizes(first.parameters)
+        self.rngs = [np.random.default_rng(s.seed) for s in lane_settings]
+        self._init_rngs = [np.random.default_rng([s.seed, 1]) for s in lane_settings]
+        self.net = StackedMLP(_fresh_layers(self.sizes, self._init_rngs, np.arange(self.lanes)))
+        self.rprop = RpropSettings(max_epochs=max(max(s.max_epochs, s.reset_epochs) for s in lane_settings),
+                                   tolerance=first.tolerance, window=first.window, min_epochs=first.min_epochs)
+        self.optimizer = StackedRprop(self.net, self.rprop)
+        self.patterns = PatternSet(self.lanes, capacity or min(first.episodes, 400) * task.episode_steps)
+        self.scale = np.array([s.input_scale for s in lane_settings], dtype=np.float32)  # (lanes, 3)
+        self._gamma = torch.tensor([s.gamma for s in lane_settings])
+        self._budget = np.array([s.max_epochs for s in lane_settings])
+        self._reset_epochs = np.array([s.reset_epochs for s in lane_settings])
+        self.episodes = np.zeros(self.lanes, dtype=np.int64)
+        """Episodes received per lane (the clock of every schedule)."""
+        self._episodes_at_fit = np.zeros(self.lanes, dtype=np.int64)
+        self.iterations = 0
+        """Calls of ``iterate`` so far."""
+
+    # -- what the actors should do next ----------------------------------------------------
+
+    def epsilon(self, lane: int = 0) -> float:
+        """Exploration probability for the next episode of ``lane``."""
+        s = self.settings[lane]
+        return epsilon(s.exploration, int(self.episodes[lane]), s.episodes)
+
+    def start_limit(self, lane: int = 0) -> float:
+        """Half-width of the start range the curriculum allows for the next episode."""
+        s = self.settings[lane]
+        return start_limit(s.starts, int(self.episodes[lane]), s.episodes, self.task.start_range,
+                           s.curriculum_full_at, s.curriculum_rate)
+
+    def draw_start(self, lane: int, rng: np.random.Generator) -> float:
+        """One start position (error to the target) for the next episode of ``lane``."""
+        s = self.settings[lane]
+        return start_position(s.starts, int(self.episodes[lane]), s.episodes, rng, self.task.start_range,
+                              s.curriculum_full_at, s.curriculum_rate)
+
+    # -- data in ---------------------------------------------------------------------------
+
+    def add_transitions(self, lane: int, states: np.ndarray, actions: np.ndarray, costs: np.ndarray,
+                        next_states: np.ndarray, terminal: np.ndarray) -> None:
+        """Append transitions (unscaled (n, 3) states) to a lane and top its hint rows up."""
+        scale = self.scale[lane]
+        inputs = np.concatenate([states * scale, np.asarray(actions, np.float64)[:, None]], axis=1)
+        self.patterns.append(lane, inputs, next_states * scale, costs, (~np.asarray(terminal, bool)).astype(np.float64))
+        self._top_up_hints(lane)
+
+    def end_episodes(self, lane: int, count: int = 1) -> None:
+        """Count finished episodes of a lane (their transitions were added already)."""
+        self.episodes[lane] += count
+
+    def _top_up_hints(self, lane: int) -> None:
+        settings, task, rng = self.settings[lane], self.task, self.rngs[lane]
+        wanted = int(round(settings.hint_percent / 100.0 * self.patterns.transitions[lane]))
+        missing = wanted - int(self.patterns.hints[lane])
+        if missing <= 0:
+            return
+        hint_inputs = np.stack([
+            rng.uniform(-task.goal_pos, task.goal_pos, missing),
+            rng.uniform(-task.goal_vel, task.goal_vel, missing),
+            rng.uniform(-settings.hint_voltage, settings.hint_voltage, missing),
+            rng.integers(0, 2, missing).astype(np.float64)], axis=1)
+        hint_inputs[:, :3] *= self.scale[lane]
+        zeros = np.zeros(missing)
+        self.patterns.append(lane, hint_inputs, np.zeros((missing, 3)), zeros, zeros, hint=True)
+
+    # -- the iteration ---------------------------------------------------------------------
+
+    def resets_due(self) -> np.ndarray:
+        """Lanes whose episode count crossed a multiple of ``reset_every`` since the last fit.
+
+        Never at or after the run's last scheduled episode (that would hand back a network
+        fitted once), nor past ``reset_until`` of the run.
+        """
+        due = np.zeros(self.lanes, dtype=bool)
+        for lane, s in enumerate(self.settings):
+            if s.reset_every <= 0:
+                continue
+            crossed = int(self.episodes[lane]) // s.reset_every * s.reset_every  # the last multiple reached
+            due[lane] = (crossed > self._episodes_at_fit[lane] and crossed < s.episodes
+                         and crossed <= s.reset_until * s.episodes)
+        return due
+
+    def iterate(self) -> IterationReport:
+        """``iterations`` NFQ iterations on every row so far: targets from the current network,
+        a reset where due (after the first targets, as the authors do), then Rprop."""
+        first = self.settings[0]
+        inputs, next_states, costs, bootstrap, row_weight = self.patterns.view()
+        reset = self.resets_due()
+        epochs_run = np.zeros(self.lanes, dtype=np.int64)
+        for iteration in range(first.iterations):
+            targets = compute_targets(self.net, next_states, costs, bootstrap, self._gamma, first.value_transform,
+                                      inputs, first.action_gap)
+            restart = reset & (iteration == 0)  # the targets above still come from the old network
+            if restart.any():
+                index = np.flatnonzero(restart)
+                self.net.set_lanes(index, _fresh_layers(self.sizes, self._init_rngs, index, self.lanes))
+                self.optimizer.reset_lanes(index)
+            epochs_now = np.where(restart, self._reset_epochs, self._budget)
+            report: FitReport = fit(self.net, self.optimizer, inputs, targets, row_weight, self.rprop, epochs_now)
+            epochs_run += report.epochs
+        self._episodes_at_fit = self.episodes.copy()
+        self.iterations += 1
+        return IterationReport(epochs_run, report.loss, reset)
+
+    # -- what goes out ---------------------------------------------------------------------
+
+    def stacked_layers(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Every lane's network, stacked: W (lanes, fan_in, fan_out), b (lanes, 1, fan_out)."""
+        return self.net.numpy_layers()
+
+    def layers(self, lane: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
+        """One lane's network as (W (fan_in, fan_out), b (fan_out,)) per layer."""
+        return [(w[lane], b[lane, 0]) for w, b in self.stacked_layers()]
+
+    def policy(self) -> StackedGreedyPolicy:
+        """The greedy policy of every lane's current network, in numpy."""
+        return StackedGreedyPolicy(self.stacked_layers(), self.scale)
+
+
 ProgressCallback = Callable[[int, list[LaneResult]], None]
 
 
 def train_lanes(lane_settings: list[NFQSettings], dynamics: Dynamics, task: TaskSettings = TaskSettings(),
                 progress: ProgressCallback | None = None) -> list[LaneResult]:
-    """Run NFQ for every lane; lanes share the network size, episode count and fitting schedule."""
-    first = lane_settings[0]
-    shared = ("parameters", "episodes", "value_transform", "tolerance", "window", "min_epochs", "iterations", "action_gap")
-    for name in shared:
-        if any(getattr(s, name) != getattr(first, name) for s in lane_settings):
-            raise ValueError(f"lanes trained together must share {', '.join(shared)}; '{name}' differs")
-    lanes = len(lane_settings)
-    episodes = first.episodes
-    sizes = layer_sizes(first.parameters)
-    rngs = [np.random.default_rng(s.seed) for s in lane_settings]
-    init_rngs = [np.random.default_rng([s.seed, 1]) for s in lane_settings]
-    net = StackedMLP(_fresh_layers(sizes, init_rngs, np.arange(lanes)))
-    rprop = RpropSettings(max_epochs=max(max(s.max_epochs, s.reset_epochs) for s in lane_settings), tolerance=first.tolerance,
-                          window=first.window, min_epochs=first.min_epochs)
-    optimizer = StackedRprop(net, rprop)
-    patterns = PatternSet(lanes, capacity=min(episodes, 400) * task.episode_steps)
-    gamma = torch.tensor([s.gamma for s in lane_settings])
+    """Run NFQ for every lane in the paper's loop: one episode per lane, then one NFQ iteration.
+
+    Lanes share the network size, episode count and fitting schedule.
+    """
+    learner = NFQ(lane_settings, task)
+    lanes, episodes = learner.lanes, lane_settings[0].episodes
     # seeded from the lanes' seeds: a stochastic simulator (the plant's sensor noise) replays too
     env = GolfCartVecEnv(dynamics, lanes, task, seed=int(np.random.SeedSequence([s.seed for s in lane_settings]).generate_state(1)[0]))
     results = [LaneResult(s) for s in lane_settings]
-    budget = np.array([s.max_epochs for s in lane_settings])
-    scale = np.array([s.input_scale for s in lane_settings], dtype=np.float32)  # (lanes, 3)
 
     for episode in range(episodes):
-        starts = np.array([start_position(s.starts, episode, episodes, rng, task.start_range,
-                                          s.curriculum_full_at, s.curriculum_rate)
-                           for s, rng in zip(lane_settings, rngs)])
-        eps = np.array([epsilon(s.exploration, episode, episodes) for s in lane_settings])
+        starts = np.array([learner.draw_start(lane, rng) for lane, rng in enumerate(learner.rngs)])
+        eps = np.array([learner.epsilon(lane) for lane in range(lanes)])
         began = time.perf_counter()
-        played = _play(env, net, starts, eps, rngs, task, scale)
+        played = _play(env, learner.policy(), starts, eps, learner.rngs, task)
         acted = time.perf_counter()
         successes = played.success(task.episode_steps, task)
         for lane in range(lanes):
-            _collect(patterns, lane, played, lane_settings[lane], rngs[lane], task, scale[lane])
-
-        inputs, next_states, costs, bootstrap, row_weight = patterns.view()
-        # never after the last episode: that would hand back a network fitted only once
-        reset = np.array([s.reset_every > 0 and (episode + 1) % s.reset_every == 0 and episode + 1 < episodes
-                          and episode + 1 <= s.reset_until * episodes for s in lane_settings])
-        epochs_run = np.zeros(lanes, dtype=np.int64)
-        for iteration in range(first.iterations):
-            targets = compute_targets(net, next_states, costs, bootstrap, gamma, first.value_transform,
-                                      inputs, first.action_gap)
-            restart = reset & (iteration == 0)  # the targets above still come from the old network
-            if restart.any():
-                index = np.flatnonzero(restart)
-                net.set_lanes(index, _fresh_layers(sizes, init_rngs, index, lanes))
-                optimizer.reset_lanes(index)
-            epochs_now = np.where(restart, [s.reset_epochs for s in lane_settings], budget)
-            report: FitReport = fit(net, optimizer, inputs, targets, row_weight, rprop, epochs_now)
-            epochs_run += report.epochs
+            learner.add_transitions(lane, *played.lane_rows(lane))
+            learner.end_episodes(lane)
+        report = learner.iterate()
         fitted = time.perf_counter()
 
         for lane, result in enumerate(results):
             result.log.append(EpisodeLog(
                 episode=episode, length=int(played.length[lane]), cost=float(played.total_cost[lane]),
-                success=bool(successes[lane]), loss=float(report.loss[lane]), epochs=int(epochs_run[lane]),
-                transitions=int(patterns.transitions[lane]), start=float(starts[lane]), epsilon=float(eps[lane]),
-                reset=bool(reset[lane]), act_s=acted - began, fit_s=fitted - acted))
+                success=bool(successes[lane]), loss=float(report.loss[lane]), epochs=int(report.epochs[lane]),
+                transitions=int(learner.patterns.transitions[lane]), start=float(starts[lane]), epsilon=float(eps[lane]),
+                reset=bool(report.reset[lane]), act_s=acted - began, fit_s=fitted - acted))
         if progress is not None:
             progress(episode, results)
 
-    final = net.numpy_layers()
+    final = learner.stacked_layers()
     for lane, result in enumerate(results):
         result.layers = [(w[lane], b[lane, 0]) for w, b in final]
     return results
@@ -303,38 +432,18 @@ def _fresh_layers(sizes: tuple[int, ...], init_rngs: list[np.random.Generator], 
     return stacked
 
 
-def _play(env: GolfCartVecEnv, net: StackedMLP, starts: np.ndarray, eps: np.ndarray,
-          rngs: list[np.random.Generator], task: TaskSettings, scale: np.ndarray) -> Episodes:
+def _play(env: GolfCartVecEnv, policy: StackedGreedyPolicy, starts: np.ndarray, eps: np.ndarray,
+          rngs: list[np.random.Generator], task: TaskSettings) -> Episodes:
     """One epsilon-greedy episode per lane; the random draws are made up front, per lane."""
     steps = task.episode_steps
     explore = np.stack([rng.random(steps) < e for rng, e in zip(rngs, eps)], axis=1)      # (T, lanes)
     random_actions = np.stack([rng.integers(0, 2, steps) for rng in rngs], axis=1)
-    policy = StackedGreedyPolicy(net.numpy_layers(), scale)
 
     def act(states: np.ndarray, t: int) -> np.ndarray:
         greedy = policy(states[:, None, :])[:, 0]
         return np.where(explore[t], random_actions[t], greedy)
 
     return run_episodes(env, act, starts)
-
-
-def _collect(patterns: PatternSet, lane: int, played: Episodes, settings: NFQSettings,
-             rng: np.random.Generator, task: TaskSettings, scale: np.ndarray) -> None:
-    """Append one lane's new transitions and top its hint rows up to hint_percent."""
-    states, actions, costs, next_states, terminal = played.lane_rows(lane)
-    inputs = np.concatenate([states * scale, actions[:, None].astype(np.float64)], axis=1)
-    patterns.append(lane, inputs, next_states * scale, costs, (~terminal).astype(np.float64))
-    wanted = int(round(settings.hint_percent / 100.0 * patterns.transitions[lane]))
-    missing = wanted - int(patterns.hints[lane])
-    if missing > 0:
-        hint_inputs = np.stack([
-            rng.uniform(-task.goal_pos, task.goal_pos, missing),
-            rng.uniform(-task.goal_vel, task.goal_vel, missing),
-            rng.uniform(-settings.hint_voltage, settings.hint_voltage, missing),
-            rng.integers(0, 2, missing).astype(np.float64)], axis=1)
-        hint_inputs[:, :3] *= scale
-        zeros = np.zeros(missing)
-        patterns.append(lane, hint_inputs, np.zeros((missing, 3)), zeros, zeros, hint=True)
 
 
 def train(settings: NFQSettings, dynamics: Dynamics, task: TaskSettings = TaskSettings(),

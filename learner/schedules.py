@@ -38,8 +38,9 @@ FINAL_EPSILON = 0.05
 
 
 def epsilon(schedule: str, episode: int, episodes: int) -> float:
-    """Exploration probability for ``episode`` (0-based) of a run of ``episodes``."""
-    progress = episode / max(episodes - 1, 1)
+    """Exploration probability for ``episode`` (0-based) of a run of ``episodes``; past the run's
+    end (a learner that keeps receiving episodes) the last value holds."""
+    progress = min(episode / max(episodes - 1, 1), 1.0)
     if schedule == "none":
         return 0.0
     if schedule == "constant_2":

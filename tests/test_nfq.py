@@ -11,7 +11,7 @@ import torch
 from learner.evaluate import evaluate, fixed_starts
 from learner.fit import StackedMLP
 from learner.network import ARCHITECTURES, init_weights, q_values_numpy
-from learner.nfq import (VALUE_TRANSFORMS, NFQSettings, compute_targets, from_network, to_network,
+from learner.nfq import (NFQ, VALUE_TRANSFORMS, NFQSettings, compute_targets, from_network, to_network,
                          train, train_lanes)
 from learner.patterns import PatternSet
 from learner.rollout import run_episodes
@@ -232,6 +232,30 @@ def test_resets_stop_after_reset_until_and_iterations_add_fits(knn):
         SMALL.replace(iterations=0)
     with pytest.raises(ValueError, match="action_gap"):
         SMALL.replace(action_gap=1.0)
+
+
+def test_the_learner_counts_its_schedule_over_episodes_received():
+    """The learner object has no loop of its own: exploration, starts and resets follow the
+    episodes it was told about, however many arrive between two iterations."""
+    settings = SMALL.replace(episodes=12, reset_every=3, starts="curriculum_linear")
+    learner = NFQ([settings])
+    assert learner.epsilon() == epsilon("linear", 0, 12) and learner.start_limit() < TASK.start_range
+    rng = np.random.default_rng(0)
+    states = np.column_stack([rng.uniform(-0.3, 0.3, 20), np.zeros(20), np.zeros(20)])
+    learner.add_transitions(0, states, rng.integers(0, 2, 20), np.full(20, 0.001), states, np.zeros(20, bool))
+    learner.end_episodes(0, 2)
+    assert not learner.resets_due().any()                   # 2 episodes: no multiple of 3 crossed
+    assert learner.epsilon() == epsilon("linear", 2, 12)
+    first = learner.iterate()
+    assert not first.reset[0] and learner.iterations == 1
+    learner.end_episodes(0, 5)                               # 7 received: 3 and 6 crossed, one reset
+    assert learner.resets_due()[0] and learner.iterate().reset[0]
+    assert not learner.resets_due()[0]                       # nothing new since that fit
+    learner.end_episodes(0, 5)                               # 12: the run's end, never a reset there
+    assert not learner.resets_due()[0]
+    assert learner.epsilon() == pytest.approx(0.05) and learner.start_limit() == TASK.start_range
+    # hint rows follow the transitions: 5 % of 20
+    assert learner.patterns.hints[0] == 1 and learner.patterns.transitions[0] == 20
 
 
 @pytest.mark.parametrize("changes", [{"parameters": 61}, {"episodes": 7}, {"value_transform": "sqrt"}, {"tolerance": 0.0},

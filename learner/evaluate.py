@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from learner.network import StackedGreedyPolicy, Weights
+from protocol.policy import GreedyPolicy, Weights
 from learner.rollout import Episodes, run_episodes
 from protocol.task import TaskSettings
 from simulator.dynamics import Dynamics
@@ -47,7 +47,7 @@ def greedy_episodes(policies: list[Weights], dynamics: Dynamics, task: TaskSetti
     lanes, k = len(policies), len(starts)
     stacked = [(np.stack([p[layer][0] for p in policies]), np.stack([p[layer][1] for p in policies])[:, None, :])
                for layer in range(len(policies[0]))]
-    policy = StackedGreedyPolicy(stacked, None if scales is None else np.asarray(scales, np.float32))
+    policy = GreedyPolicy(stacked, None if scales is None else np.asarray(scales, np.float32))
     env = GolfCartVecEnv(dynamics, lanes * k, task, seed=EVAL_SEED)  # the same noise for every evaluation
     return run_episodes(env, lambda states, t: policy(states.reshape(lanes, k, 3)).reshape(-1), np.tile(starts, lanes))
 

@@ -49,7 +49,8 @@ import numpy as np
 import torch
 
 from learner.fit import FitReport, RpropSettings, StackedMLP, StackedRprop, fit
-from learner.network import StackedGreedyPolicy, init_weights, layer_sizes
+from learner.network import init_weights, layer_sizes
+from protocol.policy import GreedyPolicy
 from learner.patterns import PatternSet
 from learner.rollout import Episodes, run_episodes
 from learner.schedules import EXPLORATIONS, STARTS, epsilon, start_limit, start_position
@@ -372,9 +373,9 @@ class NFQ:
         """One lane's network as (W (fan_in, fan_out), b (fan_out,)) per layer."""
         return [(w[lane], b[lane, 0]) for w, b in self.stacked_layers()]
 
-    def policy(self) -> StackedGreedyPolicy:
+    def policy(self) -> GreedyPolicy:
         """The greedy policy of every lane's current network, in numpy."""
-        return StackedGreedyPolicy(self.stacked_layers(), self.scale)
+        return GreedyPolicy(self.stacked_layers(), self.scale)
 
 
 ProgressCallback = Callable[[int, list[LaneResult]], None]
@@ -432,7 +433,7 @@ def _fresh_layers(sizes: tuple[int, ...], init_rngs: list[np.random.Generator], 
     return stacked
 
 
-def _play(env: GolfCartVecEnv, policy: StackedGreedyPolicy, starts: np.ndarray, eps: np.ndarray,
+def _play(env: GolfCartVecEnv, policy: GreedyPolicy, starts: np.ndarray, eps: np.ndarray,
           rngs: list[np.random.Generator], task: TaskSettings) -> Episodes:
     """One epsilon-greedy episode per lane; the random draws are made up front, per lane."""
     steps = task.episode_steps

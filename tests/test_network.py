@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from learner.fit import StackedMLP
-from learner.network import (ARCHITECTURES, INIT_RANGE, StackedGreedyPolicy, count_parameters, forward_numpy,
-                             greedy_actions_numpy, init_weights, lane_weights, layer_sizes, q_values_numpy)
+from learner.network import ARCHITECTURES, INIT_RANGE, count_parameters, init_weights, lane_weights, layer_sizes
+from protocol.policy import GreedyPolicy, forward_numpy, greedy_actions_numpy, q_values_numpy
 
 torch.set_num_threads(1)
 SIZES = sorted(ARCHITECTURES)
@@ -73,7 +73,7 @@ def test_numpy_and_torch_forward_agree(parameters):
         inputs = np.column_stack([states[lane], np.ones(50)])
         np.testing.assert_allclose(forward_numpy(weights, inputs), expected[lane, :, 1], rtol=1e-5, atol=1e-6)
         np.testing.assert_array_equal(greedy_actions_numpy(weights, states[lane]), (q[:, 1] < q[:, 0]).astype(int))
-    policy = StackedGreedyPolicy(stacked)
+    policy = GreedyPolicy(stacked)
     np.testing.assert_allclose(policy.q_values(states.astype(np.float32)), expected, rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(policy(states), (expected[..., 1] < expected[..., 0]).astype(int))
 
@@ -83,7 +83,7 @@ def test_stacked_policy_scales_each_lane():
     stacked = init_weights(ARCHITECTURES[61], rng, lanes=2)
     scale = np.array([[1.0, 1.0, 1.0], [2.0, 25.0, 1.0]])
     states = random_states(rng, 20).reshape(2, 10, 3)
-    scaled_q = StackedGreedyPolicy(stacked, scale).q_values(states)
+    scaled_q = GreedyPolicy(stacked, scale).q_values(states)
     for lane in range(2):
         np.testing.assert_allclose(scaled_q[lane], q_values_numpy(lane_weights(stacked, lane), states[lane] * scale[lane]),
                                    rtol=1e-5, atol=1e-6)
@@ -99,7 +99,7 @@ def test_ties_go_to_action_zero():
     np.testing.assert_array_equal(q[:, 0], q[:, 1])
     assert (greedy_actions_numpy(weights, states) == 0).all()
     stacked = [(w[None], b[None, None]) for w, b in weights]
-    assert (StackedGreedyPolicy(stacked)(states[None]) == 0).all()
+    assert (GreedyPolicy(stacked)(states[None]) == 0).all()
 
 
 def test_outputs_lie_in_the_unit_interval_even_for_huge_inputs():
@@ -116,3 +116,25 @@ def test_torch_layers_round_trip():
     for (w, b), (w2, b2) in zip(stacked, back):
         np.testing.assert_array_equal(w, w2)
         np.testing.assert_array_equal(b, b2)
+
+
+def test_a_policy_reads_the_features_it_names():
+    """A network over (pos, vel, voltage, pending) acts on those four columns, in that order."""
+    from protocol.policy import FEATURES, check_chain, feature_columns
+
+    sizes = (5, 6, 1)
+    stacked = init_weights(sizes, np.random.default_rng(7), 1)
+    weights = lane_weights(stacked, 0)
+    check_chain(weights, inputs=4)
+    policy = GreedyPolicy(stacked, features=FEATURES)
+    assert list(policy.columns) == [0, 1, 2, 3]
+    states = np.random.default_rng(8).uniform(-0.5, 0.5, (50, 4))
+    np.testing.assert_allclose(policy.q_values(states[None])[0], q_values_numpy(weights, states), rtol=1e-5, atol=1e-6)
+    assert list(feature_columns(("pending", "pos"))) == [3, 0]
+    for bad in (("pos", "pos"), ("pos", "speed"), ()):
+        with pytest.raises(ValueError, match="features must be distinct names"):
+            feature_columns(bad)
+    with pytest.raises(ValueError, match="first layer takes 5 inputs; 3 features"):
+        GreedyPolicy(stacked)  # the paper's three features do not fit a five-input network
+    with pytest.raises(ValueError, match="layer 0 has weight"):
+        check_chain(weights, inputs=3)

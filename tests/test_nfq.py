@@ -10,7 +10,8 @@ import torch
 
 from learner.evaluate import evaluate, fixed_starts
 from learner.fit import StackedMLP
-from learner.network import ARCHITECTURES, init_weights, q_values_numpy
+from learner.network import ARCHITECTURES, init_weights
+from protocol.policy import q_values_numpy
 from learner.nfq import (NFQ, VALUE_TRANSFORMS, NFQSettings, compute_targets, from_network, to_network,
                          train, train_lanes)
 from learner.patterns import PatternSet

@@ -50,7 +50,7 @@ import torch
 
 from learner.fit import FitReport, RpropSettings, StackedMLP, StackedRprop, fit
 from learner.network import init_weights, layer_sizes
-from protocol.policy import GreedyPolicy
+from protocol.policy import VALUE_TRANSFORMS, GreedyPolicy
 from learner.patterns import PatternSet
 from learner.rollout import Episodes, run_episodes
 from learner.schedules import EXPLORATIONS, STARTS, epsilon, start_limit, start_position
@@ -168,7 +168,6 @@ class LaneResult:
         return self.log[-1].transitions if self.log else 0
 
 
-VALUE_TRANSFORMS = ("identity", "sqrt", "log")
 LOG_SPREAD = 1000.0
 """The log transform maps Q in [0, 1] to log(1 + 1000 Q) / log(1001): one step's cost (0.001) to 0.1."""
 
@@ -275,6 +274,8 @@ class NFQ:
         self._episodes_at_fit = np.zeros(self.lanes, dtype=np.int64)
         self.iterations = 0
         """Calls of ``iterate`` so far."""
+        self.source_weights: torch.Tensor | None = None
+        """Optional factor per source index on every row's weight in the fit (None: all 1)."""
 
     # -- what the actors should do next ----------------------------------------------------
 
@@ -298,11 +299,15 @@ class NFQ:
     # -- data in ---------------------------------------------------------------------------
 
     def add_transitions(self, lane: int, states: np.ndarray, actions: np.ndarray, costs: np.ndarray,
-                        next_states: np.ndarray, terminal: np.ndarray) -> None:
-        """Append transitions (unscaled (n, 3) states) to a lane and top its hint rows up."""
+                        next_states: np.ndarray, terminal: np.ndarray, source: int = 0) -> None:
+        """Append transitions (unscaled (n, 3) states) to a lane and top its hint rows up.
+
+        ``source`` tags the rows (0 for hint rows and a synchronous run; ``source_weights``
+        weighs sources against each other)."""
         scale = self.scale[lane]
         inputs = np.concatenate([states * scale, np.asarray(actions, np.float64)[:, None]], axis=1)
-        self.patterns.append(lane, inputs, next_states * scale, costs, (~np.asarray(terminal, bool)).astype(np.float64))
+        self.patterns.append(lane, inputs, next_states * scale, costs, (~np.asarray(terminal, bool)).astype(np.float64),
+                             source=source)
         self._top_up_hints(lane)
 
     def end_episodes(self, lane: int, count: int = 1) -> None:
@@ -311,7 +316,8 @@ class NFQ:
 
     def _top_up_hints(self, lane: int) -> None:
         settings, task, rng = self.settings[lane], self.task, self.rngs[lane]
-        wanted = int(round(settings.hint_percent / 100.0 * self.patterns.transitions[lane]))
+        live = self.patterns.transitions[lane] - self.patterns.evicted[lane]
+        wanted = int(round(settings.hint_percent / 100.0 * live))
         missing = wanted - int(self.patterns.hints[lane])
         if missing <= 0:
             return
@@ -345,7 +351,7 @@ class NFQ:
         """``iterations`` NFQ iterations on every row so far: targets from the current network,
         a reset where due (after the first targets, as the authors do), then Rprop."""
         first = self.settings[0]
-        inputs, next_states, costs, bootstrap, row_weight = self.patterns.view()
+        inputs, next_states, costs, bootstrap, row_weight = self.patterns.view(self.source_weights)
         reset = self.resets_due()
         epochs_run = np.zeros(self.lanes, dtype=np.int64)
         for iteration in range(first.iterations):

@@ -5,6 +5,10 @@ again and again: at the end of a 300-episode run almost half of the transitions 
 seen before, with the same input, next state, cost and terminal flag. Such a row enters the
 fit once, weighted by how often it occurred, so the loss, its gradient and the targets are
 exactly those of the full batch while an epoch touches only the distinct rows.
+
+Rows remember their *source* (0 for hint rows and for a synchronous run; the learner process
+gives each actor its own), so that sources can be weighted against each other, and when each
+was last seen, so that a source's oldest rows can be dropped to bound the fit (``evict``).
 """
 
 from __future__ import annotations
@@ -23,32 +27,41 @@ class PatternSet:
         self.costs = torch.zeros(lanes, capacity)
         self.bootstrap = torch.zeros(lanes, capacity)      # 0 on terminal and hint rows
         self.counts = torch.zeros(lanes, capacity)         # how often each distinct row occurred
+        self.source = torch.zeros(lanes, capacity, dtype=torch.long)
+        self.last_seen = torch.zeros(lanes, capacity, dtype=torch.long)  # the append call that last brought it
+        self._calls = 0
         self.rows = np.zeros(lanes, dtype=np.int64)
         """Distinct rows per lane (the length the fit runs over)."""
         self.transitions = np.zeros(lanes, dtype=np.int64)
         """Transitions collected per lane, repeats included."""
         self.hints = np.zeros(lanes, dtype=np.int64)
+        self.evicted = np.zeros(lanes, dtype=np.int64)
+        """Transitions (repeats included) whose rows ``evict`` dropped."""
         self._seen: list[dict[bytes, int]] = [{} for _ in range(lanes)]
 
     def _grow(self, needed: int) -> None:
         if needed <= self.capacity:
             return
         new = max(needed, int(self.capacity * 1.5))
-        for name in ("inputs", "next_states", "costs", "bootstrap", "counts"):
+        for name in ("inputs", "next_states", "costs", "bootstrap", "counts", "source", "last_seen"):
             old = getattr(self, name)
-            grown = torch.zeros(old.shape[:-1] + (new,))
+            grown = torch.zeros(old.shape[:-1] + (new,), dtype=old.dtype)
             grown[..., :self.capacity] = old
             setattr(self, name, grown)
         self.capacity = new
 
     def append(self, lane: int, inputs: np.ndarray, next_states: np.ndarray, costs: np.ndarray,
-               bootstrap: np.ndarray, hint: bool = False) -> None:
-        """Add rows to one lane; a row equal (in float32, as stored) to an earlier one raises its count."""
+               bootstrap: np.ndarray, hint: bool = False, source: int = 0) -> None:
+        """Add rows to one lane; a row equal (in float32, as stored) to an earlier one of the same
+        source raises its count."""
         rows = np.concatenate([inputs, next_states, costs[:, None], bootstrap[:, None]], axis=1).astype(np.float32)
         seen = self._seen[lane]
         fresh: list[int] = []
         repeats: list[int] = []
+        self._calls += 1
+        tag = source.to_bytes(4, "little", signed=True) if source else b""
         for i, key in enumerate(map(bytes, rows)):
+            key += tag
             row = seen.get(key)
             if row is None:
                 seen[key] = int(self.rows[lane]) + len(fresh)
@@ -65,22 +78,59 @@ class PatternSet:
             self.costs[lane, span] = new[7]
             self.bootstrap[lane, span] = new[8]
             self.counts[lane, span] = 1.0
+            self.source[lane, span] = source
+            self.last_seen[lane, span] = self._calls
             self.rows[lane] += len(fresh)
         if repeats:  # after the fresh rows are written: a repeat may be of a row new in this call
-            self.counts[lane].index_add_(0, torch.as_tensor(repeats), torch.ones(len(repeats)))
+            index = torch.as_tensor(repeats)
+            self.counts[lane].index_add_(0, index, torch.ones(len(repeats)))
+            self.last_seen[lane, index] = self._calls
         if hint:
             self.hints[lane] += len(rows)
         else:
             self.transitions[lane] += len(rows)
 
-    def view(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def view(self, source_weights: torch.Tensor | None = None
+             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """(inputs, next_states, costs, bootstrap, row_weight) trimmed to the longest lane.
 
         ``row_weight`` is count / (rows collected, repeats included): each lane's loss is the
-        mean squared error over its whole pattern set; padding weighs 0.
+        mean squared error over its whole pattern set; padding weighs 0. With
+        ``source_weights`` (one factor per source index) each row's count is first multiplied
+        by its source's factor.
         """
         used = int(self.rows.max())
         counts = self.counts[:, :used]
+        if source_weights is not None:
+            counts = counts * source_weights[self.source[:, :used]]
         weight = counts / counts.sum(dim=1, keepdim=True).clamp_min(1.0)
         return (self.inputs[..., :used], self.next_states[..., :used], self.costs[:, :used],
                 self.bootstrap[:, :used], weight)
+
+    def source_rows(self, lane: int, sources: torch.Tensor) -> int:
+        """Distinct rows of ``lane`` whose source is one of ``sources``."""
+        used = int(self.rows[lane])
+        return int(torch.isin(self.source[lane, :used], sources).sum())
+
+    def evict(self, lane: int, sources: torch.Tensor, keep: int) -> int:
+        """Keep at most ``keep`` distinct rows of ``sources`` in ``lane``, the most recently seen;
+        returns how many were dropped. The other rows and the order of the kept ones stay."""
+        used = int(self.rows[lane])
+        mine = torch.isin(self.source[lane, :used], sources)
+        excess = int(mine.sum()) - keep
+        if excess <= 0:
+            return 0
+        stamps = torch.where(mine, self.last_seen[lane, :used], torch.iinfo(torch.long).max)
+        oldest = torch.argsort(stamps, stable=True)[:excess]
+        keep_mask = torch.ones(used, dtype=torch.bool)
+        keep_mask[oldest] = False
+        kept = int(keep_mask.sum())
+        for name in ("inputs", "next_states", "costs", "bootstrap", "counts", "source", "last_seen"):
+            tensor = getattr(self, name)
+            tensor[lane, ..., :kept] = tensor[lane, ..., :used][..., keep_mask].clone()
+            tensor[lane, ..., kept:used] = 0
+        self.evicted[lane] += int(self.counts[lane, oldest].sum())
+        keep_list, new_index = keep_mask.tolist(), (torch.cumsum(keep_mask, 0) - 1).tolist()
+        self._seen[lane] = {key: new_index[row] for key, row in self._seen[lane].items() if keep_list[row]}
+        self.rows[lane] = kept
+        return excess

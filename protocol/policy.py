@@ -26,6 +26,9 @@ FEATURES = ("pos", "vel", "voltage", "pending")
 """State features a network may read; actors keep all four per step, in this order."""
 DEFAULT_FEATURES = ("pos", "vel", "voltage")
 """The paper's state."""
+VALUE_TRANSFORMS = ("identity", "sqrt", "log")
+"""What a network's output may be fitted to: Q itself, its square root, or log(1 + 1000 Q); all
+monotonic, so the greedy action is read off the outputs directly."""
 
 Weights = list[tuple[np.ndarray, np.ndarray]]
 """One network: per layer (W of shape (fan_in, fan_out), b of shape (fan_out,))."""

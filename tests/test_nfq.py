@@ -113,6 +113,33 @@ def test_pattern_set_merges_repeated_rows_into_counts():
     torch.testing.assert_close(grad, expanded_grad)
 
 
+def test_pattern_set_weighs_sources_and_evicts_the_least_recently_seen():
+    rng = np.random.default_rng(5)
+    rows = [(rng.uniform(-1, 1, (1, 4)), rng.uniform(-1, 1, (1, 3))) for _ in range(4)]
+    patterns = PatternSet(lanes=1, capacity=2)
+
+    def add(index: int, source: int) -> None:
+        inputs, next_states = rows[index]
+        patterns.append(0, inputs, next_states, np.full(1, 0.001), np.ones(1), source=source)
+
+    add(0, 1), add(1, 1), add(0, 2), add(2, 1), add(0, 1)   # row 0 of source 1 seen twice, last of all
+    assert patterns.rows[0] == 4                            # the same row from another source is its own
+    _, _, _, _, plain = patterns.view()
+    np.testing.assert_allclose(plain[0].numpy(), [2 / 5, 1 / 5, 1 / 5, 1 / 5], rtol=1e-6)
+    _, _, _, _, weighted = patterns.view(torch.tensor([1.0, 1.0, 0.5]))
+    np.testing.assert_allclose(weighted[0].numpy(), np.array([2, 1, 0.5, 1]) / 4.5, rtol=1e-6)
+    # keep two rows of source 1: the least recently seen (row 1) goes; source 2 is untouched
+    assert patterns.evict(0, torch.tensor([1]), keep=2) == 1
+    assert patterns.rows[0] == 3 and patterns.source_rows(0, torch.tensor([1])) == 2
+    inputs, _, _, _, weight = patterns.view()
+    np.testing.assert_allclose(inputs[0, :, 0].numpy(), rows[0][0][0], rtol=1e-6)
+    np.testing.assert_allclose(inputs[0, :, 2].numpy(), rows[2][0][0], rtol=1e-6)
+    add(2, 1)                                               # a kept row still merges
+    add(1, 1)                                               # an evicted one comes back as new
+    assert patterns.rows[0] == 4
+    np.testing.assert_allclose(patterns.view()[4][0].numpy(), np.array([2, 1, 2, 1]) / 6, rtol=1e-6)
+
+
 def test_targets_bootstrap_on_the_best_next_action():
     layers = init_weights(ARCHITECTURES[61], np.random.default_rng(1), lanes=2)
     net = StackedMLP(layers)

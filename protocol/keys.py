@@ -1,0 +1,107 @@
+"""Zenoh key expressions of a run: who publishes what, under ``dcmotor/<run>/``.
+
+| key                                      | publisher        | message (``protocol.wire``) |
+|------------------------------------------|------------------|-----------------------------|
+| ``dcmotor/<run>/actor/<id>/transitions`` | actor ``<id>``   | ``Transitions``             |
+| ``dcmotor/<run>/actor/<id>/episodes``    | actor ``<id>``   | ``Episode``                 |
+| ``dcmotor/<run>/actor/<id>/status``      | actor ``<id>``   | ``Status``                  |
+| ``dcmotor/<run>/learner/snapshot``       | the learner      | ``Snapshot`` (also a queryable: a get returns the newest) |
+| ``dcmotor/<run>/learner/ack/<id>``       | the learner      | ``Ack`` for actor ``<id>``  |
+| ``dcmotor/<run>/learner/status``         | the learner      | ``Status``                  |
+| ``dcmotor/<run>/alive/actor/<id>``       | liveliness token of actor ``<id>`` |    |
+| ``dcmotor/<run>/alive/learner``          | liveliness token of the learner    |    |
+
+A run name and an actor id are 1-64 characters of letters, digits, ``_``, ``-`` and ``.``;
+an actor id starts with ``cart-`` (hardware, real transitions) or ``sim-`` (a simulator).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+ROOT = "dcmotor"
+_NAME = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
+ACTOR_PREFIXES = {"cart-": "real", "sim-": "sim"}
+"""Actor id prefix -> the kind of transitions that actor makes."""
+
+
+def check_run(run: str) -> str:
+    """The run name, or a ValueError naming what is wrong with it."""
+    if not isinstance(run, str) or not _NAME.fullmatch(run) or run.strip(".") == "":
+        raise ValueError(f"run name {run!r} is not 1-64 letters, digits, '_', '-' or '.' (Zenoh keys cannot hold "
+                         "'/', '*', '$', '#', '?', spaces or an empty name)")
+    return run
+
+
+def check_actor(actor: str) -> str:
+    """The actor id, or a ValueError naming what is wrong with it."""
+    if not isinstance(actor, str) or not _NAME.fullmatch(actor) or not any(actor.startswith(p) for p in ACTOR_PREFIXES):
+        raise ValueError(f"actor id {actor!r} must be 'cart-...' (hardware) or 'sim-...' (simulator), "
+                         "then letters, digits, '_', '-' or '.', 64 characters at most")
+    if actor in ACTOR_PREFIXES:
+        raise ValueError(f"actor id {actor!r} needs a name after the prefix")
+    return actor
+
+
+def actor_source(actor: str) -> str:
+    """'real' for a hardware actor, 'sim' for a simulator."""
+    return next(kind for prefix, kind in ACTOR_PREFIXES.items() if check_actor(actor).startswith(prefix))
+
+
+@dataclass(frozen=True)
+class RunKeys:
+    """Every key of one run."""
+
+    run: str
+
+    def __post_init__(self) -> None:
+        check_run(self.run)
+
+    @property
+    def base(self) -> str:
+        return f"{ROOT}/{self.run}"
+
+    def transitions(self, actor: str = "*") -> str:
+        return f"{self.base}/actor/{actor if actor == '*' else check_actor(actor)}/transitions"
+
+    def episodes(self, actor: str = "*") -> str:
+        return f"{self.base}/actor/{actor if actor == '*' else check_actor(actor)}/episodes"
+
+    def actor_status(self, actor: str = "*") -> str:
+        return f"{self.base}/actor/{actor if actor == '*' else check_actor(actor)}/status"
+
+    @property
+    def snapshot(self) -> str:
+        return f"{self.base}/learner/snapshot"
+
+    def ack(self, actor: str = "*") -> str:
+        return f"{self.base}/learner/ack/{actor if actor == '*' else check_actor(actor)}"
+
+    @property
+    def learner_status(self) -> str:
+        return f"{self.base}/learner/status"
+
+    def alive_actor(self, actor: str = "*") -> str:
+        return f"{self.base}/alive/actor/{actor if actor == '*' else check_actor(actor)}"
+
+    @property
+    def alive_learner(self) -> str:
+        return f"{self.base}/alive/learner"
+
+    @property
+    def everything(self) -> str:
+        return f"{self.base}/**"
+
+    def actor_of(self, key: str) -> str | None:
+        """The actor id in an actor key or an ack key of this run, else None."""
+        parts = str(key).split("/")
+        prefix = self.base.split("/")
+        if parts[:len(prefix)] != prefix or len(parts) < len(prefix) + 2:
+            return None
+        rest = parts[len(prefix):]
+        if rest[0] == "actor" and len(rest) == 3:
+            return rest[1]
+        if rest[:2] == ["learner", "ack"] and len(rest) == 3:
+            return rest[2]
+        return None

@@ -15,6 +15,9 @@ SUBCOMMANDS = {
     "reproduce": ("learner.sweeps:main", "the paper's Fig. 3 sweeps and best-settings run, next to the paper's numbers"),
     "identify": ("simulator.plant.identify:main", "fit the physics plant's effects to golf-cart sessions"),
     "virtual-cart": ("simulator.virtual_cart:main", "serve the physics plant on a pseudo-terminal, speaking the firmware's protocol"),
+    "learner": ("learner.service:main", "the learner process: refit NFQ on every actor's transitions, publish snapshots"),
+    "actor": ("actor.cli:actor_main", "the hardware actor: drive the cart at 50 Hz over its serial port"),
+    "sim-actor": ("actor.cli:sim_actor_main", "simulator actors (1-NN or physics), one process each"),
 }
 
 

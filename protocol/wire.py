@@ -441,8 +441,6 @@ def _check_snapshot(wire: _Snapshot) -> Weights:
     for index, layer in enumerate(wire.layers):
         w = _array(f"snapshot.layers[{index}].weight", layer.weight, "<f4", (layer.fan_in, layer.fan_out))
         b = _array(f"snapshot.layers[{index}].bias", layer.bias, "<f4", (layer.fan_out,))
-        if np.abs(w).max() > 1e6 or np.abs(b).max() > 1e6:
-            raise InvalidFieldError(f"snapshot.layers[{index}]: weights beyond 1e6")
         layers.append((w, b))
     try:
         check_chain(layers, len(wire.features))

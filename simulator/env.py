@@ -61,6 +61,18 @@ class GolfCartVecEnv:
         self.dynamics.reset(self._index, starts + self.task.target, self.rng)
         return self.state.copy()
 
+    def reset_wheels(self, index: np.ndarray, starts: np.ndarray) -> np.ndarray:
+        """Start new episodes on some wheels only (the others go on); returns their observations."""
+        index = np.asarray(index, dtype=np.int64).reshape(-1)
+        starts = np.broadcast_to(np.asarray(starts, dtype=np.float64), index.shape)
+        self.state[index] = 0.0
+        self.state[index, 0] = starts
+        self.pending[index] = 0.0
+        self.steps[index] = 0
+        self.done[index] = False
+        self.dynamics.reset(self._index[index], starts + self.task.target, self.rng)
+        return self.state[index].copy()
+
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         """Advance live wheels; returns (obs, cost, terminated, truncated, info) arrays of length n."""
         actions = np.asarray(actions, dtype=np.int64).reshape(-1)

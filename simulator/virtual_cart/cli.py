@@ -21,6 +21,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--start-position", type=float, default=0.0, metavar="REV", help="wheel position at power-up, rev")
     parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: run until interrupted)")
     parser.add_argument("--record", metavar="FILE", help="write what the device did as JSON lines")
+    parser.add_argument("--realtime", type=int, nargs="?", const=60, default=0, metavar="PRIORITY",
+                        help="run the device loop at SCHED_FIFO priority (default 60 when given): a microcontroller "
+                             "is never descheduled, so the PC's load must not make the virtual one late")
     faults = parser.add_argument_group("injected faults")
     faults.add_argument("--drop-rate", type=float, default=0.0, help="probability that a status byte is not sent")
     faults.add_argument("--corrupt-rate", type=float, default=0.0, help="probability that a status byte gets a bit flipped")
@@ -40,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
                          stall_at_s=args.stall_at, unplug_at_s=args.unplug_at)
         cart = VirtualCart(params_path=args.params, effects_off=args.effects_off, seed=args.seed,
                            start_position=args.start_position, faults=plan, record_path=args.record,
-                           duration_s=args.duration, keep_records=False)
+                           duration_s=args.duration, keep_records=False, realtime_priority=args.realtime)
     except (ParamsError, ValueError) as error:
         print(f"dcmotor virtual-cart: {error}", file=sys.stderr)
         return 2

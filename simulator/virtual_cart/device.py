@@ -57,6 +57,7 @@ class VirtualCart:
         duration_s: float | None = None,
         keep_records: bool = True,
         spin_s: float = DEFAULT_SPIN_S,
+        realtime_priority: int = 0,
     ) -> None:
         if duration_s is not None and duration_s <= 0:
             raise ValueError(f"--duration must be > 0 seconds, got {duration_s}")
@@ -76,6 +77,9 @@ class VirtualCart:
         self.faults = faults
         self.duration_s = duration_s
         self.spin_ns = int(spin_s * 1e9)
+        self.realtime_priority = realtime_priority
+        """SCHED_FIFO priority of the device loop's thread (0: normal): a microcontroller is never
+        descheduled, so a loaded PC must not make the virtual one late."""
         self.logic = FirmwareLogic()
         self._injector = FaultInjector(faults, seed)
         self._recorder = Recorder(record_path, keep=keep_records)
@@ -165,6 +169,11 @@ class VirtualCart:
     def run(self) -> str:
         """Run the loop until the duration, an unplug fault or stop(); returns why it ended."""
         self.open()
+        if self.realtime_priority > 0:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.realtime_priority))
+            except (PermissionError, OSError) as error:
+                self._recorder.add("warning", text=f"real-time priority not permitted: {error}")
         self._start_ns = time.perf_counter_ns()
         self._recorder.add("start", self._start_ns, port=self.port, seed=self.seed, params=self.params_path,
                            effects_off=self.effects_off, faults=vars(self.faults),

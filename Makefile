@@ -17,9 +17,10 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-## The main job: a simulated NFQ learning run on embedded defaults.
+## The main job: the actor-learner system on this machine for a few minutes (learner, virtual
+## cart, hardware actor, sim actors), with a Rerun recording; see the README.
 run: $(STAMP)
-	$(VENV)/bin/dcmotor train --out runs/latest
+	$(VENV)/bin/dcmotor up --minutes 3
 
 ## Set up and run the test suite.
 test: $(STAMP)

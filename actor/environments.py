@@ -169,14 +169,14 @@ class CartEnvironment:
             pause = min(pause * 2, 5.0)
         return False
 
-    def _exchange(self, command: float):
-        """Wait for the next status and answer it: ``command``, or 0 if the wheel is now forbidden.
-        Returns (reading, command sent, velocity, period ms, reply ms)."""
+    def _exchange(self, command: float, in_episode: bool = False):
+        """Wait for the next status and answer it with ``command`` (in an episode: 0 once the
+        wheel is in the forbidden set). Returns (reading, command sent, velocity, period ms, reply ms)."""
         try:
             reading = self.cart.read_status()
             position = reading.position
             velocity = position - self._position
-            if is_forbidden(position - self.task.target, velocity, self.task):
+            if in_episode and is_forbidden(position - self.task.target, velocity, self.task):
                 command = 0.0
             self.cart.send_voltage(command)
         except CartError as error:
@@ -196,7 +196,7 @@ class CartEnvironment:
 
     def step(self, actions: np.ndarray) -> StepOutcome:
         command = ramp_one(self._pending, int(actions[0]), self.task)
-        reading, sent, velocity, period_ms, reply_ms = self._exchange(command)
+        reading, sent, velocity, period_ms, reply_ms = self._exchange(command, in_episode=True)
         self._velocity = velocity
         self._steps += 1
         pos = self._position - self.task.target
@@ -238,7 +238,7 @@ class CartEnvironment:
             kick = kick + settings.kick_growth if abs(self._velocity) < 1e-4 else settings.kick
             wanted = side * min(limit, max(kick, settings.gain * abs(error)))
             if abs(self._position) > task.forbidden_pos - 0.05 and np.sign(wanted) == np.sign(self._position):
-                return  # never push on toward the steering lock
+                return  # never push on toward the steering lock (back toward the centre is fine)
             command = _toward(command, float(wanted), task)
             _, _, self._velocity, _, _ = self._exchange(command)
 

@@ -4,12 +4,14 @@ Batches are the encoded ``protocol.wire.Transitions`` messages, appended to segm
 (``journal-<n>.log``, record logs of ``protocol.recordlog``) in the actor's state directory.
 Memory holds only an index entry per batch. An acknowledgement drops the batches it covers;
 a segment whose batches are all acknowledged is deleted, except the newest, which also tells
-a restarted actor where its sequence numbers and episode numbers go on. So what was sent
-and not acknowledged survives the actor's own restart, and numbers never repeat.
+a restarted actor where its sequence numbers and episode numbers go on; ``acked.json`` keeps
+the acknowledged prefix, so a restart does not send it again. So what was sent and not
+acknowledged survives the actor's own restart, and numbers never repeat.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import re
@@ -17,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from protocol import wire
-from protocol.recordlog import RecordLog
+from protocol.recordlog import RecordLog, atomic_write
 
 log = logging.getLogger(__name__)
 
@@ -52,12 +54,25 @@ class Journal:
         self.next_seq = 0
         self.next_episode = 0
         self._logs: dict[int, RecordLog] = {}
+        self._acked_path = self.directory / "acked.json"
+        self.acked_upto = self._read_acked()
+        self._acked_written = self.acked_upto
         numbers = sorted(int(m.group(1)) for p in self.directory.iterdir() if (m := _SEGMENT.fullmatch(p.name)))
         for number in numbers:
             self._load(number)
+        self.entries = [e for e in self.entries if e.end_seq > self.acked_upto]
         self._active = numbers[-1] if numbers else 0
         if self._active not in self._logs:
             self._logs[self._active] = RecordLog(self._path(self._active))
+
+    def _read_acked(self) -> int:
+        try:
+            return int(json.loads(self._acked_path.read_text())["upto"])
+        except FileNotFoundError:
+            return 0
+        except (ValueError, KeyError, TypeError) as error:  # then everything is sent again: harmless
+            log.warning("%s: unreadable (%s); every journalled batch counts as unacknowledged", self._acked_path, error)
+            return 0
 
     def _path(self, number: int) -> Path:
         return self.directory / f"journal-{number:08d}.log"
@@ -95,7 +110,11 @@ class Journal:
         return self._logs[entry.segment].read_at(entry.offset, entry.length)
 
     def sync(self) -> None:
+        """Make appended batches durable, and what is acknowledged (so a restart does not resend it)."""
         self._logs[self._active].sync()
+        if self.acked_upto != self._acked_written:
+            atomic_write(self._acked_path, json.dumps({"upto": self.acked_upto}).encode())
+            self._acked_written = self.acked_upto
 
     @property
     def unacked_rows(self) -> int:
@@ -106,6 +125,7 @@ class Journal:
         def stored(entry: Entry) -> bool:
             return entry.end_seq <= upto or any(lo <= entry.first_seq and entry.end_seq <= hi for lo, hi in ranges)
 
+        self.acked_upto = max(self.acked_upto, upto)
         kept = [e for e in self.entries if not stored(e)]
         dropped = len(self.entries) - len(kept)
         self.entries = kept
@@ -117,6 +137,6 @@ class Journal:
         return dropped
 
     def close(self) -> None:
+        self.sync()
         for journal in self._logs.values():
-            journal.sync()
             journal.close()

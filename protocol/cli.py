@@ -18,6 +18,8 @@ SUBCOMMANDS = {
     "learner": ("learner.service:main", "the learner process: refit NFQ on every actor's transitions, publish snapshots"),
     "actor": ("actor.cli:actor_main", "the hardware actor: drive the cart at 50 Hz over its serial port"),
     "sim-actor": ("actor.cli:sim_actor_main", "simulator actors (1-NN or physics), one process each"),
+    "router": ("protocol.router:main", "a Zenoh router for actors and learners on other machines"),
+    "up": ("protocol.up:main", "the whole system on this machine: learner, virtual cart, hardware actor, sim actors"),
 }
 
 

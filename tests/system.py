@@ -1,0 +1,132 @@
+"""Helpers for tests that stand the system up as real processes over real Zenoh sessions on TCP.
+
+``Processes`` starts ``dcmotor`` roles with their output in log files and stops every one of
+them at the end of the test, whatever happened; ``Watcher`` is a Zenoh session of its own that
+collects the heartbeats and snapshots of a run. Endpoints are explicit and scouting is off.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import zenoh
+
+from protocol import wire
+from protocol.keys import RunKeys
+from protocol.recordlog import RecordLog
+
+
+def free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+class Processes:
+    """Started roles, each with its log; ``stop_all`` ends them (SIGTERM, then SIGKILL)."""
+
+    def __init__(self, logs: Path):
+        self.logs = logs
+        self.running: dict[str, subprocess.Popen] = {}
+
+    def start(self, name: str, *args: str, prefix: tuple[str, ...] = ()) -> subprocess.Popen:
+        self.logs.mkdir(parents=True, exist_ok=True)
+        handle = open(self.logs / f"{name}.log", "a")
+        command = [*prefix, sys.executable, "-m", "protocol.cli", *args]
+        process = subprocess.Popen(command, stdout=handle, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                   cwd=Path(__file__).resolve().parents[1], start_new_session=True)
+        self.running[name] = process
+        return process
+
+    def log(self, name: str) -> str:
+        path = self.logs / f"{name}.log"
+        return path.read_text() if path.exists() else ""
+
+    def stop(self, name: str, timeout_s: float = 20.0) -> int:
+        process = self.running.pop(name)
+        if process.poll() is None:
+            process.send_signal(signal.SIGTERM)
+        try:
+            return process.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+            raise AssertionError(f"{name} did not stop within {timeout_s} s of SIGTERM:\n{self.log(name)[-2000:]}")
+
+    def kill(self, name: str) -> None:
+        process = self.running.pop(name)
+        process.kill()
+        process.wait()
+
+    def stop_all(self) -> None:
+        for name in list(self.running):
+            process = self.running.pop(name)
+            if process.poll() is None:
+                try:
+                    os.killpg(process.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                process.wait()
+
+
+class Watcher:
+    """A session that keeps the newest heartbeat per role and every snapshot version seen."""
+
+    def __init__(self, run: str, endpoint: str):
+        config = zenoh.Config()
+        for key, value in (("mode", "peer"), ("scouting/multicast/enabled", False), ("connect/endpoints", [endpoint]),
+                           ("listen/endpoints", ["tcp/127.0.0.1:0"])):
+            config.insert_json5(key, json.dumps(value))
+        self.keys = RunKeys(run)
+        self.session = zenoh.open(config)
+        self._status = self.session.declare_subscriber(f"{self.keys.base}/**/status", zenoh.handlers.FifoChannel(4096))
+        self._snapshots = self.session.declare_subscriber(self.keys.snapshot, zenoh.handlers.FifoChannel(4096))
+        self.status: dict[str, dict[str, float]] = {}
+        self.versions: list[int] = []
+        self.in_use: dict[str, list[int]] = {}
+
+    def poll(self) -> None:
+        while (sample := self._status.try_recv()) is not None:
+            status = wire.decode(sample.payload.to_bytes())
+            self.status[status.id if status.role == "actor" else "learner"] = status.values
+            if status.role == "actor":
+                self.in_use.setdefault(status.id, []).append(int(status.values["snapshot_in_use"]))
+        while (sample := self._snapshots.try_recv()) is not None:
+            try:
+                self.versions.append(wire.decode(sample.payload.to_bytes()).version)
+            except wire.WireError:
+                pass
+
+    def wait(self, condition: Callable[["Watcher"], bool], timeout_s: float, what: str) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self.poll()
+            if condition(self):
+                return
+            time.sleep(0.1)
+        raise AssertionError(f"timed out after {timeout_s} s waiting for {what}; last heartbeats: {self.status}")
+
+    def get(self, role: str, name: str, default: float = 0.0) -> float:
+        return self.status.get(role, {}).get(name, default)
+
+    def close(self) -> None:
+        self.session.close()
+
+
+def stored_sequences(dataset: Path) -> dict[str, np.ndarray]:
+    """Every sequence number the learner's dataset holds, per actor, in stored order."""
+    seqs: dict[str, list[np.ndarray]] = {}
+    with RecordLog(dataset, read_only=True) as log:
+        for payload in log.records():
+            batch = wire.decode(payload)
+            seqs.setdefault(batch.actor, []).append(batch.seqs)
+    return {actor: np.concatenate(parts) for actor, parts in seqs.items()}

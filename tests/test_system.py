@@ -1,0 +1,183 @@
+"""The actor-learner system as real processes over Zenoh on TCP loopback (explicit endpoints).
+
+Each test starts its own learner and actors (``tests.system.Processes``) in temporary state
+folders and stops all of them at the end; a ``Watcher`` session reads their heartbeats.
+"""
+
+from __future__ import annotations
+
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from protocol import wire
+from tests.system import Processes, Watcher, free_endpoint, stored_sequences
+from tests.test_wire import snapshot
+
+pytestmark = pytest.mark.slow
+SIM = ("--sim", "physics", "--wheels", "2")
+
+
+@pytest.fixture
+def system(tmp_path):
+    processes = Processes(tmp_path / "logs")
+    endpoint = free_endpoint()
+    run = f"t{time.time_ns() % 10**9}"
+    watcher = Watcher(run, endpoint)
+    yield processes, watcher, run, endpoint, tmp_path
+    watcher.close()
+    processes.stop_all()
+
+
+def learner(processes, run, endpoint, state, *extra):
+    return processes.start("learner", "learner", "--run", run, "--listen", endpoint, "--state-dir", str(state), *extra)
+
+
+def sim_actor(processes, name, run, endpoint, state, *extra):
+    return processes.start(name, "sim-actor", "--run", run, "--connect", endpoint, "--id", name, *SIM,
+                           "--state-dir", str(state), *extra)
+
+
+def everything_stored(watcher: Watcher, actors: list[str]) -> bool:
+    return all(watcher.get(a, "next_seq") > 0 and watcher.get("learner", f"upto/{a}") == watcher.get(a, "next_seq")
+               for a in actors)
+
+
+def test_sim_actors_feed_a_learner_that_sends_snapshots_back(system):
+    processes, watcher, run, endpoint, tmp = system
+    learner(processes, run, endpoint, tmp / "learner", "--rerun-save", str(tmp / "rerun" / "learner.rrd"))
+    actors = ["sim-a-0", "sim-a-1"]
+    for index, name in enumerate(actors):
+        sim_actor(processes, name, run, endpoint, tmp / name, "--pace", "free", "--seed", str(index),
+                  "--rerun-save", str(tmp / "rerun" / f"{name}.rrd"))
+    watcher.wait(lambda w: all(w.get(a, "snapshot_in_use") > 5 and w.get(a, "episodes") > 3 for a in actors)
+                 and w.get("learner", "iteration") > 5, 90, "actors acting on learned snapshots")
+    for name in actors:
+        assert processes.stop(name) == 0
+    watcher.wait(lambda w: everything_stored(w, actors), 30, "every transition acknowledged")
+    sent = {a: int(watcher.get(a, "next_seq")) for a in actors}
+    assert processes.stop("learner") == 0
+    stored = stored_sequences(tmp / "learner" / "dataset.log")
+    for actor in actors:   # every sequence number an actor sent is in the dataset, once
+        np.testing.assert_array_equal(np.sort(stored[actor]), np.arange(sent[actor]))
+    assert watcher.versions == sorted(watcher.versions) and len(set(watcher.versions)) == len(watcher.versions)
+    for actor in actors:   # an actor's policy version never goes backwards
+        assert watcher.in_use[actor] == sorted(watcher.in_use[actor])
+    from protocol.telemetry import merge_recordings
+    from rerun.chunk import RrdReader
+
+    merged = merge_recordings(sorted((tmp / "rerun").glob("*.rrd")), tmp / "recording.rrd")
+    entities = {str(chunk.entity_path) for chunk in RrdReader(merged).stream()}
+    assert {"/learner/loss", "/learner/snapshot_version", "/actor/sim-a-0/success", "/actor/sim-a-1/episode_cost",
+            "/learner/rows/sim-a-0"} <= entities, sorted(entities)
+
+
+def test_a_learner_killed_and_restarted_loses_nothing(system):
+    processes, watcher, run, endpoint, tmp = system
+    learner(processes, run, endpoint, tmp / "learner")
+    sim_actor(processes, "sim-k-0", run, endpoint, tmp / "sim", "--pace", "free")
+    watcher.wait(lambda w: w.get("learner", "iteration") > 10 and w.get("sim-k-0", "snapshot_in_use") > 5, 60,
+                 "learning under way")
+    before = max(watcher.versions)
+    processes.kill("learner")                                   # SIGKILL: no chance to tidy up
+    seq_at_kill = watcher.get("sim-k-0", "next_seq")
+    watcher.wait(lambda w: w.get("sim-k-0", "next_seq") > seq_at_kill + 2000, 30, "the actor acting on alone")
+    learner(processes, run, endpoint, tmp / "learner")
+    watcher.wait(lambda w: w.versions[-1] > before if w.versions else False, 60, "snapshots from the restarted learner")
+    assert processes.stop("sim-k-0") == 0
+    watcher.wait(lambda w: everything_stored(w, ["sim-k-0"]), 40, "the actor's backlog stored")
+    sent = int(watcher.get("sim-k-0", "next_seq"))
+    assert processes.stop("learner") == 0
+    stored = stored_sequences(tmp / "learner" / "dataset.log")["sim-k-0"]
+    np.testing.assert_array_equal(np.sort(stored), np.arange(sent))   # none lost, none twice
+    after_restart = [v for v in watcher.versions if v > before]
+    assert after_restart and min(after_restart) > before            # versions go on increasing
+    assert watcher.in_use["sim-k-0"] == sorted(watcher.in_use["sim-k-0"])
+    assert "resumed:" in processes.log("learner") and "stored transitions" in processes.log("learner")
+
+
+def test_an_actor_acts_without_a_learner_and_catches_up(system):
+    processes, watcher, run, endpoint, tmp = system
+    sim_actor(processes, "sim-w-0", run, endpoint, tmp / "sim", "--pace", "free", "--seconds", "60")
+    time.sleep(4)                                                 # no learner anywhere yet
+    learner(processes, run, endpoint, tmp / "learner")
+    watcher.wait(lambda w: w.get("sim-w-0", "episodes") > 5 and w.get("learner", "iteration") > 0, 60,
+                 "the learner up and the actor's status")
+    assert processes.stop("sim-w-0") == 0
+    watcher.wait(lambda w: everything_stored(w, ["sim-w-0"]), 40, "the backlog of the time without a learner")
+
+
+def test_hostile_messages_are_refused_and_nothing_stops(system):
+    processes, watcher, run, endpoint, tmp = system
+    learner(processes, run, endpoint, tmp / "learner")
+    sim_actor(processes, "sim-h-0", run, endpoint, tmp / "sim", "--pace", "free")
+    watcher.wait(lambda w: w.get("sim-h-0", "snapshot_in_use") > 3, 60, "a policy in use")
+    keys, session = watcher.keys, watcher.session
+    good = wire.encode(snapshot(version=10**9))                  # valid, and far newer: accepted
+    wide = msgpack.unpackb(wire.encode(snapshot(version=10**9 + 1, sizes=(5, 6, 1), features=("pos", "vel", "voltage", "pending"))))
+    hostile = [b"\x00garbage", good[:-9], msgpack.packb(dict(msgpack.unpackb(good), schema=7)),
+               msgpack.packb(dict(wide, features=["pos", "vel", "voltage"], input_scale=[1.0] * 3)),  # wrong shape
+               msgpack.packb(dict(msgpack.unpackb(good), version="new"))]
+    for payload in hostile:  # spaced out: an actor takes snapshots latest-wins, so a burst would be one
+        session.put(keys.snapshot, payload)
+        session.put(keys.transitions("sim-h-0"), payload)           # and the learner gets them too
+        time.sleep(0.3)
+    session.put(keys.ack("sim-h-0"), b"\xc1")
+    # the learner sees every one (a FIFO); an actor takes snapshots latest-wins, so a hostile one may
+    # be overwritten by the learner's next before it is read: refused or never read, never used
+    watcher.wait(lambda w: w.get("sim-h-0", "refused_messages") >= 3
+                 and w.get("learner", "refused_messages") >= len(hostile), 30, "hostile messages refused")
+    assert max(watcher.in_use["sim-h-0"]) < 10**9
+    session.put(keys.snapshot, good)
+    watcher.wait(lambda w: w.get("sim-h-0", "snapshot_in_use") >= 10**9, 30, "the valid newer snapshot taken")
+    session.put(keys.snapshot, wire.encode(snapshot(version=5)))   # a replayed old one: ignored
+    time.sleep(1.0)
+    watcher.wait(lambda w: w.get("sim-h-0", "snapshot_in_use") >= 10**9, 5, "the newer policy kept")
+    assert all(p.poll() is None for p in processes.running.values()), "a process died"
+
+
+def start_virtual_cart(processes, tmp, *faults) -> str:
+    processes.start("cart", "virtual-cart", "--seed", "2", "--realtime", "--record", str(tmp / "cart.jsonl"), *faults)
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline:
+        first = processes.log("cart").splitlines()[:1]
+        if first and first[0].startswith("/dev/"):
+            return first[0].strip()
+        time.sleep(0.05)
+    raise AssertionError(f"the virtual cart printed no port: {processes.log('cart')}")
+
+
+def test_the_hardware_actor_drives_a_virtual_cart_and_leaves_the_motor_at_zero(system):
+    from simulator.virtual_cart import read_records
+
+    processes, watcher, run, endpoint, tmp = system
+    port = start_virtual_cart(processes, tmp)
+    learner(processes, run, endpoint, tmp / "learner")
+    actor = processes.start("actor", "actor", "--port", port, "--run", run, "--connect", endpoint,
+                            "--state-dir", str(tmp / "cart"), "--episodes", "3")
+    assert actor.wait(120) == 0, processes.log("actor")[-3000:]
+    watcher.wait(lambda w: everything_stored(w, ["cart-0"]), 30, "the cart's transitions stored")
+    assert processes.stop("learner") == 0
+    processes.stop("cart")
+    records = read_records(tmp / "cart.jsonl")
+    commands = [r for r in records if r["event"] == "command"]
+    assert commands[-1]["byte"] in (0x00, 0x80), "the last command must stop the motor"
+    statuses = [r for r in records if r["event"] == "status" and r["error"] is None]
+    assert len(statuses) > 3 * 250                                # three episodes and the moves between them
+    stored = stored_sequences(tmp / "learner" / "dataset.log")["cart-0"]
+    np.testing.assert_array_equal(np.sort(stored), np.arange(int(watcher.get("cart-0", "next_seq"))))
+    assert "SCHED_FIFO" in processes.log("actor") or "not permitted" in processes.log("actor")
+
+
+def test_a_lost_device_is_survived_and_the_actor_stops_cleanly(system):
+    processes, watcher, run, endpoint, tmp = system
+    port = start_virtual_cart(processes, tmp, "--stall-at", "4", "--stall-ms", "300")
+    learner(processes, run, endpoint, tmp / "learner")
+    processes.start("actor", "actor", "--port", port, "--run", run, "--connect", endpoint, "--state-dir", str(tmp / "cart"))
+    watcher.wait(lambda w: "device lost" in processes.log("actor") and w.get("cart-0", "rows") > 400, 60,
+                 "the stall noticed and acting resumed")
+    assert processes.running["actor"].poll() is None
+    assert processes.stop("actor") == 0
+    assert "recovering" in processes.log("actor")

@@ -1,0 +1,88 @@
+"""Actor and learner as on two machines: each in a network namespace of its own, joined to the
+router's namespace (this one) by a veth pair, with no route between them: everything they
+exchange goes through ``dcmotor router``, with the deploy configuration files of that set-up.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.system import Processes, Watcher, stored_sequences
+
+pytestmark = pytest.mark.slow
+DEPLOY = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
+
+
+def _ip(*args: str) -> None:
+    subprocess.run(["ip", *args], check=True, capture_output=True, text=True, timeout=10)
+
+
+@pytest.fixture
+def namespaces():
+    """Two namespaces, 10.231.1.0/24 (actor) and 10.231.2.0/24 (learner), each on a veth to here."""
+    if os.geteuid() != 0 or shutil.which("ip") is None:
+        pytest.skip("network namespaces need root and iproute2's 'ip' (CI runs as root)")
+    tag = uuid.uuid4().hex[:6]
+    made: list[str] = []
+    try:
+        for index, role in ((1, "a"), (2, "l")):
+            ns, host, guest = f"dcm{role}{tag}", f"vh{role}{tag}", f"vg{role}{tag}"
+            _ip("netns", "add", ns)
+            made.append(ns)
+            _ip("link", "add", host, "type", "veth", "peer", "name", guest)
+            _ip("link", "set", guest, "netns", ns)
+            _ip("addr", "add", f"10.231.{index}.1/24", "dev", host)
+            _ip("link", "set", host, "up")
+            _ip("-n", ns, "addr", "add", f"10.231.{index}.2/24", "dev", guest)
+            _ip("-n", ns, "link", "set", guest, "up")
+            _ip("-n", ns, "link", "set", "lo", "up")
+    except (subprocess.CalledProcessError, OSError) as error:
+        for ns in made:
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+        pytest.skip(f"cannot make network namespaces here: {getattr(error, 'stderr', error)}")
+    yield made
+    for ns in made:  # deleting a namespace deletes its end of the veth, and so the pair
+        subprocess.run(["ip", "netns", "del", ns], capture_output=True, timeout=10)
+
+
+def test_actor_and_learner_reach_each_other_only_through_the_router(namespaces, tmp_path):
+    actor_ns, learner_ns = namespaces
+    unreachable = subprocess.run(["ip", "netns", "exec", actor_ns, "python3", "-c",
+                                  "import socket; socket.create_connection(('10.231.2.2', 7447), timeout=2)"],
+                                 capture_output=True, text=True, timeout=20)
+    assert unreachable.returncode != 0 and "unreachable" in unreachable.stderr.lower()
+    processes = Processes(tmp_path / "logs")
+    run = "two-machines"
+    watcher = None
+    try:
+        processes.start("router", "router", "--zenoh-config", str(DEPLOY / "router" / "router.json5"),
+                        "--listen", "tcp/10.231.1.1:7447", "tcp/10.231.2.1:7447", "tcp/127.0.0.1:0")
+        time.sleep(1.0)
+        client = str(DEPLOY / "router" / "client.json5")
+        processes.start("learner", "learner", "--run", run, "--zenoh-config", client, "--connect", "tcp/10.231.2.1:7447",
+                        "--state-dir", str(tmp_path / "learner"), prefix=("ip", "netns", "exec", learner_ns))
+        processes.start("sim-ns-0", "sim-actor", "--run", run, "--zenoh-config", client, "--connect", "tcp/10.231.1.1:7447",
+                        "--id", "sim-ns-0", "--sim", "physics", "--pace", "free", "--state-dir", str(tmp_path / "sim"),
+                        prefix=("ip", "netns", "exec", actor_ns))
+        watcher = Watcher(run, "tcp/10.231.1.1:7447")
+        watcher.wait(lambda w: w.get("sim-ns-0", "snapshot_in_use") > 3 and w.get("learner", "iteration") > 3, 90,
+                     "snapshots crossing the router")
+        assert processes.stop("sim-ns-0") == 0
+        watcher.wait(lambda w: w.get("learner", "upto/sim-ns-0") == w.get("sim-ns-0", "next_seq") > 0, 30,
+                     "every transition stored")
+        sent = int(watcher.get("sim-ns-0", "next_seq"))
+        assert processes.stop("learner") == 0
+        np.testing.assert_array_equal(np.sort(stored_sequences(tmp_path / "learner" / "dataset.log")["sim-ns-0"]),
+                                      np.arange(sent))
+    finally:
+        if watcher is not None:
+            watcher.close()
+        processes.stop_all()

@@ -67,6 +67,25 @@ def _stop_flag(seconds: float | None) -> threading.Event:
     return stop
 
 
+def _log_off_the_loop(level: str, fmt: str) -> None:
+    """Log records are queued; a listener thread writes them, so that a slow file or pipe never
+    holds up the control loop (it only appends to a queue, and logs only when something is wrong)."""
+    import logging.handlers
+    import queue
+
+    records: queue.SimpleQueue = queue.SimpleQueue()
+    handler = logging.StreamHandler()
+    handler.setFormatter(logging.Formatter(fmt))
+    listener = logging.handlers.QueueListener(records, handler)
+    listener.start()
+    root = logging.getLogger()
+    root.handlers[:] = [logging.handlers.QueueHandler(records)]
+    root.setLevel(level)
+    import atexit
+
+    atexit.register(listener.stop)
+
+
 def _usage_error(prog: str, message: str) -> int:
     print(f"{prog}: {message}", file=sys.stderr)
     return 2
@@ -86,6 +105,9 @@ def sim_actor_parser() -> argparse.ArgumentParser:
                         help="free: as fast as possible; realtime: 50 Hz; snapshot (default): one episode per wheel "
                              "per snapshot version, so the learner stays current")
     parser.add_argument("--episodes-per-snapshot", type=int, default=1)
+    parser.add_argument("--nice", type=int, default=10,
+                        help="scheduling niceness (default 10): simulators take the CPU the learner and the cart's "
+                             "actor leave, not the other way round")
     parser.add_argument("--id", help="actor id (default sim-<host>-0); with --count N the ids are <id>-0 .. <id>-(N-1) "
                                      "(default prefix sim-<host>)")
     _common_options(parser)
@@ -96,7 +118,7 @@ def sim_actor_main(argv: list[str]) -> int:
     parser = sim_actor_parser()
     args = parser.parse_args(argv)
     prog = parser.prog
-    logging.basicConfig(level=args.log_level, format=f"%(asctime)s sim-actor %(levelname)s %(message)s")
+    logging.basicConfig(level=args.log_level, format="%(asctime)s sim-actor %(levelname)s %(message)s")
     if args.count < 1 or args.wheels < 1 or args.episodes_per_snapshot < 1:
         return _usage_error(prog, "--count, --wheels and --episodes-per-snapshot must be >= 1")
     if args.count > 1:
@@ -116,6 +138,9 @@ def sim_actor_main(argv: list[str]) -> int:
         return _supervise_children(argv, ids, seed)
     from actor.environments import SimEnvironment
 
+    if args.nice:
+        os.nice(args.nice)
+    sys.setswitchinterval(0.001)  # the courier thread gets its turn beside a busy loop
     actor = ids[0]
     env = SimEnvironment(dynamics, args.wheels, TaskSettings(), args.sim, seed=seed)
     settings = LoopSettings(pace=args.pace, episodes_per_snapshot=args.episodes_per_snapshot, block_when_full=True)
@@ -181,7 +206,7 @@ def actor_main(argv: list[str]) -> int:
     parser = actor_parser()
     args = parser.parse_args(argv)
     prog = parser.prog
-    logging.basicConfig(level=args.log_level, format="%(asctime)s actor %(levelname)s %(message)s")
+    _log_off_the_loop(args.log_level, "%(asctime)s actor %(levelname)s %(message)s")
     try:
         check_actor(args.id)
         if not args.id.startswith("cart-"):
@@ -223,6 +248,7 @@ def _run_actor(args: argparse.Namespace, actor: str, simulator: str, env, settin
         from actor.driver import CartError
 
         loop.on_episode_boundary = courier.revive
+        sys.setswitchinterval(0.0005)  # should the log listener hold the GIL, the loop gets it back fast
         if args.priority > 0:
             log.info("control loop: %s", enter_realtime(args.priority))
         freeze_gc()

@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import logging
 import os
+import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -23,7 +25,8 @@ import numpy as np
 import zenoh
 
 from actor.journal import Journal
-from actor.ring import ABORTED, EPISODE_BASE, IN_USE, LOOP_PID, OVERRUNS, REFUSED, STOPPED, PolicySlot, RingReader, SharedBlock
+from actor.ring import (ABORTED, EPISODE_BASE, IN_USE, LOOP_PID, OVERRUNS, REFUSED, STOPPED, SWITCH_LATENCY_US,
+                        SWITCHES, PolicySlot, RingReader, SharedBlock)
 from protocol import wire
 from protocol.keys import RunKeys, actor_source
 from protocol.task import TaskSettings, is_goal
@@ -51,7 +54,11 @@ class CourierSettings:
     batch_rows: int = 2048
     """Transitions per message at most."""
     resend_after_s: float = 2.0
-    """Send a batch again when it is unacknowledged this long."""
+    """Send a batch again when it is unacknowledged this long and the learner has acknowledged
+    nothing new meanwhile (a slow learner is not flooded); each further resend waits twice as
+    long, up to ``resend_max_s``. A batch the learner has overtaken (it holds later ones) was
+    lost on the way and goes again at once, as does everything when a learner (re)appears."""
+    resend_max_s: float = 30.0
     resend_bytes_per_tick: int = 2 << 20
     sync_every_s: float = 0.5
     status_every_s: float = 1.0
@@ -105,6 +112,15 @@ class Courier:
         self._aborted_seen = 0
         self._best_version = 0
         self._telemetry_rows: list[np.ndarray] = []
+        self._reply_ms: deque[float] = deque(maxlen=3000)  # the loop's own view of its recent replies
+        self._switch_ms: deque[tuple[float, float]] = deque(maxlen=5000)  # (when, snapshot made -> used)
+        self._switches_seen = 0
+        self._ack_progress_at = time.monotonic()
+        self._acked_seen = 0
+        self._syncing = threading.Event()
+        self._closing = threading.Event()
+        self._syncer = threading.Thread(target=self._sync_loop, name="journal-sync", daemon=True)
+        self._syncer.start()
         self._episode_log: list[tuple[int, float, float]] = []
         now = time.monotonic()
         self._last_sync = self._last_status = self._last_telemetry = now
@@ -123,13 +139,17 @@ class Courier:
     # -- the tick --------------------------------------------------------------------------
 
     def tick(self) -> None:
+        switches = int(self.block.header[SWITCHES])
+        if switches != self._switches_seen:  # sampled: at most one per tick when snapshots come faster
+            self._switches_seen = switches
+            self._switch_ms.append((time.monotonic(), self.block.header[SWITCH_LATENCY_US] / 1e3))
         self._take_rows()
         self._take_snapshots()
         self._take_acks()
         self._resend()
         now = time.monotonic()
-        if now - self._last_sync >= self.settings.sync_every_s:
-            self.journal.sync()
+        if now - self._last_sync >= self.settings.sync_every_s and not self._syncing.is_set():
+            self._syncing.set()  # the fsync runs beside the tick: a busy disk must not delay sending
             self._last_sync = now
         if now - self._last_status >= self.settings.status_every_s:
             self._publish_status()
@@ -165,7 +185,15 @@ class Courier:
         self._publish_status()
         self._log_telemetry()
 
+    def _sync_loop(self) -> None:
+        while not self._closing.is_set():
+            if self._syncing.wait(0.2):
+                self.journal.sync()
+                self._syncing.clear()
+
     def close(self) -> None:
+        self._closing.set()
+        self._syncer.join(timeout=5)
         self.journal.close()
         self.telemetry.close()
         for entity in (self._token, self._learners, self._sub_ack, self._sub_snapshot, self._pub_status,
@@ -196,11 +224,13 @@ class Courier:
         payload = wire.encode(batch)
         entry = self.journal.append(payload, first_seq, len(rows), int(episodes.max()))
         self._put(self._pub_transitions, payload)
-        entry.sent_at = time.monotonic()
+        entry.sent_at, entry.tries = time.monotonic(), 1
         self.counters.sent_batches += 1
         self.counters.rows += len(rows)
         self.counters.late_steps += int(rows["late"].sum())
         self._follow_episodes(rows, first_seq)
+        if self.source == "real":
+            self._reply_ms.extend(rows["reply_ms"].tolist())
         if self.telemetry.enabled and self.source == "real":
             self._telemetry_rows.append(np.column_stack([batch.seqs, rows["t_wall"]] + [
                 rows[column][:, index] if index is not None else rows[column] for column, index in CART_SIGNALS.values()]))
@@ -258,7 +288,9 @@ class Courier:
         if ack.actor != self.settings.actor:
             self.rejections.note(wire.InvalidFieldError(f"ack for '{ack.actor}' on this actor's key"), key)
             return
-        self.journal.acknowledge(ack.upto, ack.ranges)
+        if self.journal.acknowledge(ack.upto, ack.ranges) or ack.upto > self._acked_seen:
+            self._ack_progress_at = time.monotonic()
+        self._acked_seen = max(self._acked_seen, ack.upto)
 
     def _resend(self) -> None:
         while True:  # a learner that (re)appeared gets everything unacknowledged at once
@@ -267,16 +299,20 @@ class Courier:
                 break
             if sample.kind == zenoh.SampleKind.PUT:
                 for entry in self.journal.entries:
-                    entry.sent_at = 0.0
-        now = time.monotonic()
-        budget = self.settings.resend_bytes_per_tick
+                    entry.sent_at, entry.tries = 0.0, 0
+        s, now = self.settings, time.monotonic()
+        stalled = now - self._ack_progress_at > s.resend_after_s
+        budget = s.resend_bytes_per_tick
         for entry in self.journal.entries:
             if budget <= 0:
                 break
-            if now - entry.sent_at < self.settings.resend_after_s:
+            overtaken = entry.end_seq <= self.journal.highest_stored and now - entry.sent_at > s.resend_after_s / 4
+            due = stalled and now - entry.sent_at > min(s.resend_after_s * 2 ** entry.tries, s.resend_max_s)
+            if not (overtaken or due or entry.sent_at == 0.0):
                 continue
             self._put(self._pub_transitions, self.journal.read(entry))
             entry.sent_at = now
+            entry.tries += 1
             budget -= entry.length
             self.counters.resent_batches += 1
 
@@ -313,7 +349,19 @@ class Courier:
                 "sent_batches": c.sent_batches, "resent_batches": c.resent_batches, "put_errors": c.put_errors,
                 "snapshot_in_use": int(header[IN_USE]), "snapshots_forwarded": c.snapshots_forwarded,
                 "refused_by_loop": int(header[REFUSED]), "refused_messages": self.rejections.total,
-                "ring_overruns": int(header[OVERRUNS]), **c.extra}
+                "ring_overruns": int(header[OVERRUNS]), **self._reply_summary(), **c.extra}
+
+    def _reply_summary(self) -> dict[str, float]:
+        figures = {}
+        if self._reply_ms:
+            replies = np.fromiter(self._reply_ms, float)
+            figures.update(reply_p99_ms=float(np.percentile(replies, 99)), reply_max_ms=float(replies.max()))
+        recent = np.array([ms for when, ms in self._switch_ms if when > time.monotonic() - 30])
+        if recent.size:
+            figures.update(snapshot_latency_p50_ms=float(np.percentile(recent, 50)),
+                           snapshot_latency_p99_ms=float(np.percentile(recent, 99)),
+                           snapshot_latency_max_ms=float(recent.max()))
+        return figures
 
     def _publish_status(self) -> None:
         status = wire.Status("actor", self.settings.actor, self.status_values(), self.settings.simulator)

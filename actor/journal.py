@@ -37,6 +37,8 @@ class Entry:
     length: int
     sent_at: float = 0.0
     """time.monotonic() of the last send (0: never, send at once)."""
+    tries: int = 0
+    """Sends so far; each resend waits twice as long as the one before."""
 
     @property
     def end_seq(self) -> int:
@@ -57,6 +59,8 @@ class Journal:
         self._acked_path = self.directory / "acked.json"
         self.acked_upto = self._read_acked()
         self._acked_written = self.acked_upto
+        self.highest_stored = self.acked_upto
+        """The learner holds something up to here: an unacknowledged batch below it was lost on the way."""
         numbers = sorted(int(m.group(1)) for p in self.directory.iterdir() if (m := _SEGMENT.fullmatch(p.name)))
         for number in numbers:
             self._load(number)
@@ -115,6 +119,8 @@ class Journal:
         if self.acked_upto != self._acked_written:
             atomic_write(self._acked_path, json.dumps({"upto": self.acked_upto}).encode())
             self._acked_written = self.acked_upto
+        self.highest_stored = self.acked_upto
+        """The learner holds something up to here: an unacknowledged batch below it was lost on the way."""
 
     @property
     def unacked_rows(self) -> int:
@@ -126,6 +132,7 @@ class Journal:
             return entry.end_seq <= upto or any(lo <= entry.first_seq and entry.end_seq <= hi for lo, hi in ranges)
 
         self.acked_upto = max(self.acked_upto, upto)
+        self.highest_stored = max([self.highest_stored, upto, *(hi for _, hi in ranges)])
         kept = [e for e in self.entries if not stored(e)]
         dropped = len(self.entries) - len(kept)
         self.entries = kept

@@ -29,7 +29,8 @@ from typing import Callable
 import numpy as np
 
 from actor.environments import DeviceLost, StepOutcome
-from actor.ring import HEARTBEAT_NS, IN_USE, REFUSED, ROW, STOPPED, PolicySlot, RingWriter, SharedBlock
+from actor.ring import (HEARTBEAT_NS, IN_USE, REFUSED, ROW, STOPPED, SWITCH_LATENCY_US, SWITCHES, PolicySlot,
+                        RingWriter, SharedBlock)
 from protocol import wire
 from protocol.policy import GreedyPolicy
 from protocol.task import TaskSettings
@@ -109,6 +110,8 @@ class ActorLoop:
             return False
         self.policy, self.version, self.directions = policy, snapshot.version, snapshot.directions
         self.block.header[IN_USE] = self.version
+        self.block.header[SWITCH_LATENCY_US] = int(max(time.time() - snapshot.t_wall, 0.0) * 1e6)
+        self.block.header[SWITCHES] += 1
         self._started_on_version, self._version_since = 0, time.monotonic()
         return True
 
@@ -158,7 +161,7 @@ class ActorLoop:
 
     def run(self, should_stop: Callable[[], bool], max_episodes: int | None = None) -> None:
         """Act until ``should_stop()`` or ``max_episodes`` have ended; open episodes are then aborted."""
-        env, settings = self.env, self.settings
+        env = self.env
         period_s = self.task.control_period_s
         self._should_stop = should_stop
         self.poll_snapshot()

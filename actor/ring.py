@@ -31,12 +31,14 @@ ROW = np.dtype([
 
 _HEADER_WORDS = 16
 (WRITTEN, CONSUMED, ABORTED, OVERRUNS, LOOP_PID, HEARTBEAT_NS, SLOT_SEQ, SLOT_LENGTH, SLOT_CRC, IN_USE,
- EPISODE_BASE, REFUSED, STOPPED) = range(13)
+ EPISODE_BASE, REFUSED, STOPPED, SWITCHES, SWITCH_LATENCY_US) = range(15)
 """Header words: rows written by the loop; rows the courier has taken; A where every episode
 below A that has not ended was aborted (device lost, shutdown); rows overwritten unread; the
 loop's pid; its last heartbeat (monotonic ns); the policy slot's sequence counter, length and
 CRC; the snapshot version the loop acts on; 1 + the number the courier gives the loop's
-episode 0 (0: not yet chosen); snapshots the loop refused; 1 once the loop has stopped."""
+episode 0 (0: not yet chosen); snapshots the loop refused; 1 once the loop has stopped; how
+many snapshots the loop has taken, and for the last, microseconds from the learner making it
+to the loop acting on it (wall clocks: on one machine, or NTP-synchronised ones)."""
 SLOT_BYTES = 1 << 16
 
 

@@ -37,7 +37,7 @@ class PatternSet:
         self.hints = np.zeros(lanes, dtype=np.int64)
         self.evicted = np.zeros(lanes, dtype=np.int64)
         """Transitions (repeats included) whose rows ``evict`` dropped."""
-        self._seen: list[dict[bytes, int]] = [{} for _ in range(lanes)]
+        self._seen: list[dict[int, int]] = [{} for _ in range(lanes)]  # row hash -> row
 
     def _grow(self, needed: int) -> None:
         if needed <= self.capacity:
@@ -53,42 +53,61 @@ class PatternSet:
     def append(self, lane: int, inputs: np.ndarray, next_states: np.ndarray, costs: np.ndarray,
                bootstrap: np.ndarray, hint: bool = False, source: int = 0) -> None:
         """Add rows to one lane; a row equal (in float32, as stored) to an earlier one of the same
-        source raises its count."""
+        source raises its count.
+
+        Rows are found again by a 64-bit hash of their bits; a hash that matches a row with other
+        bits (a collision, never seen in practice) is simply stored as a row of its own, which
+        leaves the loss unchanged: merging is only a saving."""
         rows = np.concatenate([inputs, next_states, costs[:, None], bootstrap[:, None]], axis=1).astype(np.float32)
         seen = self._seen[lane]
         fresh: list[int] = []
         repeats: list[int] = []
+        where: list[int] = []
         self._calls += 1
-        tag = source.to_bytes(4, "little", signed=True) if source else b""
-        for i, key in enumerate(map(bytes, rows)):
-            key += tag
+        start = int(self.rows[lane])
+        for i, key in enumerate(_row_hashes(rows, source).tolist()):
             row = seen.get(key)
             if row is None:
-                seen[key] = int(self.rows[lane]) + len(fresh)
+                seen[key] = start + len(fresh)
                 fresh.append(i)
             else:
                 repeats.append(row)
-        if fresh:
-            start = int(self.rows[lane])
-            self._grow(start + len(fresh))
-            new = torch.from_numpy(np.ascontiguousarray(rows[fresh].T))
-            span = slice(start, start + len(fresh))
-            self.inputs[lane, :, span] = new[0:4]
-            self.next_states[lane, :, span] = new[4:7]
-            self.costs[lane, span] = new[7]
-            self.bootstrap[lane, span] = new[8]
-            self.counts[lane, span] = 1.0
-            self.source[lane, span] = source
-            self.last_seen[lane, span] = self._calls
-            self.rows[lane] += len(fresh)
+                where.append(i)
+        self._store(lane, rows[fresh], source)
         if repeats:  # after the fresh rows are written: a repeat may be of a row new in this call
             index = torch.as_tensor(repeats)
-            self.counts[lane].index_add_(0, index, torch.ones(len(repeats)))
+            same = (self._stored_rows(lane, index).view(np.uint32) == rows[where].view(np.uint32)).all(axis=1)
+            if not same.all():  # a hash collision: keep those rows as rows of their own
+                self._store(lane, rows[np.asarray(where)[~same]], source)
+                index = index[torch.from_numpy(same)]
+            self.counts[lane].index_add_(0, index, torch.ones(len(index)))
             self.last_seen[lane, index] = self._calls
         if hint:
             self.hints[lane] += len(rows)
         else:
             self.transitions[lane] += len(rows)
+
+    def _store(self, lane: int, rows: np.ndarray, source: int) -> None:
+        """Write new distinct rows at the end of a lane."""
+        if not len(rows):
+            return
+        start = int(self.rows[lane])
+        self._grow(start + len(rows))
+        new = torch.from_numpy(np.ascontiguousarray(rows.T))
+        span = slice(start, start + len(rows))
+        self.inputs[lane, :, span] = new[0:4]
+        self.next_states[lane, :, span] = new[4:7]
+        self.costs[lane, span] = new[7]
+        self.bootstrap[lane, span] = new[8]
+        self.counts[lane, span] = 1.0
+        self.source[lane, span] = source
+        self.last_seen[lane, span] = self._calls
+        self.rows[lane] += len(rows)
+
+    def _stored_rows(self, lane: int, index: torch.Tensor) -> np.ndarray:
+        """The float32 rows at ``index``, as ``append`` builds them."""
+        return torch.cat([self.inputs[lane][:, index], self.next_states[lane][:, index],
+                          self.costs[lane][index][None], self.bootstrap[lane][index][None]]).T.contiguous().numpy()
 
     def view(self, source_weights: torch.Tensor | None = None
              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -134,3 +153,16 @@ class PatternSet:
         self._seen[lane] = {key: new_index[row] for key, row in self._seen[lane].items() if keep_list[row]}
         self.rows[lane] = kept
         return excess
+
+
+_FNV_OFFSET, _FNV_PRIME = np.uint64(0xCBF29CE484222325), np.uint64(0x100000001B3)
+
+
+def _row_hashes(rows: np.ndarray, source: int) -> np.ndarray:
+    """A 64-bit FNV-1a-style hash of each float32 row's bits and its source, vectorised."""
+    words = np.ascontiguousarray(rows).view(np.uint32).astype(np.uint64)
+    hashes = np.full(len(rows), _FNV_OFFSET ^ np.uint64(source & 0xFFFFFFFF), dtype=np.uint64)
+    for column in words.T:
+        hashes ^= column
+        hashes *= _FNV_PRIME
+    return hashes

@@ -121,7 +121,7 @@ class DatasetStore:
 
     @property
     def rows(self) -> int:
-        return sum(s.count for s in self.held.values())
+        return sum(s.count for s in list(self.held.values()))  # read by other threads than the writer
 
     def close(self) -> None:
         self.log.sync()

@@ -83,14 +83,31 @@ class RecordLog:
             self._offsets.append((offset + _HEADER.size, length))
             offset += _HEADER.size + length
         self.end = offset
-        if offset < size:
+        if offset < size and not self.read_only:  # a reader leaves a tail being written to ``follow``
             self.cut_bytes = size - offset
             log.warning("%s: %s at byte %d; cutting off the last %d bytes (%d whole records kept)",
                         self.path, problem, offset, self.cut_bytes, len(self._offsets))
-            if not self.read_only:
-                f.truncate(offset)
-                os.fsync(f.fileno())
+            f.truncate(offset)
+            os.fsync(f.fileno())
         f.seek(self.end)
+
+    def follow(self, max_records: int | None = None) -> list[bytes]:
+        """Records another process appended since the last call (read-only logs): a record still
+        being written, cut short or not yet matching its checksum, is left for the next call."""
+        size = os.fstat(self._file.fileno()).st_size
+        found: list[bytes] = []
+        while self.end + _HEADER.size <= size and (max_records is None or len(found) < max_records):
+            length, crc = _HEADER.unpack(os.pread(self._file.fileno(), _HEADER.size, self.end))
+            start = self.end + _HEADER.size
+            if length > MAX_RECORD or start + length > size:
+                break
+            payload = os.pread(self._file.fileno(), length, start)
+            if zlib.crc32(payload) != crc:
+                break
+            self._offsets.append((start, length))
+            self.end = start + length
+            found.append(payload)
+        return found
 
     def __len__(self) -> int:
         return len(self._offsets)
@@ -124,9 +141,9 @@ class RecordLog:
         return where
 
     def sync(self) -> None:
-        """Make every appended record durable (fsync)."""
-        if not self.read_only:
-            os.fsync(self._file.fileno())
+        """Make every appended record durable (fdatasync: the data and the file's new length)."""
+        if not self.read_only and not self._file.closed:
+            os.fdatasync(self._file.fileno())
 
     def close(self) -> None:
         if not self._file.closed:

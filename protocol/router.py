@@ -14,8 +14,6 @@ import sys
 import threading
 import time
 
-import zenoh
-
 from protocol import transport
 
 log = logging.getLogger("dcmotor.router")

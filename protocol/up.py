@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 import signal
 import socket
@@ -202,7 +201,7 @@ def supervise(args, run: str, endpoint: str, children: list[Child]) -> tuple[Wat
     with transport.open_session(config, "watcher of dcmotor up") as session:
         statuses = session.declare_subscriber(f"{keys.base}/**/status", zenoh.handlers.FifoChannel(1024))
         snapshots = session.declare_subscriber(keys.snapshot, zenoh.handlers.RingChannel(1))
-        learner = next(c for c in children if c.name == "learner").start()
+        next(c for c in children if c.name == "learner").start()
         cart = next((c for c in children if c.name == "cart"), None)
         if cart is not None:
             cart.start()

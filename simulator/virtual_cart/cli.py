@@ -48,6 +48,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"dcmotor virtual-cart: {error}", file=sys.stderr)
         return 2
     print(cart.open(), flush=True)
+    sys.setswitchinterval(0.0005)  # the device loop gets the GIL back within 0.5 ms of the recorder's writes
 
     def request_stop(signum: int, frame: object) -> None:
         # The loop runs in a worker thread; the main thread only waits, so stop() cannot deadlock.

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 import time
 from typing import Any, Iterable, TextIO
 
@@ -25,28 +26,50 @@ import numpy as np
 
 
 class Recorder:
-    """Keeps records in memory (optional) and writes them as JSON lines (optional)."""
+    """Keeps records in memory (optional) and writes them as JSON lines (optional).
 
-    def __init__(self, path: str | os.PathLike | None = None, keep: bool = True) -> None:
+    The device loop only appends lines to a list; a writer thread puts them in the file every
+    ``flush_s``, so that a file system busy with someone else's writes never stalls the loop."""
+
+    def __init__(self, path: str | os.PathLike | None = None, keep: bool = True, flush_s: float = 0.2) -> None:
         self.records: list[dict[str, Any]] = []
         self._keep = keep
         self._file: TextIO | None = None
+        self._lines: list[str] = []
+        self._stop = threading.Event()
+        self._writer: threading.Thread | None = None
         if path is not None:
             try:
                 self._file = open(path, "w", encoding="utf-8")
             except OSError as error:
                 raise ValueError(f"--record {path}: cannot write ({error})") from error
+            self._writer = threading.Thread(target=self._write_loop, args=(flush_s,), name="recorder", daemon=True)
+            self._writer.start()
 
     def add(self, event: str, t_ns: int | None = None, **fields: Any) -> dict[str, Any]:
         record = {"event": event, "t_ns": time.perf_counter_ns() if t_ns is None else int(t_ns), **fields}
         if self._keep:
             self.records.append(record)
         if self._file is not None:
-            self._file.write(json.dumps(record, separators=(",", ":")) + "\n")
+            self._lines.append(json.dumps(record, separators=(",", ":")))
         return record
+
+    def _write_loop(self, flush_s: float) -> None:
+        while not self._stop.wait(flush_s):
+            self._flush()
+
+    def _flush(self) -> None:
+        lines, self._lines = self._lines, []  # one atomic swap: the loop appends to the new list
+        if lines and self._file is not None:
+            self._file.write("\n".join(lines) + "\n")
+            self._file.flush()
 
     def close(self) -> None:
         if self._file is not None:
+            self._stop.set()
+            if self._writer is not None and self._writer is not threading.current_thread():
+                self._writer.join(timeout=5)
+            self._flush()
             self._file.close()
             self._file = None
 

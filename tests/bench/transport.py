@@ -1,0 +1,119 @@
+"""The wire under load: latencies both ways, ingest rate, and every sequence number accounted for.
+
+    python tests/bench/transport.py [--seconds S] [--sims N] [--wheels W]
+
+A learner, N free-running sim actors (default 8, W wheels each: they make the load) and one
+sim actor paced at 50 Hz like the cart (``sim-rt-0``: its latencies are the ones that matter
+for the cart), all separate processes over Zenoh on loopback, for S seconds (default 90, the
+first 20 a warm-up; latencies are the learner's over its last 30 s). Then the actors stop, and the learner must hold every sequence number
+each of them sent, once. Figures:
+
+- transition latency: a row's step -> in the learner's dataset (appended; the fit reads it), ms;
+- durable latency: a row's step -> the dataset made durable (fdatasync), when it is acknowledged, ms;
+- snapshot latency: a snapshot published -> the first step acting on it, at an actor, ms;
+- ingest: transitions stored per second over the measured part, all actors together.
+
+The last line is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+import numpy as np  # noqa: E402
+
+from tests.system import Processes, Watcher, free_endpoint, stored_sequences  # noqa: E402
+
+WARM_UP_S = 20.0
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seconds", type=float, default=90.0)
+    parser.add_argument("--sims", type=int, default=8)
+    parser.add_argument("--wheels", type=int, default=16)
+    parser.add_argument("--out", default="/tmp/dcmotor-transport")
+    parser.add_argument("--learner-set", nargs="*", default=[], metavar="KEY=VALUE", help="NFQSettings for the learner")
+    args = parser.parse_args()
+    out = Path(args.out) / time.strftime("%Y%m%d-%H%M%S")
+    processes = Processes(out / "logs")
+    endpoint, run = free_endpoint(), f"transport-{os.getpid()}"
+    actors = [f"sim-load-{i}" for i in range(args.sims)]
+    watcher = Watcher(run, endpoint)
+    try:
+        processes.start("learner", "learner", "--run", run, "--listen", endpoint, "--state-dir", str(out / "learner"),
+                        *(["--set", *args.learner_set] if args.learner_set else []))
+        watcher.wait(lambda w: "learner" in w.status, 60, "the learner up")
+        for index, actor in enumerate(actors):
+            processes.start(actor, "sim-actor", "--run", run, "--connect", endpoint, "--id", actor, "--sim", "physics",
+                            "--wheels", str(args.wheels), "--pace", "free", "--state-dir", str(out / actor),
+                            "--seed", str(index))
+        processes.start("sim-rt-0", "sim-actor", "--run", run, "--connect", endpoint, "--id", "sim-rt-0", "--sim", "physics",
+                        "--pace", "realtime", "--nice", "0", "--state-dir", str(out / "sim-rt-0"))
+        time.sleep(WARM_UP_S)
+        watcher.poll()
+        stored_before, began = watcher.get("learner", "stored_rows"), time.monotonic()
+        while time.monotonic() - began < args.seconds - WARM_UP_S:
+            time.sleep(5)
+            watcher.poll()
+            print(f"stored {watcher.get('learner', 'stored_rows'):,.0f}  iteration {watcher.get('learner', 'iteration'):.0f}"
+                  f"  load {os.getloadavg()[0]:.1f}", file=sys.stderr, flush=True)
+        watcher.poll()
+        rate = (watcher.get("learner", "stored_rows") - stored_before) / (time.monotonic() - began)
+        learner = dict(watcher.status.get("learner", {}))
+        rt = dict(watcher.status.get("sim-rt-0", {}))
+        load = {a: dict(watcher.status.get(a, {})) for a in actors}
+        everyone = actors + ["sim-rt-0"]
+        for actor in everyone:
+            processes.stop(actor)
+        drained = True
+        try:
+            watcher.wait(lambda w: all(w.get("learner", f"upto/{a}") == w.get(a, "next_seq") > 0 for a in everyone), 120,
+                         "every actor's transitions stored")
+        except AssertionError as error:
+            drained = False
+            print(error, file=sys.stderr)
+        sent = {a: int(watcher.get(a, "next_seq")) for a in everyone}
+        processes.stop("learner")
+    finally:
+        watcher.close()
+        processes.stop_all()
+    stored = stored_sequences(out / "learner" / "dataset.log")
+    lost = duplicates = 0
+    for actor, count in sent.items():
+        seqs = stored.get(actor, np.array([], np.int64))
+        unique = np.unique(seqs)
+        duplicates += len(seqs) - len(unique)
+        lost += count - int(np.isin(np.arange(count), unique).sum())
+    report = {
+        "transition_latency_p99_ms": _round(learner.get("transition_latency_p99_ms/sim-rt-0")),
+        "transition_latency_p99_ms_all_actors": _round(learner.get("transition_latency_p99_ms")),
+        "transition_latency_max_ms_all_actors": _round(learner.get("transition_latency_max_ms")),
+        "snapshot_latency_p99_ms": _round(rt.get("snapshot_latency_p99_ms")),
+        "snapshot_latency_max_ms": _round(rt.get("snapshot_latency_max_ms")),
+        "snapshot_latency_p99_ms_load_actors": _round(max((load[a].get("snapshot_latency_p99_ms", 0) for a in actors),
+                                                          default=None)),
+        "durable_latency_p99_ms": _round(learner.get("durable_latency_p99_ms/sim-rt-0")),
+        "commit_p99_ms": _round(learner.get("commit_p99_ms")), "commit_max_ms": _round(learner.get("commit_max_ms")),
+        "ingest_per_s": round(rate), "sent": sum(sent.values()), "received": int(sum(len(np.unique(v)) for v in stored.values())),
+        "lost": lost, "duplicates_stored": duplicates, "drained": drained,
+        "duplicates_dropped_by_learner": int(learner.get("duplicates", 0)), "learner_iterations": int(learner.get("iteration", 0)),
+        "sims": args.sims, "wheels": args.wheels, "seconds": args.seconds,
+    }
+    print(json.dumps(report))
+    return 0
+
+
+def _round(value) -> float | None:
+    return None if value is None else round(float(value), 2)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

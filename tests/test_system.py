@@ -181,3 +181,10 @@ def test_a_lost_device_is_survived_and_the_actor_stops_cleanly(system):
     assert processes.running["actor"].poll() is None
     assert processes.stop("actor") == 0
     assert "recovering" in processes.log("actor")
+
+
+def test_a_learner_starts_from_recorded_data_before_any_actor(system, data_dir):
+    processes, watcher, run, endpoint, tmp = system
+    learner(processes, run, endpoint, tmp / "learner", "--data", str(data_dir))
+    watcher.wait(lambda w: w.get("learner", "iteration") >= 3 and w.versions, 120, "snapshots from recorded data alone")
+    assert watcher.get("learner", "real_rows") > 80_000 and watcher.get("learner", "stored_rows") == 0

@@ -39,11 +39,13 @@ def bad_config(tmp_path) -> Path:
     (("sim-actor", "--params", "/nonexistent.json"), "--params"),
     (("sim-actor", "--sim", "knn", "--data", "/nonexistent"), "--sim knn"),
     (("router", "--listen", "nonsense"), "router"),
+    (("learner", "--zenoh-config", "deploy/zenoh/router/client.json5", "--connect", "tcp/127.0.0.1:9", "--state-dir", "{tmp}"),
+     "Unable to connect to any of [Single(tcp/127.0.0.1:9)]"),
     (("up", "--minutes", "0"), "--minutes must be > 0"),
     (("up", "--port", "/dev/nonexistent-cart"), "--port /dev/nonexistent-cart: no such serial device"),
 ])
-def test_bad_input_is_named_in_one_line(args, words, bad_config):
-    args = tuple(str(bad_config) if a == "{bad}" else a for a in args)
+def test_bad_input_is_named_in_one_line(args, words, bad_config, tmp_path):
+    args = tuple(str(bad_config) if a == "{bad}" else str(tmp_path) if a == "{tmp}" else a for a in args)
     result = dcmotor(*args)
     assert result.returncode == 2, (result.stdout, result.stderr)
     assert words in result.stderr, result.stderr

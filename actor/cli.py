@@ -46,6 +46,8 @@ def _common_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, metavar="N", help="stop after N episodes (default: run until stopped)")
     parser.add_argument("--seconds", type=float, metavar="S", help="stop after S seconds")
     parser.add_argument("--seed", type=int, default=None, help="seed of starts and exploration")
+    parser.add_argument("--verify-key", metavar="FILE", help="the learner's public key (dcmotor keys: snapshot-verify.pub): "
+                                                           "act only on snapshots it signed")
     parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     transport.add_options(parser)
     telemetry.add_options(parser)
@@ -84,6 +86,13 @@ def _log_off_the_loop(level: str, fmt: str) -> None:
     import atexit
 
     atexit.register(listener.stop)
+
+
+def _check_verify_key(args: argparse.Namespace) -> None:
+    if args.verify_key:
+        from protocol.signing import SnapshotVerifier
+
+        SnapshotVerifier(args.verify_key, args.run)  # a KeyFileError (a ValueError) names the file
 
 
 def _usage_error(prog: str, message: str) -> int:
@@ -130,6 +139,7 @@ def sim_actor_main(argv: list[str]) -> int:
         for actor in ids:
             check_actor(actor)
         transport.config_from_options(args)  # a bad config fails here, before any process starts
+        _check_verify_key(args)
         dynamics, description = _make_dynamics(args)
     except (ValueError, transport.TransportError) as error:
         return _usage_error(prog, str(error))
@@ -212,6 +222,7 @@ def actor_main(argv: list[str]) -> int:
         if not args.id.startswith("cart-"):
             raise ValueError(f"--id {args.id!r}: a hardware actor's id starts with 'cart-'")
         transport.config_from_options(args)
+        _check_verify_key(args)
     except (ValueError, transport.TransportError) as error:
         return _usage_error(prog, str(error))
     if not Path(args.port).exists():
@@ -233,6 +244,7 @@ def _run_actor(args: argparse.Namespace, actor: str, simulator: str, env, settin
                seed: int | None, courier_in_thread: bool) -> int:
     state_dir = Path(args.state_dir) if args.state_dir else default_state_dir(args.run, actor)
     courier_settings = {"run": args.run, "actor": actor, "simulator": simulator, "state_dir": str(state_dir),
+                        "verify_key": args.verify_key,
                         "zenoh_config": args.zenoh_config, "connect": args.connect, "listen": args.listen,
                         "rerun_save": args.rerun_save, "rerun_connect": args.rerun_connect}
     stop = _stop_flag(args.seconds)

@@ -12,6 +12,7 @@ loses while a peer reconnects, stays in the journal until acknowledged, and is s
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import threading
@@ -29,6 +30,8 @@ from actor.ring import (ABORTED, EPISODE_BASE, IN_USE, LOOP_PID, OVERRUNS, REFUS
                         SWITCHES, PolicySlot, RingReader, SharedBlock)
 from protocol import wire
 from protocol.keys import RunKeys, actor_source
+from protocol.recordlog import atomic_write
+from protocol.signing import SnapshotVerifier
 from protocol.task import TaskSettings, is_goal
 from protocol.telemetry import Telemetry
 
@@ -65,6 +68,8 @@ class CourierSettings:
     telemetry_every_s: float = 0.25
     drain_timeout_s: float = 3.0
     """At shutdown, wait this long for the last acknowledgements."""
+    verify_key: str | None = None
+    """The learner's public key: act only on snapshots it signed (``protocol.signing``)."""
 
 
 @dataclass
@@ -88,6 +93,8 @@ class CourierCounters:
     rows: int = 0
     late_steps: int = 0
     snapshots_forwarded: int = 0
+    forged_snapshots: int = 0
+    stale_snapshots: int = 0
     extra: dict[str, float] = field(default_factory=dict)
 
 
@@ -110,7 +117,10 @@ class Courier:
         self.counters = CourierCounters()
         self._open: dict[int, _OpenEpisode] = {}
         self._aborted_seen = 0
-        self._best_version = 0
+        self.verifier = SnapshotVerifier(settings.verify_key, settings.run) if settings.verify_key else None
+        self._version_file = Path(settings.state_dir) / "snapshot_version.json"
+        self._best_version = self._read_best_version()  # a replay of an older one is refused after a restart too
+        self._best_written = self._best_version
         self._telemetry_rows: list[np.ndarray] = []
         self._reply_ms: deque[float] = deque(maxlen=3000)  # the loop's own view of its recent replies
         self._switch_ms: deque[tuple[float, float]] = deque(maxlen=5000)  # (when, snapshot made -> used)
@@ -189,11 +199,13 @@ class Courier:
         while not self._closing.is_set():
             if self._syncing.wait(0.2):
                 self.journal.sync()
+                self._write_best_version()
                 self._syncing.clear()
 
     def close(self) -> None:
         self._closing.set()
         self._syncer.join(timeout=5)
+        self._write_best_version()
         self.journal.close()
         self.telemetry.close()
         for entity in (self._token, self._learners, self._sub_ack, self._sub_snapshot, self._pub_status,
@@ -334,11 +346,33 @@ class Courier:
             snapshot = self.rejections.decode(payload, key, expect="snapshot")
             if snapshot is None:
                 continue
+            if self.verifier is not None:
+                try:
+                    self.verifier.check(snapshot)
+                except wire.InvalidFieldError as error:
+                    self.rejections.note(error, key)
+                    self.counters.forged_snapshots += 1
+                    continue
             if snapshot.version <= self._best_version:
+                self.counters.stale_snapshots += 1
                 continue  # an old or replayed one: the loop keeps the newer policy it has
             self._best_version = snapshot.version
             self.slot.publish(payload)
             self.counters.snapshots_forwarded += 1
+
+    def _read_best_version(self) -> int:
+        try:
+            return int(json.loads(self._version_file.read_text())["version"])
+        except FileNotFoundError:
+            return 0
+        except (ValueError, KeyError, TypeError) as error:
+            log.warning("%s: unreadable (%s); taking any valid snapshot", self._version_file, error)
+            return 0
+
+    def _write_best_version(self) -> None:
+        if self._best_version != self._best_written:
+            atomic_write(self._version_file, json.dumps({"version": self._best_version}).encode())
+            self._best_written = self._best_version
 
     # -- status and telemetry --------------------------------------------------------------
 
@@ -348,6 +382,7 @@ class Courier:
                 "unacked_rows": self.journal.unacked_rows, "next_seq": self.journal.next_seq,
                 "sent_batches": c.sent_batches, "resent_batches": c.resent_batches, "put_errors": c.put_errors,
                 "snapshot_in_use": int(header[IN_USE]), "snapshots_forwarded": c.snapshots_forwarded,
+                "forged_snapshots": c.forged_snapshots, "stale_snapshots": c.stale_snapshots,
                 "refused_by_loop": int(header[REFUSED]), "refused_messages": self.rejections.total,
                 "ring_overruns": int(header[OVERRUNS]), **self._reply_summary(), **c.extra}
 
@@ -411,7 +446,7 @@ def run_courier(block: SharedBlock, options: dict, should_stop: Callable[[], boo
     args = argparse.Namespace(run=options["run"], zenoh_config=options.get("zenoh_config"),
                               connect=options.get("connect"), listen=options.get("listen"))
     settings = CourierSettings(run=options["run"], actor=options["actor"], simulator=options["simulator"],
-                               state_dir=Path(options["state_dir"]))
+                               state_dir=Path(options["state_dir"]), verify_key=options.get("verify_key"))
     telemetry = Telemetry(options["run"], options.get("rerun_save"), options.get("rerun_connect"))
     with transport.open_session(transport.config_from_options(args), f"session of {options['actor']}") as session:
         Courier(settings, block, session, telemetry).run(should_stop)

@@ -12,6 +12,7 @@ import io
 import json
 import logging
 import os
+import time
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -60,7 +61,11 @@ class Checkpoint:
 
 
 class VersionCounter:
-    """Snapshot versions that only grow, across restarts (reserved VERSION_BLOCK at a time)."""
+    """Snapshot versions that only grow, across restarts and even across a lost state folder.
+
+    A version is the larger of the last one + 1 and the wall clock in milliseconds, so a learner
+    started afresh elsewhere still publishes above every version an actor has seen; the block
+    reserved on disk guards against a clock set back."""
 
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
@@ -74,7 +79,7 @@ class VersionCounter:
         self.reserved = reserved
 
     def next(self) -> int:
-        self.last += 1
+        self.last = max(self.last + 1, int(time.time() * 1000))
         if self.last > self.reserved:
             self.reserved = self.last + VERSION_BLOCK - 1
             atomic_write(self.path, json.dumps({"reserved": self.reserved}).encode())

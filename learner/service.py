@@ -43,6 +43,7 @@ from learner.store import DatasetStore
 from learner.trainer import TrainerConfig, run_trainer
 from protocol import telemetry, transport, wire
 from protocol.keys import RunKeys
+from protocol.signing import SnapshotSigner
 
 log = logging.getLogger("dcmotor.learner")
 
@@ -82,7 +83,7 @@ class LearnerService:
 
     def __init__(self, settings: LearnerSettings, session: zenoh.Session, run: str, state_dir: str | os.PathLike,
                  data: list[str] | None = None, rerun_save: str | None = None, rerun_connect: str | None = None,
-                 threads: int = 1):
+                 threads: int = 1, signing_key: str | None = None):
         self.settings, self.session = settings, session
         self.keys = RunKeys(run)
         self.id = f"learner-{socket.gethostname()[:32]}-{os.getpid()}"
@@ -93,7 +94,7 @@ class LearnerService:
             log.warning("the dataset's last %d bytes were torn or corrupt and were cut off", self.store.cut_bytes)
         log.info("resumed: %d stored transitions from %d actors", replayed, len(self.store.held))
         self.config = TrainerConfig(settings, run, str(self.state_dir), self.id, tuple(data) if data else None,
-                                    rerun_save, rerun_connect, threads)
+                                    rerun_save, rerun_connect, threads, signing_key)
         self.trainer_figures: dict[str, float] = {}
         self._latest_payload: bytes | None = None
         self._trainer_starts = 0
@@ -206,6 +207,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="real transitions after which simulated rows weigh half as much again (default: never)")
     parser.add_argument("--sim-window", type=int, default=200_000, metavar="ROWS",
                         help="distinct simulated rows kept in the fit, newest first (0: all)")
+    parser.add_argument("--signing-key", metavar="FILE", help="sign every snapshot with this Ed25519 key (dcmotor keys: "
+                                                            "snapshot-signing.key); actors with --verify-key need it")
     parser.add_argument("--seconds", type=float, help="stop after this long")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
@@ -233,6 +236,8 @@ def main(argv: list[str]) -> int:
         data = [str(p) for p in session_files(args.data)] if args.data else None
         if data:
             load_transitions(data)  # refused here, with the file named, rather than in the fit process
+        if args.signing_key:
+            SnapshotSigner(args.signing_key, args.run)
     except (ValueError, DataError, transport.TransportError) as error:
         print(f"{prog}: {error}", file=sys.stderr)
         return 2
@@ -249,7 +254,7 @@ def main(argv: list[str]) -> int:
     try:
         with transport.open_session(config, "learner session") as session:
             service = LearnerService(settings, session, args.run, state_dir, data, args.rerun_save, args.rerun_connect,
-                                     args.threads)
+                                     args.threads, args.signing_key)
             log.info("learner %s on run '%s', state in %s", service.id, args.run, state_dir)
             service.run(stop.is_set)
     except (transport.TransportError, CheckpointError) as error:

@@ -30,6 +30,7 @@ from learner.nfq import NFQ, from_network
 from protocol import telemetry, wire
 from protocol.keys import actor_source
 from protocol.recordlog import RecordLog
+from protocol.signing import KeyFileError, SnapshotSigner
 from protocol.task import TaskSettings
 
 log = logging.getLogger("dcmotor.learner")
@@ -54,6 +55,8 @@ class TrainerConfig:
     rerun_save: str | None = None
     rerun_connect: str | None = None
     threads: int = 1
+    signing_key: str | None = None
+    """The learner's Ed25519 key: every snapshot is signed with it (``protocol.signing``)."""
 
 
 class Trainer:
@@ -65,6 +68,7 @@ class Trainer:
         self.state_dir = Path(config.state_dir)
         self.nfq = NFQ([self.settings.nfq], task, capacity=100_000)
         self.versions = VersionCounter(self.state_dir / "versions.json")
+        self.signer = SnapshotSigner(config.signing_key, config.run) if config.signing_key else None
         sink_blueprint = telemetry.blueprint() if (config.rerun_save or config.rerun_connect) else None
         self.telemetry = telemetry.Telemetry(config.run, config.rerun_save, config.rerun_connect, sink_blueprint)
         self.sources: dict[str, int] = {}
@@ -162,7 +166,8 @@ class Trainer:
             log.error("snapshot not published: %s", error)
             return None
         self.version = self.versions.next()
-        return wire.encode(replace(snapshot, version=self.version))
+        snapshot = replace(snapshot, version=self.version)
+        return wire.encode(self.signer.sign(snapshot) if self.signer is not None else snapshot)
 
     def snapshot(self) -> wire.Snapshot:
         nfq, s = self.nfq, self.settings.nfq
@@ -237,7 +242,7 @@ def run_trainer(connection: Connection, config: TrainerConfig) -> None:
     s = config.settings
     try:
         trainer = Trainer(config)
-    except (CheckpointError, ValueError, OSError) as error:
+    except (CheckpointError, KeyFileError, ValueError, OSError) as error:
         connection.send(("failed", str(error)))
         return
     connection.send(("ready", trainer.figures()))

@@ -19,6 +19,7 @@ SUBCOMMANDS = {
     "actor": ("actor.cli:actor_main", "the hardware actor: drive the cart at 50 Hz over its serial port"),
     "sim-actor": ("actor.cli:sim_actor_main", "simulator actors (1-NN or physics), one process each"),
     "router": ("protocol.router:main", "a Zenoh router for actors and learners on other machines"),
+    "keys": ("protocol.keys_tool:main", "certificates, passwords, the snapshot-signing key and Zenoh configs for a deployment"),
     "up": ("protocol.up:main", "the whole system on this machine: learner, virtual cart, hardware actor, sim actors"),
 }
 

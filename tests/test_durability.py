@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -138,6 +140,9 @@ def test_checkpoints_are_atomic_and_versions_only_grow(tmp_path):
         Checkpoint.load(path)
     versions = VersionCounter(tmp_path / "versions.json")
     used = [versions.next() for _ in range(3)]
-    assert used == [1, 2, 3]
+    assert used == sorted(used) and len(set(used)) == 3 and used[0] >= time.time() * 1000 - 60_000
     restarted = VersionCounter(tmp_path / "versions.json")       # killed, started again
-    assert restarted.next() > max(used) and restarted.last == VERSION_BLOCK + 1
+    assert restarted.next() > used[0] + VERSION_BLOCK - 1        # above the whole reserved block
+    time.sleep(0.01)                                             # a learner takes seconds to start again
+    elsewhere = VersionCounter(tmp_path / "lost" / "versions.json")  # its state lost: the clock keeps it above
+    assert elsewhere.next() > max(used)

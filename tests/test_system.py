@@ -115,8 +115,8 @@ def test_hostile_messages_are_refused_and_nothing_stops(system):
     sim_actor(processes, "sim-h-0", run, endpoint, tmp / "sim", "--pace", "free")
     watcher.wait(lambda w: w.get("sim-h-0", "snapshot_in_use") > 3, 60, "a policy in use")
     keys, session = watcher.keys, watcher.session
-    good = wire.encode(snapshot(version=10**9))                  # valid, and far newer: accepted
-    wide = msgpack.unpackb(wire.encode(snapshot(version=10**9 + 1, sizes=(5, 6, 1), features=("pos", "vel", "voltage", "pending"))))
+    good = wire.encode(snapshot(version=2**62))                  # valid, and far newer: accepted
+    wide = msgpack.unpackb(wire.encode(snapshot(version=2**62 + 1, sizes=(5, 6, 1), features=("pos", "vel", "voltage", "pending"))))
     hostile = [b"\x00garbage", good[:-9], msgpack.packb(dict(msgpack.unpackb(good), schema=7)),
                msgpack.packb(dict(wide, features=["pos", "vel", "voltage"], input_scale=[1.0] * 3)),  # wrong shape
                msgpack.packb(dict(msgpack.unpackb(good), version="new"))]
@@ -129,12 +129,12 @@ def test_hostile_messages_are_refused_and_nothing_stops(system):
     # be overwritten by the learner's next before it is read: refused or never read, never used
     watcher.wait(lambda w: w.get("sim-h-0", "refused_messages") >= 3
                  and w.get("learner", "refused_messages") >= len(hostile), 30, "hostile messages refused")
-    assert max(watcher.in_use["sim-h-0"]) < 10**9
+    assert max(watcher.in_use["sim-h-0"]) < 2**62
     session.put(keys.snapshot, good)
-    watcher.wait(lambda w: w.get("sim-h-0", "snapshot_in_use") >= 10**9, 30, "the valid newer snapshot taken")
+    watcher.wait(lambda w: w.get("sim-h-0", "snapshot_in_use") >= 2**62, 30, "the valid newer snapshot taken")
     session.put(keys.snapshot, wire.encode(snapshot(version=5)))   # a replayed old one: ignored
     time.sleep(1.0)
-    watcher.wait(lambda w: w.get("sim-h-0", "snapshot_in_use") >= 10**9, 5, "the newer policy kept")
+    watcher.wait(lambda w: w.get("sim-h-0", "snapshot_in_use") >= 2**62, 5, "the newer policy kept")
     assert all(p.poll() is None for p in processes.running.values()), "a process died"
 
 

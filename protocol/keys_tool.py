@@ -7,11 +7,12 @@ Makes, in DIR (private files mode 0600):
 | file | what |
 |---|---|
 | ``ca.pem``, ``ca.key`` | a certificate authority of this deployment only (keep ``ca.key`` offline) |
-| ``<role>.pem``, ``<role>.key`` | a certificate per role (``learner``, ``router``, each actor), its common name the role |
+| ``<role>.pem``, ``<role>.key`` | a certificate per role (``learner``, ``router``, ``watcher``: read-only heartbeats, each actor), its common name the role |
 | ``passwords.txt`` | ``user:password`` per role, for Zenoh's user-password authentication |
 | ``snapshot-signing.key`` | the learner's Ed25519 key; snapshots are signed with it |
 | ``snapshot-verify.pub`` | its public half; actors act only on snapshots it verifies |
-| ``zenoh/<role>.json5`` | a Zenoh config per role: mutual TLS, user and password, and on the router and the learner access control (only the learner may publish snapshots and acks, each actor only its own transitions) |
+| ``zenoh/<role>.json5`` | a Zenoh config per role through the router: mutual TLS, user and password, and on the router access control (only the learner may publish snapshots and acks, each actor only its own transitions) |
+| ``zenoh/learner-direct.json5``, ``zenoh/<actor>-direct.json5`` | the two-machine set-up: actors connect to the learner, which enforces the same access control |
 
 Copy each role's files to its machine; nothing else is shared.
 """
@@ -147,6 +148,16 @@ def access_control(run: str, actors: list[str]) -> dict:
         subjects.append({"id": actor, "cert_common_names": [actor], "usernames": [actor]})
         policies.append({"rules": [f"from-{actor}", f"{actor}-listens", f"to-{actor}", f"{actor}-hears-subscribers"],
                          "subjects": [actor]})
+    watched = [f"{base}/actor/*/status", f"{base}/actor/*/episodes", f"{base}/learner/status", f"{base}/learner/snapshot"]
+    rules += [
+        {"id": "watcher-listens", "permission": "allow", "flows": ["ingress"],
+         "messages": ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
+         "key_exprs": [*watched, alive]},
+        {"id": "to-watcher", "permission": "allow", "flows": ["egress"], "messages": ["put", "liveliness_token"],
+         "key_exprs": [*watched, alive]},
+    ]
+    subjects.append({"id": "watcher", "cert_common_names": ["watcher"], "usernames": ["watcher"]})
+    policies.append({"rules": ["watcher-listens", "to-watcher"], "subjects": ["watcher"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
@@ -187,6 +198,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="where the router listens (tls/ replaces tcp/ in the configs; default 127.0.0.1:7448)")
     parser.add_argument("--learner-listen", default="tcp/127.0.0.1:7447", metavar="ENDPOINT",
                         help="where the learner listens for direct (two-machine) connections")
+    parser.add_argument("--key-dir", metavar="DIR", help="where the key files will be on the machines, as the configs "
+                                                          "name them (default: --out)")
     return parser
 
 
@@ -210,11 +223,11 @@ def main(argv: list[str]) -> int:
         return 2
     from cryptography.hazmat.primitives import serialization
 
-    directory = out.resolve()
+    directory = Path(args.key_dir) if args.key_dir else out.resolve()
     ca_key, ca_cert = make_ca(f"dcmotor-rl {args.run} CA")
     _private(out / "ca.key", _pem_key(ca_key))
     (out / "ca.pem").write_bytes(ca_cert.public_bytes(serialization.Encoding.PEM))
-    roles = ["learner", "router", *args.actors]
+    roles = ["learner", "router", "watcher", *args.actors]
     passwords = {role: secrets.token_urlsafe(24) for role in roles}
     for role in roles:
         key, cert = make_certificate(ca_key, ca_cert, role, args.hosts)
@@ -230,7 +243,10 @@ def main(argv: list[str]) -> int:
     configs = {
         "router": zenoh_config("router", directory, "router", [router], [], passwords["router"], acl),
         "learner": zenoh_config("learner", directory, "client", [], [router], passwords["learner"], None),
+        "watcher": zenoh_config("watcher", directory, "client", [], [router], passwords["watcher"], None),
         "learner-direct": zenoh_config("learner", directory, "peer", [learner_listen], [], passwords["learner"], acl),
+        **{f"{actor}-direct": zenoh_config(actor, directory, "client", [], [learner_listen], passwords[actor], None)
+           for actor in args.actors},
         **{actor: zenoh_config(actor, directory, "client", [], [router], passwords[actor], None) for actor in args.actors},
     }
     for role, config in configs.items():

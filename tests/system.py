@@ -81,25 +81,31 @@ class Processes:
 class Watcher:
     """A session that keeps the newest heartbeat per role and every snapshot version seen."""
 
-    def __init__(self, run: str, endpoint: str):
-        config = zenoh.Config()
-        for key, value in (("mode", "peer"), ("scouting/multicast/enabled", False), ("connect/endpoints", [endpoint]),
-                           ("listen/endpoints", ["tcp/127.0.0.1:0"])):
-            config.insert_json5(key, json.dumps(value))
+    def __init__(self, run: str, endpoint: str, config_file: Path | None = None):
+        if config_file is not None:  # e.g. the watcher role of a secured deployment (dcmotor keys)
+            config = zenoh.Config.from_file(str(config_file))
+            config.insert_json5("connect/endpoints", json.dumps([endpoint]))
+        else:
+            config = zenoh.Config()
+            for key, value in (("mode", "peer"), ("scouting/multicast/enabled", False), ("connect/endpoints", [endpoint]),
+                               ("listen/endpoints", ["tcp/127.0.0.1:0"])):
+                config.insert_json5(key, json.dumps(value))
         self.keys = RunKeys(run)
         self.session = zenoh.open(config)
-        self._status = self.session.declare_subscriber(f"{self.keys.base}/**/status", zenoh.handlers.FifoChannel(4096))
+        self._statuses = [self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(4096))
+                          for key in (self.keys.actor_status(), self.keys.learner_status)]
         self._snapshots = self.session.declare_subscriber(self.keys.snapshot, zenoh.handlers.FifoChannel(4096))
         self.status: dict[str, dict[str, float]] = {}
         self.versions: list[int] = []
         self.in_use: dict[str, list[int]] = {}
 
     def poll(self) -> None:
-        while (sample := self._status.try_recv()) is not None:
-            status = wire.decode(sample.payload.to_bytes())
-            self.status[status.id if status.role == "actor" else "learner"] = status.values
-            if status.role == "actor":
-                self.in_use.setdefault(status.id, []).append(int(status.values["snapshot_in_use"]))
+        for subscriber in self._statuses:
+            while (sample := subscriber.try_recv()) is not None:
+                status = wire.decode(sample.payload.to_bytes())
+                self.status[status.id if status.role == "actor" else "learner"] = status.values
+                if status.role == "actor":
+                    self.in_use.setdefault(status.id, []).append(int(status.values["snapshot_in_use"]))
         while (sample := self._snapshots.try_recv()) is not None:
             try:
                 self.versions.append(wire.decode(sample.payload.to_bytes()).version)

@@ -1,6 +1,7 @@
 """Actor and learner as on two machines: each in a network namespace of its own, joined to the
 router's namespace (this one) by a veth pair, with no route between them: everything they
-exchange goes through ``dcmotor router``, with the deploy configuration files of that set-up.
+exchange goes through ``dcmotor router``, secured as ``dcmotor keys`` sets it up (mutual TLS,
+passwords, access control, signed snapshots).
 """
 
 from __future__ import annotations
@@ -8,9 +9,9 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
+import sys
 import time
 import uuid
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,7 +19,6 @@ import pytest
 from tests.system import Processes, Watcher, stored_sequences
 
 pytestmark = pytest.mark.slow
-DEPLOY = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
 
 
 def _ip(*args: str) -> None:
@@ -61,18 +61,24 @@ def test_actor_and_learner_reach_each_other_only_through_the_router(namespaces, 
     assert unreachable.returncode != 0 and "unreachable" in unreachable.stderr.lower()
     processes = Processes(tmp_path / "logs")
     run = "two-machines"
+    keys = tmp_path / "keys"
+    made = subprocess.run([sys.executable, "-m", "protocol.cli", "keys", "--out", str(keys), "--run", run, "--actors",
+                           "sim-ns-0", "--hosts", "10.231.1.1", "10.231.2.1"], capture_output=True, text=True, timeout=60)
+    assert made.returncode == 0, made.stderr
+    zenoh_configs = keys / "zenoh"
     watcher = None
     try:
-        processes.start("router", "router", "--zenoh-config", str(DEPLOY / "router" / "router.json5"),
-                        "--listen", "tcp/10.231.1.1:7447", "tcp/10.231.2.1:7447", "tcp/127.0.0.1:0")
+        processes.start("router", "router", "--zenoh-config", str(zenoh_configs / "router.json5"),
+                        "--listen", "tls/10.231.1.1:7447", "tls/10.231.2.1:7447")
         time.sleep(1.0)
-        client = str(DEPLOY / "router" / "client.json5")
-        processes.start("learner", "learner", "--run", run, "--zenoh-config", client, "--connect", "tcp/10.231.2.1:7447",
-                        "--state-dir", str(tmp_path / "learner"), prefix=("ip", "netns", "exec", learner_ns))
-        processes.start("sim-ns-0", "sim-actor", "--run", run, "--zenoh-config", client, "--connect", "tcp/10.231.1.1:7447",
-                        "--id", "sim-ns-0", "--sim", "physics", "--pace", "free", "--state-dir", str(tmp_path / "sim"),
+        processes.start("learner", "learner", "--run", run, "--zenoh-config", str(zenoh_configs / "learner.json5"),
+                        "--connect", "tls/10.231.2.1:7447", "--state-dir", str(tmp_path / "learner"),
+                        "--signing-key", str(keys / "snapshot-signing.key"), prefix=("ip", "netns", "exec", learner_ns))
+        processes.start("sim-ns-0", "sim-actor", "--run", run, "--zenoh-config", str(zenoh_configs / "sim-ns-0.json5"),
+                        "--connect", "tls/10.231.1.1:7447", "--id", "sim-ns-0", "--sim", "physics", "--pace", "free",
+                        "--state-dir", str(tmp_path / "sim"), "--verify-key", str(keys / "snapshot-verify.pub"),
                         prefix=("ip", "netns", "exec", actor_ns))
-        watcher = Watcher(run, "tcp/10.231.1.1:7447")
+        watcher = Watcher(run, "tls/10.231.1.1:7447", zenoh_configs / "watcher.json5")
         watcher.wait(lambda w: w.get("sim-ns-0", "snapshot_in_use") > 3 and w.get("learner", "iteration") > 3, 90,
                      "snapshots crossing the router")
         assert processes.stop("sim-ns-0") == 0

@@ -81,9 +81,7 @@ def test_identify_selects_the_effects_a_known_plant_has():
     assert not params.enabled("dead_zone")
     assert params.enabled("quantization")
     trials = [entry["trial"] for entry in params.notes["selection"]]
-    assert trials == ["all", "-spring_load", "-dead_zone", "-spring_load.windup", "-spring_load.lock", "latency.steps=1"]
-    assert params.value("spring_load", "windup_stiffness") == 0.0  # the known plant has no tyre wind-up
-    assert params.value("spring_load", "lock_stiffness") == 0.0  # ... and no end stop
+    assert trials == ["all", "-spring_load", "-dead_zone", "latency.steps=1"]
 
 
 @needs_data

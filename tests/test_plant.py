@@ -10,8 +10,8 @@ from gymnasium.utils.env_checker import check_env
 
 from simulator.env import GolfCartEnv, GolfCartVecEnv
 from simulator.plant import EFFECTS, ParamsError, Plant, PlantDynamics, PlantParams, load_params
+from simulator.plant.effects import OLD_FORMAT, upgrade_v1
 from simulator.plant.model import Coefficients, WheelState, integrate
-from simulator.plant.single import integrate_one
 
 COUNTS = 11208
 
@@ -86,9 +86,8 @@ def test_spring_load_pulls_toward_centre_with_zero_command():
 
 def test_tyre_windup_springs_the_wheel_back_by_its_slide_free_twist():
     # Limit 2 rev/s^2 at stiffness 200 /s^2: the contact patch slides after 0.01 rev of twist.
-    windup = bare().with_effects(on=["spring_load"]).with_values(
-        spring_load={"stiffness": 0.0, "cubic": 0.0, "windup_stiffness": 200.0, "windup_limit": 2.0})
-    for params, spring_back in ((windup, 0.01), (windup.with_values(spring_load={"windup_stiffness": 0.0}), 0.0)):
+    windup = bare().with_effects(on=["tyre_windup"]).with_values(tyre_windup={"stiffness": 200.0, "limit": 2.0})
+    for params, spring_back in ((windup, 0.01), (windup.with_effects(off=["tyre_windup"]), 0.0)):
         plant = Plant(params, seed=0)
         plant.advance(0.5, 0.5)  # turned about 0.4 rev: the patch slid along behind the wheel
         peak = plant.position_rev
@@ -99,24 +98,69 @@ def test_tyre_windup_springs_the_wheel_back_by_its_slide_free_twist():
 
 
 def test_steering_lock_pushes_back_only_beyond_its_position():
-    lock = bare().with_effects(on=["spring_load"]).with_values(
-        spring_load={"stiffness": 0.0, "cubic": 0.0, "lock_position": 0.4, "lock_stiffness": 300.0})
+    lock = bare().with_effects(on=["end_stop"]).with_values(end_stop={"position": 0.4, "stiffness": 300.0})
     # 0.2 command drives 0.2 * 2 / 0.05 = 8 rev/s^2: the stop balances it 8 / 300 rev past 0.4.
     assert travel(lock, 0.2, 3.0, start=0.3) + 0.3 == pytest.approx(0.4 + 8.0 / 300.0, abs=2e-3)
     assert travel(lock, 0.0, 0.5, start=0.3) == 0.0  # inside the lock: no pull
     assert travel(lock, 0.0, 0.5, start=-0.6) > 0.1  # beyond it on the other side: pushed back
-    assert travel(lock.with_values(spring_load={"lock_stiffness": 0.0}), 0.2, 3.0, start=0.3) > 1.0
+    assert travel(lock.with_effects(off=["end_stop"]), 0.2, 3.0, start=0.3) > 1.0
+
+
+def test_current_limit_cuts_a_stalled_drive_but_not_a_running_one():
+    # Against a stiff spring the wheel stalls, the current stays high and the cut-out sags the drive;
+    # a free-running wheel's back-EMF cancels the command, so its current (and sag) stay small.
+    limited = bare().with_effects(on=["current_limit"]).with_values(current_limit={"coefficient": 1.5,
+                                                                                   "time_constant_s": 0.1})
+    stalled = limited.with_effects(on=["spring_load"]).with_values(spring_load={"stiffness": 400.0})
+    assert abs(travel(stalled, 0.8, 1.0)) < 0.5 * abs(travel(stalled.with_effects(off=["current_limit"]), 0.8, 1.0))
+    assert travel(limited, 0.8, 1.0) == pytest.approx(travel(bare(), 0.8, 1.0), rel=0.1)
+
+
+def first_format(data: dict) -> dict:
+    """The shipped parameters written the way ``dcmotor-plant/1`` files were (twist, lock in spring_load,
+    the cut-out in thermal_drift)."""
+    effects = data["effects"]
+    windup, lock, limit = effects.pop("tyre_windup"), effects.pop("end_stop"), effects.pop("current_limit")
+    effects["spring_load"].update(windup_stiffness=windup["stiffness"] if windup["enabled"] else 0.0,
+                                  windup_limit=windup["limit"], lock_position=lock["position"],
+                                  lock_stiffness=lock["stiffness"] if lock["enabled"] else 0.0)
+    effects["spring_load"]["enabled"] = effects["spring_load"]["enabled"] or windup["enabled"] or lock["enabled"]
+    if limit["enabled"]:
+        effects["thermal_drift"] = {k: v for k, v in limit.items()}
+    return {**data, "format": OLD_FORMAT}
+
+
+def test_first_format_files_map_onto_the_separate_effects_and_move_alike(tmp_path):
+    new = load_params().with_effects(on=["tyre_windup", "current_limit", "spring_load"], off=["end_stop"]).with_values(
+        tyre_windup={"stiffness": 300.0, "limit": 6.0}, current_limit={"coefficient": 1.5, "time_constant_s": 0.3})
+    path = tmp_path / "v1.json"
+    path.write_text(json.dumps(first_format(new.to_dict())))
+    old = load_params(path)
+    assert old.enabled_effects == new.enabled_effects
+    assert old.effects == new.effects and old.notes["upgraded_from"] == OLD_FORMAT
+    tracks = []
+    for params in (old, new):
+        plant = Plant(params, seed=0)
+        plant.reset(0.2)
+        tracks.append([plant.advance(c, 0.02) or plant.position_rev for c in [0.6] * 20 + [-0.8] * 20 + [0.0] * 20])
+    assert tracks[0] == tracks[1]
 
 
 @pytest.mark.parametrize("keys", [("windup_stiffness", "windup_limit"), ("lock_position", "lock_stiffness")])
-def test_parameter_file_without_newer_spring_keys_reads_them_as_off(tmp_path, keys):
-    data = load_params().to_dict()
+def test_first_format_file_without_the_later_spring_keys_reads_them_as_off(keys):
+    data = first_format(load_params().to_dict())
     for key in keys:
         del data["effects"]["spring_load"][key]
-    path = tmp_path / "older.json"
-    path.write_text(json.dumps(data))
-    stiffness = next(key for key in keys if key.endswith("stiffness"))
-    assert load_params(path).value("spring_load", stiffness) == 0.0
+    upgraded = upgrade_v1(data)["effects"]
+    effect = "tyre_windup" if keys[0].startswith("windup") else "end_stop"
+    assert upgraded[effect]["enabled"] is False and upgraded[effect]["stiffness"] == 0.0
+
+
+def test_slow_first_format_thermal_drift_stays_thermal():
+    data = first_format(load_params().to_dict())
+    data["effects"]["thermal_drift"] = {"enabled": True, "coefficient": 0.1, "time_constant_s": 90.0}
+    upgraded = upgrade_v1(data)["effects"]
+    assert upgraded["thermal_drift"]["enabled"] and not upgraded["current_limit"]["enabled"]
 
 
 def test_backlash_delays_the_wheel_after_a_reversal():
@@ -271,23 +315,25 @@ def test_plant_and_dynamics_agree_step_by_step(latency, wheels):
     assert excursion > 0.01
 
 
-@pytest.mark.parametrize("effects", [["coulomb_friction", "spring_load", "backlash", "saturation", "dead_zone"],
-                                     ["cogging", "thermal_drift", "viscous_friction", "coulomb_friction"]])
-def test_one_wheel_float_path_matches_the_numpy_path(effects):
+@pytest.mark.parametrize("effects", [["coulomb_friction", "spring_load", "tyre_windup", "end_stop", "backlash",
+                                      "saturation", "dead_zone"],
+                                     ["cogging", "thermal_drift", "current_limit", "viscous_friction", "coulomb_friction"]])
+def test_one_wheel_alone_moves_as_it_does_among_many(effects):
+    # One kernel serves every batch size: a wheel advanced alone equals the same wheel in a batch.
     params = load_params().with_effects(only=effects).with_values(
         motor={"electrical_time_constant_s": 0.004}, coulomb_friction={"stribeck_speed": 0.5},
-        cogging={"amplitude": 3.0, "cycles_per_rev": 12.0}, thermal_drift={"coefficient": 0.2, "time_constant_s": 0.5},
-        spring_load={"windup_stiffness": 400.0, "windup_limit": 5.0, "lock_position": 0.25, "lock_stiffness": 200.0})
+        cogging={"amplitude": 3.0, "cycles_per_rev": 12.0}, thermal_drift={"coefficient": 0.2, "time_constant_s": 5.0},
+        current_limit={"coefficient": 0.8, "time_constant_s": 0.2}, tyre_windup={"stiffness": 400.0, "limit": 5.0},
+        end_stop={"position": 0.25, "stiffness": 200.0})
     co = Coefficients.from_params(params)
-    batch, single = WheelState(1), WheelState(1)
-    for state in (batch, single):
-        state.reset(slice(None), np.array([0.3]), 0.5 * co.backlash)
+    batch, single = WheelState(5), WheelState(1)
+    batch.reset(slice(None), np.linspace(-0.3, 0.3, 5), 0.5 * co.backlash)
+    single.reset(slice(None), np.array([0.3]), 0.5 * co.backlash)
     for command in [0.4, 0.9, 0.9, 0.2, -0.3, -1.0, -0.6, 0.0, 0.0, 0.5, 0.1, -0.1]:
-        integrate(batch, np.array([command]), 0.0207, co)
-        integrate_one(single, command, 0.0207, co)
-        for name in ("motor_pos", "motor_vel", "wheel_pos", "heat", "grip"):
-            assert getattr(single, name)[0] == pytest.approx(getattr(batch, name)[0], rel=1e-9, abs=1e-12), name
-        assert single.stuck[0] == batch.stuck[0]
+        integrate(batch, np.linspace(-command, command, 5), 0.0207, co)
+        integrate(single, command, 0.0207, co)
+        np.testing.assert_array_equal(single.data[0], batch.data[4])
+    assert abs(single.wheel_pos[0] - 0.3) > 0.01
 
 
 def test_seeded_dynamics_are_deterministic():

@@ -2,7 +2,7 @@
 
 A parameter file is JSON::
 
-    {"format": "dcmotor-plant/1",
+    {"format": "dcmotor-plant/2",
      "motor": {"speed_per_volt": 1.3, "time_constant_s": 0.05, ...},
      "effects": {"dead_zone": {"enabled": true, "width": 0.2}, ...},
      "notes": {...}}                       # free-form, e.g. how the file was identified
@@ -10,6 +10,13 @@ A parameter file is JSON::
 Every effect of ``EFFECTS`` appears with its named parameters; an effect or parameter the
 library does not know, a missing key or a value out of range fails with ``ParamsError``
 naming the file and the key.
+
+One physical mechanism per effect: the centring pull (``spring_load``), the tyres' twist
+(``tyre_windup``), the steering lock (``end_stop``), the driver's over-current cut-out
+(``current_limit``) and the coil's slow heating (``thermal_drift``) are separate effects.
+Files of the first format (``dcmotor-plant/1``), where the twist and the lock sat inside
+``spring_load`` and the cut-out inside ``thermal_drift``, are read and mapped onto them
+(``upgrade_v1``): the same numbers, the same motion.
 """
 
 from __future__ import annotations
@@ -22,7 +29,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
-FORMAT = "dcmotor-plant/1"
+FORMAT = "dcmotor-plant/2"
+OLD_FORMAT = "dcmotor-plant/1"
 DEFAULT_PARAMS_FILE = Path(__file__).resolve().parent / "golfcart_params.json"
 """The parameter file identified from the shared golf-cart sessions (the package default)."""
 
@@ -66,19 +74,29 @@ EFFECTS: dict[str, dict[str, tuple[float, float, float, str]]] = {
     "spring_load": {
         "stiffness": (1.0, 0.0, 1e4, "self-aligning pull toward centre per rev of offset, 1/s^2"),
         "centre": (0.0, -1.0, 1.0, "wheel position the load pulls toward, rev"),
-        "cubic": (0.0, 0.0, 1e5, "stiffening pull per rev^3 of offset (steering lock), 1/(s^2 rev^2)"),
-        "windup_stiffness": (0.0, 0.0, 1e5, "tyre twist: pull back toward where the tyres' contact patch last "
-                                            "gripped, per rev of twist, 1/s^2 (0 = none)"),
-        "windup_limit": (0.0, 0.0, 1e3, "twist pull at which the contact patch slides and the grip point "
-                                        "follows the wheel, rev/s^2"),
-        "lock_position": (0.5, 0.0, 1.0, "offset from centre beyond which the steering lock (end stop) pushes back, rev"),
-        "lock_stiffness": (0.0, 0.0, 1e5, "end-stop pull per rev beyond lock_position, 1/s^2 (0 = none)"),
+        "cubic": (0.0, 0.0, 1e5, "stiffening pull per rev^3 of offset, 1/(s^2 rev^2)"),
+    },
+    "tyre_windup": {
+        "stiffness": (300.0, 0.0, 1e5, "pull back toward where the tyres' contact patch last gripped, per rev "
+                                       "of twist, 1/s^2"),
+        "limit": (5.0, 0.0, 1e3, "twist pull at which the contact patch slides and the grip point follows "
+                                 "the wheel, rev/s^2"),
+    },
+    "end_stop": {
+        "position": (0.5, 0.0, 1.0, "offset from centre beyond which the steering lock pushes back, rev"),
+        "stiffness": (100.0, 0.0, 1e5, "pull per rev beyond position, 1/s^2"),
+        "centre": (0.0, -1.0, 1.0, "wheel position the lock is symmetric about, rev"),
     },
     "quantization": {
         "counts_per_rev": (11208, 1, 10_000_000, "encoder counts per wheel revolution"),
     },
     "sensor_noise": {
         "std_counts": (0.5, 0.0, 1e4, "standard deviation of encoder reading noise, counts"),
+    },
+    "current_limit": {
+        "coefficient": (1.0, 0.0, 3.0, "gain lost per unit of fast-filtered squared current (1 = stalled at "
+                                       "full command): the driver's over-current cut-out; the gain stops at 0"),
+        "time_constant_s": (0.2, 0.01, 5.0, "how fast the cut-out follows the current, s"),
     },
     "thermal_drift": {
         "coefficient": (0.1, 0.0, 3.0, "gain lost per unit of heat (heat = low-passed squared current; 1 = "
@@ -89,9 +107,10 @@ EFFECTS: dict[str, dict[str, tuple[float, float, float, str]]] = {
 """Effect name -> parameter name -> (default, lower, upper, meaning)."""
 
 INTEGER_PARAMS = {("latency", "steps"), ("quantization", "counts_per_rev")}
-OPTIONAL_PARAMS = {("spring_load", "windup_stiffness"), ("spring_load", "windup_limit"),
-                   ("spring_load", "lock_position"), ("spring_load", "lock_stiffness")}
-"""Added after files were first written: a file without them reads them as their defaults (off)."""
+
+FAST_SAG_S = 5.0
+"""A ``dcmotor-plant/1`` thermal_drift faster than this (s) is the over-current cut-out: coil
+heating takes tens of seconds to minutes; the shipped first-format file had 0.2 s."""
 
 
 class ParamsError(ValueError):
@@ -186,12 +205,53 @@ def load_params(path: str | os.PathLike | None = None) -> PlantParams:
         data = json.loads(text)
     except json.JSONDecodeError as error:
         raise ParamsError(f"{path}: not valid JSON ({error})") from error
-    effects = data.get("effects") if isinstance(data, dict) else None
-    for effect, key in OPTIONAL_PARAMS:
-        if isinstance(effects, dict) and isinstance(effects.get(effect), dict):
-            effects[effect].setdefault(key, EFFECTS[effect][key][0])
+    if isinstance(data, dict) and data.get("format") == OLD_FORMAT:
+        data = upgrade_v1(data)
     _validate(data, str(path))
     return PlantParams(dict(data["motor"]), copy.deepcopy(data["effects"]), dict(data.get("notes", {})))
+
+
+def upgrade_v1(data: dict[str, Any]) -> dict[str, Any]:
+    """A ``dcmotor-plant/1`` document in the current format, every value kept.
+
+    spring_load's ``windup_*`` become ``tyre_windup``, its ``lock_*`` ``end_stop`` (each on when
+    spring_load was on and its stiffness above 0; keys written before they existed read as off);
+    a thermal_drift faster than ``FAST_SAG_S`` becomes ``current_limit``. Malformed parts are
+    left for validation to name.
+    """
+    data = copy.deepcopy(data)
+    data["format"] = FORMAT
+    effects = data.get("effects")
+    if not isinstance(effects, dict):
+        return data
+    spring = effects.get("spring_load")
+    if isinstance(spring, dict):
+        on = spring.get("enabled") is True
+        windup = {"stiffness": spring.pop("windup_stiffness", 0.0), "limit": spring.pop("windup_limit", 0.0)}
+        lock = {"position": spring.pop("lock_position", EFFECTS["end_stop"]["position"][0]),
+                "stiffness": spring.pop("lock_stiffness", 0.0), "centre": spring.get("centre", 0.0)}
+        effects.setdefault("tyre_windup", {"enabled": on and _positive(windup["stiffness"]), **windup})
+        effects.setdefault("end_stop", {"enabled": on and _positive(lock["stiffness"]), **lock})
+    thermal = effects.get("thermal_drift")
+    fast = (isinstance(thermal, dict) and isinstance(thermal.get("time_constant_s"), (int, float))
+            and thermal["time_constant_s"] < FAST_SAG_S)
+    if fast:
+        effects["current_limit"] = {"enabled": thermal.get("enabled") is True,
+                                    "coefficient": thermal.get("coefficient"),
+                                    "time_constant_s": max(thermal["time_constant_s"],
+                                                           EFFECTS["current_limit"]["time_constant_s"][1])}
+        effects["thermal_drift"] = {"enabled": False, **{k: v[0] for k, v in EFFECTS["thermal_drift"].items()}}
+    else:
+        effects.setdefault("current_limit", {"enabled": False,
+                                             **{k: v[0] for k, v in EFFECTS["current_limit"].items()}})
+    notes = data.setdefault("notes", {})
+    if isinstance(notes, dict):
+        notes.setdefault("upgraded_from", OLD_FORMAT)
+    return data
+
+
+def _positive(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and value > 0
 
 
 def _check_effect_name(name: str, where: str) -> None:

@@ -6,12 +6,12 @@ for H steps without ever looking at the recording again; its error is predicted 
 recorded position after H steps. One-step error is the predicted minus recorded next velocity.
 
 The physics plant has hidden state (motor speed, chain slack, stiction, latency buffer, tyre
-twist, heat) that a recorded (pos, vel, voltage) row does not hold. It is estimated by
+twist, heat, over-current level) that a recorded (pos, vel, voltage) row does not hold. It is estimated by
 **warm-up**: the plant is run over the ``warmup`` recorded steps before k, pulled onto the
 recorded position after each step
 (an observer: the position error also corrects the motor speed by ``observer_gain``); the
 chain slack starts loaded on the side of the latest recorded motion; the tyres' grip point and
-the coil's heat (``thermal_drift``) follow the recorded positions and commands from the
+the coil's heat (``thermal_drift``) and the over-current level (``current_limit``) follow the recorded positions and commands from the
 episode's start. Steps before an episode's start are the recorded start at rest with zero
 command (the hardware let the wheel settle for half a second), so the warm-up never needs data
 the rollout could not have.
@@ -134,7 +134,9 @@ def physics_rollout(params: PlantParams, episodes: Episodes, rows: np.ndarray, s
     if co.windup > 0:
         state.grip = episodes.grip_track(co.windup_travel)[rows, first]
     if co.thermal > 0:
-        state.heat = heat_track(episodes, co)[rows, first]
+        state.heat = current_track(episodes, co, co.thermal_tau)[rows, first]
+    if co.limit > 0:
+        state.surge = current_track(episodes, co, co.limit_tau)[rows, first]
     period = co.period
     out = np.empty((len(rows), horizon))
     for offset in range(warmup + horizon):
@@ -156,13 +158,14 @@ def physics_rollout(params: PlantParams, episodes: Episodes, rows: np.ndarray, s
     return out
 
 
-def heat_track(episodes: Episodes, co: Coefficients) -> np.ndarray:
-    """The coil's heat (low-passed squared current) at each column, from the episode's recorded
-    commands and speeds since its start (taken as cool: the wheel settled at rest before it)."""
+def current_track(episodes: Episodes, co: Coefficients, time_constant: float) -> np.ndarray:
+    """The squared coil current low-passed with ``time_constant`` (the coil's heat for
+    ``thermal_drift``, the cut-out's level for ``current_limit``) at each column, from the episode's
+    recorded commands and speeds since its start (taken as cool: the wheel settled at rest before it)."""
     heat = np.zeros_like(episodes.pos)
     # Over step j the command is voltage[j] and the motion pos[j+1] - pos[j] = vel[j+1].
     current = co.effective_command(episodes.voltage[:, :-1]) - episodes.vel[:, 1:] / (co.period * co.speed)
-    rate = 1.0 - np.exp(-co.period / co.thermal_tau)
+    rate = 1.0 - np.exp(-co.period / time_constant)
     level = np.zeros(len(heat))
     for column in range(1, heat.shape[1]):
         level = level + rate * (current[:, column - 1] ** 2 - level)

@@ -34,11 +34,14 @@ FIT_RANGES: dict[tuple[str, str], tuple[float, float]] = {
     ("spring_load", "stiffness"): (0.0, 200.0),
     ("spring_load", "centre"): (-0.3, 0.3),  # not fitted by default: see PRIOR_FIXED
     ("spring_load", "cubic"): (0.0, 500.0),
-    ("spring_load", "windup_stiffness"): (0.0, 20000.0),
-    ("spring_load", "windup_limit"): (0.0, 40.0),
-    ("spring_load", "lock_position"): (0.2, 0.9),
-    ("spring_load", "lock_stiffness"): (0.0, 2000.0),
-    ("thermal_drift", "time_constant_s"): (0.1, 30.0),
+    ("tyre_windup", "stiffness"): (0.0, 20000.0),
+    ("tyre_windup", "limit"): (0.0, 40.0),
+    ("end_stop", "position"): (0.2, 0.9),
+    ("end_stop", "stiffness"): (0.0, 2000.0),
+    ("end_stop", "centre"): (-0.3, 0.3),  # not fitted by default: see PRIOR_FIXED
+    ("current_limit", "time_constant_s"): (0.02, 3.0),
+    ("current_limit", "coefficient"): (0.0, 2.0),
+    ("thermal_drift", "time_constant_s"): (3.0, 600.0),
     ("thermal_drift", "coefficient"): (0.0, 2.0),
     ("latency", "fraction"): (0.0, 0.99),
     ("observer", "gain"): (0.0, 3.0),
@@ -48,22 +51,18 @@ FIT_RANGES: dict[tuple[str, str], tuple[float, float]] = {
 EFFECT_FIT_PARAMS: dict[str, list[str]] = {
     "dead_zone": ["width"], "coulomb_friction": ["kinetic", "breakaway", "stribeck_speed"], "viscous_friction": ["coefficient"],
     "backlash": ["width"], "latency": ["fraction"], "saturation": ["limit"], "cogging": ["amplitude", "phase"],
-    "spring_load": ["stiffness", "centre", "cubic", "windup_stiffness", "windup_limit", "lock_position", "lock_stiffness"],
+    "spring_load": ["stiffness", "centre", "cubic"], "tyre_windup": ["stiffness", "limit"],
+    "end_stop": ["position", "stiffness", "centre"], "current_limit": ["coefficient", "time_constant_s"],
     "thermal_drift": ["coefficient", "time_constant_s"],
 }
 """Continuous parameters fitted for each enabled effect (latency, cogging frequency and the
 encoder effects are chosen by search or from the data, not by least squares)."""
 
-PRIOR_FIXED = (("spring_load", "centre"),)
+PRIOR_FIXED = (("spring_load", "centre"), ("end_stop", "centre"))
 """Held at their given values unless asked: position 0 is straight ahead, where the tyres'
-self-aligning pull vanishes; a fitted centre follows each session's own drift (sessions' mean
-positions differ by 0.1 rev) and made held-out sessions worse."""
-
-WINDUP = (("spring_load", "windup_stiffness"), ("spring_load", "windup_limit"))
-"""The tyre wind-up inside spring_load: fitted only when its stiffness starts above 0 (0 = left out)."""
-
-LOCK = (("spring_load", "lock_position"), ("spring_load", "lock_stiffness"))
-"""The steering lock's end stop inside spring_load: likewise fitted only when its stiffness starts above 0."""
+self-aligning pull vanishes and about which the steering lock is symmetric; a fitted centre
+follows each session's own drift (sessions' mean positions differ by 0.1 rev) and made held-out
+sessions worse."""
 
 SHORT_HORIZONS = (1, 2, 3, 5, 10)
 ONE_STEP_WEIGHT = 3.0
@@ -115,17 +114,14 @@ class Objective:
 
 
 def free_parameters(params: PlantParams, fit_observer: bool = True) -> list[tuple[str, str]]:
-    """The (group, key) pairs least squares adjusts for the enabled effects (and motor coil lag / tyre
-    wind-up when they start above 0)."""
+    """The (group, key) pairs least squares adjusts for the enabled effects (and the motor's coil lag
+    when it starts above 0)."""
     names = [("motor", "speed_per_volt"), ("motor", "time_constant_s")]
-    windup_on = params.value("spring_load", "windup_stiffness") > 0
-    lock_on = params.value("spring_load", "lock_stiffness") > 0
     if params.motor["electrical_time_constant_s"] > 0:
         names.append(("motor", "electrical_time_constant_s"))
     for effect, keys in EFFECT_FIT_PARAMS.items():
         if params.enabled(effect):
-            names.extend((effect, key) for key in keys
-                         if ((effect, key) not in WINDUP or windup_on) and ((effect, key) not in LOCK or lock_on))
+            names.extend((effect, key) for key in keys)
     if fit_observer:
         names.append(("observer", "gain"))
     return names

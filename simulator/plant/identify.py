@@ -12,9 +12,6 @@ Procedure (all on the files given; nothing else is read):
    is switched off and everything refitted; it stays only when the validation error without it
    is at least ``min_gain`` (relative) worse. (Effects interact - friction and load trade off -
    so judging each against the others all present finds what forward selection misses.)
-   The tyre wind-up inside ``spring_load`` (a twist toward where the contact patch last
-   gripped, released when the patch slides) is then judged on its own by the same rule, and
-   so is its steering-lock end stop (a stiff pull beyond ``lock_position``).
 4. An extra whole step (or two) of ``latency`` is tried last, kept on the same rule.
 5. The chosen effects are fitted once more on every episode (from two starting points, the
    lower training cost wins), and the result is written as a parameter file whose ``notes``
@@ -35,7 +32,8 @@ from simulator.plant.effects import EFFECTS, ParamsError, PlantParams
 from simulator.plant.fidelity import DEFAULT_OBSERVER_GAIN, Episodes, build_episodes
 from simulator.plant.fitting import PRIOR_FIXED, FitResult, Objective, fit
 
-CANDIDATES = ("coulomb_friction", "spring_load", "backlash", "saturation", "dead_zone", "thermal_drift")
+CANDIDATES = ("coulomb_friction", "spring_load", "tyre_windup", "backlash", "saturation", "dead_zone",
+              "current_limit", "end_stop", "thermal_drift")
 """Effects tried by default, in this order. The others can be asked for with --effects but are
 left out by default, each for a reason found on the shared sessions:
 
@@ -50,11 +48,12 @@ STARTING_VALUES = {
     # saves iterations (the fit still moves every value; see the notes of the shipped file).
     "motor": {"speed_per_volt": 4.0, "time_constant_s": 0.1},
     "dead_zone": {"width": 0.1}, "coulomb_friction": {"kinetic": 5.0, "breakaway": 15.0, "stribeck_speed": 0.5},
-    "spring_load": {"stiffness": 3.0, "centre": 0.0, "cubic": 40.0, "windup_stiffness": 300.0, "windup_limit": 6.0,
-                    "lock_position": 0.55, "lock_stiffness": 100.0},
+    "spring_load": {"stiffness": 3.0, "centre": 0.0, "cubic": 40.0},
+    "tyre_windup": {"stiffness": 300.0, "limit": 6.0}, "end_stop": {"position": 0.55, "stiffness": 100.0},
+    "current_limit": {"coefficient": 1.0, "time_constant_s": 0.3},
     "backlash": {"width": 0.01},
     "saturation": {"limit": 0.75}, "viscous_friction": {"coefficient": 1.0},
-    "cogging": {"amplitude": 1.0, "phase": 0.0}, "thermal_drift": {"coefficient": 0.5, "time_constant_s": 0.5},
+    "cogging": {"amplitude": 1.0, "phase": 0.0}, "thermal_drift": {"coefficient": 0.2, "time_constant_s": 60.0},
 }
 
 
@@ -126,14 +125,6 @@ def identify(transitions: Transitions, candidates: tuple[str, ...] = CANDIDATES,
     # Backward elimination, one effect at a time.
     for effect in candidates:
         drop_if_unneeded(best.params.with_effects(off=[effect]), effect, f"-{effect}")
-    # The tyre wind-up inside spring_load is judged on its own, by the same rule.
-    if best.params.enabled("spring_load") and best.params.value("spring_load", "windup_stiffness") > 0:
-        drop_if_unneeded(best.params.with_values(spring_load={"windup_stiffness": 0.0, "windup_limit": 0.0}),
-                         "spring_load wind-up", "-spring_load.windup")
-    # So is the steering lock's end stop inside spring_load.
-    if best.params.enabled("spring_load") and best.params.value("spring_load", "lock_stiffness") > 0:
-        drop_if_unneeded(best.params.with_values(spring_load={"lock_stiffness": 0.0}),
-                         "spring_load lock", "-spring_load.lock")
     # Whole-step latency last: whether an extra step of delay fits better once the effects are in.
     for steps in latencies:
         if steps == 0:

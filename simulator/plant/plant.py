@@ -13,8 +13,8 @@ import numpy as np
 
 from simulator.dynamics import Dynamics, StepResult
 from simulator.plant.effects import PlantParams
-from simulator.plant.model import Coefficients, WheelState, integrate, read_encoder
-from simulator.plant.single import integrate_one
+from simulator.plant.kernel import GRIP, MOTOR_POS, WHEEL_POS
+from simulator.plant.model import Coefficients, WheelState, integrate, integrate_step, read_encoder
 
 
 class Plant:
@@ -29,6 +29,7 @@ class Plant:
         self._co = Coefficients.from_params(params)
         self._rng = np.random.default_rng(seed)
         self._state = WheelState(1)
+        self._row = np.zeros(1, dtype=np.int64)
         self._delay_s = (self._co.latency_steps + self._co.latency_fraction) * self._co.period
         self._time = 0.0
         self._commands: deque[tuple[float, float]] = deque()
@@ -80,7 +81,7 @@ class Plant:
             piece_end = end
             if len(self._commands) > 1:
                 piece_end = min(end, self._commands[1][0] + self._delay_s)
-            integrate_one(self._state, applied, piece_end - self._time, self._co)
+            integrate(self._state, applied, piece_end - self._time, self._co, self._row)
             self._time = piece_end
 
 
@@ -132,7 +133,7 @@ class PlantDynamics(Dynamics):
 
     def step(self, states: np.ndarray, actions: np.ndarray, index: np.ndarray) -> StepResult:
         states = np.asarray(states, dtype=np.float64)
-        index = np.asarray(index)
+        index = np.asarray(index, dtype=np.int64)
         self._ensure_slots(index)
         command = np.clip(states[:, 2], -1.0, 1.0)
         # The commands of the last latency_steps + 2 steps, oldest first: the motor gets the one
@@ -141,22 +142,13 @@ class PlantDynamics(Dynamics):
         buffer[:, :-1] = buffer[:, 1:]
         buffer[:, -1] = command
         self._buffer[index] = buffer
-        applied, earlier = buffer[:, 1].copy(), buffer[:, 0].copy()
-        if len(index) == 1:
-            applied, earlier = float(applied[0]), float(earlier[0])
-        part = self._state.take(index)
         # The caller's position is the encoder's last reading; the true wheel is a remainder away.
-        shift = states[:, 0] + self._remainder[index] - part.wheel_pos
-        part.wheel_pos += shift
-        part.motor_pos += shift
-        part.grip += shift
-        advance = integrate_one if len(index) == 1 else integrate  # floats beat numpy for one wheel
-        if self._co.latency_fraction > 0:
-            advance(part, earlier, self._co.latency_fraction * self._co.period, self._co)
-            advance(part, applied, (1.0 - self._co.latency_fraction) * self._co.period, self._co)
-        else:
-            advance(part, applied, self._co.period, self._co)
-        reading = read_encoder(part.wheel_pos, self._co, self._rng)
-        self._remainder[index] = part.wheel_pos - reading
-        self._state.put(index, part)
+        data = self._state.data
+        shift = states[:, 0] + self._remainder[index] - data[index, WHEEL_POS]
+        for column in (WHEEL_POS, MOTOR_POS, GRIP):
+            data[index, column] += shift
+        integrate_step(self._state, buffer[:, 0], buffer[:, 1], self._co, index)
+        wheel = data[index, WHEEL_POS]
+        reading = read_encoder(wheel, self._co, self._rng)
+        self._remainder[index] = wheel - reading
         return StepResult(reading, reading - states[:, 0], np.zeros(len(index)))

@@ -3,8 +3,9 @@
     python tests/bench/plant_speed.py
 
 Prints wheel-steps per second of ``GolfCartVecEnv(PlantDynamics(shipped params))`` for several
-numbers of wheels, and control steps per second of ``Plant.advance`` (20 ms at a time). The last
-line is one JSON object.
+numbers of wheels, and control steps per second of ``Plant.advance`` (20 ms at a time). Both run
+the same kernel (``simulator.plant.kernel``), compiled before the clock starts. The last line is
+one JSON object.
 """
 
 from __future__ import annotations
@@ -45,6 +46,8 @@ def plant_rate(steps: int) -> float:
 
 
 def main() -> int:
+    vec_rate(1, 5)  # the plant's numba kernel is compiled (or loaded from its cache) before any clock starts
+    plant_rate(5)
     result = {"substeps_per_control_step": int(round(0.02 / load_params().motor["substep_s"]))}
     for n in (1, 64, 1024):
         rate = vec_rate(n, 300 if n < 1024 else 100)

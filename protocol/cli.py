@@ -21,6 +21,7 @@ SUBCOMMANDS = {
     "router": ("protocol.router:main", "a Zenoh router for actors and learners on other machines"),
     "keys": ("protocol.keys_tool:main", "certificates, passwords, the snapshot-signing key and Zenoh configs for a deployment"),
     "up": ("protocol.up:main", "the whole system on this machine: learner, virtual cart, hardware actor, sim actors"),
+    "gap": ("simulator.gap:main", "diagnose the sim-to-real gap: where it lies, which unmodelled effect, how far it shrinks"),
 }
 
 

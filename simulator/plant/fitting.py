@@ -77,6 +77,11 @@ class FitResult:
     cost: float
     """Mean squared weighted residual on the fitting starts."""
     evaluations: int
+    names: tuple[tuple[str, str], ...] = ()
+    """The fitted (group, parameter) pairs, in the order of ``standard_errors``."""
+    standard_errors: tuple[float, ...] = ()
+    """Approximate 1-sigma errors of those parameters (from the Jacobian at the solution; residuals of
+    one episode are correlated, so these understate the spread between independent recordings)."""
 
 
 class Objective:
@@ -181,4 +186,14 @@ def fit(params: PlantParams, objective: Objective, observer_gain: float = 1.0, m
     solution = least_squares(residuals, z0, bounds=(0.0, 1.0), diff_step=2e-3, x_scale=1.0,
                              max_nfev=max_evaluations, method="trf")
     new, gain = unpack(solution.x)
-    return FitResult(new, gain, float(np.mean(solution.fun ** 2)), objective.evaluations - start_evaluations)
+    return FitResult(new, gain, float(np.mean(solution.fun ** 2)), objective.evaluations - start_evaluations,
+                     tuple(names), tuple(_standard_errors(solution, high - low)))
+
+
+def _standard_errors(solution, widths: np.ndarray) -> np.ndarray:
+    """Gauss-Newton 1-sigma errors: sqrt(diag((J^T J)^-1) * residual variance), in parameter units."""
+    jacobian = np.atleast_2d(solution.jac)
+    dof = max(len(solution.fun) - jacobian.shape[1], 1)
+    variance = float(np.sum(solution.fun ** 2)) / dof
+    covariance = np.linalg.pinv(jacobian.T @ jacobian) * variance
+    return np.sqrt(np.clip(np.diag(covariance), 0.0, None)) * widths

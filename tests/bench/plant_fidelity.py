@@ -1,4 +1,5 @@
-"""Held-out fidelity of the physics plant beside the 1-NN and linear models, plus an effect ablation.
+"""Held-out fidelity of the physics plant beside the 1-NN and linear models, plus an effect ablation
+(``simulator.gap.ablation``).
 
     python tests/bench/plant_fidelity.py                       # own split, shipped parameters
     python tests/bench/plant_fidelity.py --train A.npz B.npz --test C.npz   # identifies on A, B
@@ -26,13 +27,11 @@ from simulator.knn import KnnDynamics  # noqa: E402
 from simulator.plant import load_params  # noqa: E402
 from simulator.plant.fidelity import (DEFAULT_OBSERVER_GAIN, LinearModel, build_episodes, evaluate,  # noqa: E402
                                       knn_rollout, physics_rollout)
+from simulator.gap.ablation import ablation  # noqa: E402
 from simulator.plant.identify import identify  # noqa: E402
 
 DEFAULT_TEST_SESSIONS = ("session_20210506_195602", "session_20210506_201740", "session_20210506_203442")
 """Held out by default; the shipped parameter file was identified on the other five sessions."""
-
-ROUTINE_EFFECTS = ("quantization", "sensor_noise")  # encoder effects: rollouts predict the true position
-
 
 def default_split() -> tuple[list[Path], list[Path]]:
     files = session_files(DEFAULT_DATA_DIR)
@@ -85,34 +84,24 @@ def main(argv: list[str] | None = None) -> int:
     for model, figures in scores.items():
         print(f"{model:<8}" + "".join(f"{figures[k]:>15.5f}" for k in keys))
 
-    base = evaluate(physics(params), episodes, max_starts=args.ablation_starts)
-    ablation = {}
+    table = ablation(params, episodes, max_starts=args.ablation_starts)
+    base = table.pop("_all_on")
     print("\nablation (held-out, that effect switched off, no refit; change vs all identified effects on):")
-    print(f"{'effect':<20}{'value':<48}" + "".join(f"{k:>15}" for k in keys))
-    for effect in params.enabled_effects:
-        values = {k: v for k, v in params.effects[effect].items() if k != "enabled"}
-        described = ", ".join(f"{k}={v:.4g}" for k, v in values.items())
-        if effect in ROUTINE_EFFECTS:
-            print(f"{effect:<20}{described:<48}  (encoder reading only: no effect on true-position rollouts)")
+    print(f"{'effect':<20}{'value':<52}" + "".join(f"{k:>15}" for k in keys))
+    for effect, row in table.items():
+        described = ", ".join(f"{k}={v:.4g}" for k, v in row["values"].items())
+        if row.get("reading_only"):
+            print(f"{effect:<20}{described:<52}  (encoder reading only: no effect on true-position rollouts)")
             continue
-        trials = [(effect, described, params.with_effects(off=[effect]))]
-        if effect == "spring_load" and params.value(effect, "windup_stiffness") > 0:
-            # The tyre wind-up on its own: the rest of the load (centring pull, lock) stays on.
-            trials.append(("spring_load.windup", "windup_stiffness=0 (centring pull kept)",
-                           params.with_values(spring_load={"windup_stiffness": 0.0})))
-        for name, text, trial in trials:
-            off = evaluate(physics(trial), episodes, max_starts=args.ablation_starts)
-            change = {k: (off[k] - base[k]) / base[k] for k in keys}
-            ablation[name] = {"values": values, **{f"{k}_off": off[k] for k in keys},
-                              **{f"{k}_worsening": change[k] for k in keys}}
-            print(f"{name:<20}{text:<48}" + "".join(f"{100 * change[k]:>14.1f}%" for k in keys))
+        print(f"{effect:<20}{described:<52}" + "".join(f"{100 * row[k + '_worsening']:>14.1f}%" for k in keys))
+    ablation_result = {effect: row for effect, row in table.items() if not row.get("reading_only")}
 
     result = {k: {model: scores[model][k] for model in scores} for k in keys}
     result.update({
         "units": {"one_step_rmse": "rev/step (next velocity)", "rollout_H": "rev (position after H steps)"},
         "params": source, "effects": params.enabled_effects,
         "train": [Path(f).name for f in train.sources], "test": [Path(f).name for f in test.sources],
-        "ablation": ablation, "ablation_base": base, "seconds": round(time.time() - began, 1),
+        "ablation": ablation_result, "ablation_base": base, "seconds": round(time.time() - began, 1),
     })
     print(json.dumps(result))
     return 0

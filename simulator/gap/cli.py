@@ -1,0 +1,83 @@
+"""``dcmotor gap``: where the sim-to-real gap lies, which unmodelled effect causes it, how far it shrinks.
+
+    dcmotor gap --real FILES... [--sim knn:FILES... | --sim physics[:PARAMS]] [--base EFFECTS] --out DIR [--seed S]
+    dcmotor gap --selftest [--out DIR]
+
+Bad input (missing arrays, mixed formats, one episode only, a --sim naming no usable model, an
+unknown effect name) gets one line naming the file or option, and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+from simulator.gap.data import GapError, load_real
+from simulator.gap.diagnose import DiagnosisSettings, check_effect_names, diagnose
+from simulator.gap.models import BASE_EFFECTS
+
+
+def parse(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="dcmotor gap", description=__doc__.split("\n")[0])
+    parser.add_argument("--real", nargs="+", help="golf-cart .npz recordings (or directories of them)")
+    parser.add_argument("--sim", nargs="+", default=["physics"],
+                        help="the simulator under test: knn:FILES (files after the first may follow as separate "
+                             "words), physics (base effects identified on the fitting part) or physics:PARAMS")
+    parser.add_argument("--base", default=",".join(BASE_EFFECTS),
+                        help=f"comma-separated effects of --sim physics (default {','.join(BASE_EFFECTS)})")
+    parser.add_argument("--out", default="runs/gap", help="folder for report.json, report.md, figures, report.rrd")
+    parser.add_argument("--seed", type=int, default=0, help="seeds the fits' starts, bootstraps and the policy")
+    parser.add_argument("--no-policy", action="store_true", help="skip the policy gap (NFQ training)")
+    parser.add_argument("--policy-episodes", type=int, default=150, help="NFQ episodes for the policy gap")
+    parser.add_argument("--selftest", action="store_true",
+                        help="diagnose plants whose effect is withheld (tests/bench/gap_selftest.py runs the full one)")
+    parser.add_argument("--cases", type=int, default=None, help="--selftest: run only the first N cases")
+    return parser.parse_args(argv)
+
+
+def sim_spec(words: list[str]) -> str:
+    """``--sim knn:a.npz b.npz`` and ``--sim knn:a.npz,b.npz`` alike."""
+    first, rest = words[0], words[1:]
+    if rest and not first.startswith("knn:"):
+        raise GapError(f"--sim: one simulator expected, got {' '.join(words)}")
+    return ",".join([first, *rest]) if rest else first
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse(list(sys.argv[1:] if argv is None else argv))
+    began = time.time()
+    try:
+        if args.selftest:
+            from simulator.gap.selftest import SelftestSettings, run_selftest
+            summary = run_selftest(SelftestSettings(seed=args.seed, max_cases=args.cases), out=Path(args.out))
+            print(f"dcmotor gap --selftest: top-1 {summary['top1_accuracy']:.2f}, pairs {summary['pair_accuracy']}, "
+                  f"median 50-step shrink {summary['median_shrink_rollout_50']:.2f} over {summary['cases']} cases; "
+                  f"wrote {args.out}")
+            return 0
+        if not args.real:
+            raise GapError("--real: give the recordings to diagnose against (or --selftest)")
+        base = check_effect_names([n.strip() for n in args.base.split(",") if n.strip()], "--base")
+        spec = sim_spec(args.sim)
+        real = load_real(args.real)
+        settings = DiagnosisSettings(base=base)
+        settings = dataclasses.replace(
+            settings, fit=dataclasses.replace(settings.fit, seed=args.seed),
+            select=dataclasses.replace(settings.select, seed=args.seed),
+            policy=None if args.no_policy else dataclasses.replace(settings.policy, seed=args.seed,
+                                                                   episodes=args.policy_episodes))
+        diagnosis = diagnose(real, spec, list(args.real), settings)
+    except GapError as error:
+        print(f"dcmotor gap: {error}", file=sys.stderr)
+        return 2
+    from simulator.gap.report import write
+    paths = write(Path(args.out), diagnosis.report, diagnosis.before_grid, diagnosis.after_grid)
+    verdict = diagnosis.report["verdict"]
+    print(f"dcmotor gap: {verdict['decision']}: {', '.join(verdict['effects']) or 'no effect'}"
+          f"{' (tied with ' + ', '.join(verdict['tied_with']) + ')' if verdict['tied_with'] else ''}; "
+          f"50-step RMSE {diagnosis.report['shrink']['rollout_50'][0]:.4f} -> "
+          f"{diagnosis.report['shrink']['rollout_50'][1]:.4f} rev held out; wrote {len(paths)} files to {args.out} "
+          f"({time.time() - began:.0f} s)")
+    return 0

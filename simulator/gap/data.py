@@ -1,0 +1,126 @@
+"""The recordings a diagnosis judges by: loading ``--real``, refusing what cannot support it, splitting it.
+
+Every figure of improvement is measured on a held-out part the fits never see. The split is by
+session and by episode: every third session (in name order, starting with the third) is held out
+whole, since sessions differ more than episodes within one (the wheel's day, its warmth, its
+tyres); of the other sessions every ``episode_every``-th episode is held out too, so that every
+session shows up in the held-out part and the gap can be reported per session. Sessions a given
+parameter file was identified on are never held out.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from protocol.golfcart import DataError, Transitions, load_transitions, session_files
+
+
+class GapError(ValueError):
+    """Input a diagnosis cannot work from; the message names the file or option (exit status 2)."""
+
+
+@dataclass(frozen=True)
+class SplitSettings:
+    """How ``--real`` is divided into a fitting part and a held-out part."""
+
+    session_every: int = 3
+    """With at least this many sessions, every this-many-th session is held out whole."""
+    episode_every: int = 4
+    """Of the sessions that are not held out whole, every this-many-th episode is held out."""
+    min_episodes: int = 4
+    """Fewer episodes than this cannot be split into a part to fit and a part to judge."""
+
+
+@dataclass(frozen=True)
+class Split:
+    fit: Transitions
+    held: Transitions
+    held_sessions: tuple[str, ...]
+    """Sessions held out whole (file names)."""
+    description: str
+
+
+def load_real(files: Sequence[str | os.PathLike], option: str = "--real") -> Transitions:
+    """The transitions of ``files``; anything that is not one consistent golf-cart recording is a GapError."""
+    if not files:
+        raise GapError(f"{option}: no files given")
+    try:
+        paths = session_files(list(files))
+    except DataError as error:
+        raise GapError(f"{option}: {error}") from error
+    suffixes = {path.suffix for path in paths}
+    if suffixes != {".npz"}:
+        odd = next(path for path in paths if path.suffix != ".npz")
+        raise GapError(f"{option}: {odd} is not a golf-cart .npz archive; files of different formats cannot be "
+                       f"mixed (convert it to the golf-cart format first)")
+    try:
+        transitions = load_transitions(paths)
+    except DataError as error:
+        raise GapError(f"{option}: {error}") from error
+    _check_one_encoder(transitions, option)
+    starts = transitions.episode_starts()
+    if len(starts) < 2:
+        raise GapError(f"{option}: {', '.join(str(p) for p in paths)} hold(s) one episode only; a diagnosis needs "
+                       f"episodes to fit on and others to judge on (at least {SplitSettings.min_episodes})")
+    return transitions
+
+
+def _check_one_encoder(transitions: Transitions, option: str, counts_per_rev: int = 11208) -> None:
+    """Files whose positions are whole encoder counts cannot be mixed with files whose are not."""
+    whole = []
+    for index, source in enumerate(transitions.sources):
+        pos = transitions.pos[transitions.session == index] * counts_per_rev
+        whole.append(bool(np.all(np.abs(pos - np.round(pos)) < 1e-6)))
+    if len(set(whole)) > 1:
+        counted = transitions.sources[whole.index(True)]
+        other = transitions.sources[whole.index(False)]
+        raise GapError(f"{option}: mixed formats: {other} holds positions that are not whole encoder counts "
+                       f"(1/{counts_per_rev} rev) while {counted} does; record both the same way")
+
+
+def split(transitions: Transitions, settings: SplitSettings = SplitSettings(),
+          keep_in_fit: Iterable[str] = ()) -> Split:
+    """Fitting and held-out parts (see the module docstring); ``keep_in_fit`` names sessions never held out."""
+    names = [Path(source).name for source in transitions.sources]
+    keep = set(keep_in_fit)
+    order = sorted(range(len(names)), key=lambda i: names[i])
+    candidates = [i for i in order if names[i] not in keep]
+    whole = set()
+    if len(names) >= settings.session_every:
+        whole = set(candidates[settings.session_every - 1::settings.session_every])
+    first = transitions.episode_starts()
+    lengths = np.diff(np.r_[first, len(transitions)])
+    session = transitions.session[first]
+    rank = np.zeros(len(first), dtype=int)  # episode's rank within its session
+    for index in range(len(names)):
+        rank[session == index] = np.arange(np.sum(session == index))
+    held_episode = np.isin(session, list(whole)) | (rank % settings.episode_every == settings.episode_every - 1)
+    held_episode &= ~np.isin(session, [i for i in range(len(names)) if names[i] in keep])
+    if len(first) < settings.min_episodes or held_episode.all() or not held_episode.any():
+        raise GapError(f"--real: {len(first)} episode(s) cannot be split into a fitting and a held-out part "
+                       f"(need at least {settings.min_episodes}, some of them outside the sessions a parameter "
+                       f"file was identified on)")
+    rows = np.repeat(held_episode, lengths)
+    held_names = tuple(names[i] for i in sorted(whole))
+    description = (f"held out: sessions {', '.join(held_names) or 'none'} whole, and every "
+                   f"{settings.episode_every}th episode of the others; {int(held_episode.sum())} of "
+                   f"{len(first)} episodes")
+    return Split(transitions.select(~rows), transitions.select(rows), held_names, description)
+
+
+def episodes_of(transitions: Transitions) -> int:
+    return len(transitions.episode_starts())
+
+
+def transitions_from_arrays(arrays: dict[str, np.ndarray], source: str) -> Transitions:
+    """A Transitions from per-row arrays in the golf-cart format (a synthetic 'real' recording)."""
+    columns = {name: np.asarray(arrays[name]) for name in ("pos", "vel", "voltage", "action", "cost", "next_pos",
+                                                            "next_vel", "next_voltage", "failed", "episode", "step")}
+    session = np.asarray(arrays.get("session", np.zeros(len(columns["pos"]), dtype=np.int16)))
+    sources = tuple(f"{source}#{i}" for i in range(int(session.max()) + 1))
+    return Transitions(**columns, session=session, sources=sources)

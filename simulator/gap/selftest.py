@@ -1,0 +1,208 @@
+"""The diagnosis checked on data whose effect is withheld (``dcmotor gap --selftest``).
+
+Each case draws a "real" plant: the base motor (speed, time constant, viscous damping, a command
+limit, the encoder) with values spread over ``BASE_RANGES``, plus one effect of the library (or
+two, for the pairs) with values from ``EFFECT_RANGES``; records it with one of the collection
+policies (``collect.POLICIES``); and runs the diagnosis of ``--sim physics`` with that effect
+withheld. A case is right when the verdict names the effect, or ties it with at most one other;
+a pair when both effects are named (in order of selection, ties of two allowed). The one effect
+that no data can reveal, ``viscous_friction`` (its damping is one number with the motor's time
+constant), is right when the diagnosis names nothing.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import Counter
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from simulator.gap.collect import POLICIES, CollectSettings, collect
+from simulator.gap.diagnose import DiagnosisSettings, diagnose
+from simulator.gap.models import BASE_EFFECTS, FitSettings
+from simulator.gap.select import NOT_CANDIDATES
+from simulator.plant import PlantParams
+
+BASE_RANGES = {
+    "motor": {"speed_per_volt": (3.0, 6.0), "time_constant_s": (0.04, 0.12)},
+    "viscous_friction": {"coefficient": (0.5, 3.0)},
+    "saturation": {"limit": (0.8, 0.95)},
+}
+EFFECT_RANGES = {
+    "dead_zone": {"width": (0.1, 0.3)},
+    "coulomb_friction": {"kinetic": (3.0, 10.0), "breakaway": (1.2, 2.0), "stribeck_speed": (0.1, 0.6)},
+    "viscous_friction": {"coefficient": (3.0, 10.0)},
+    "backlash": {"width": (0.006, 0.02)},
+    "latency": {"steps": (1, 2)},
+    "saturation": {"limit": (0.45, 0.75)},
+    "cogging": {"amplitude": (4.0, 12.0), "cycles_per_rev": (6, 30), "phase": (-3.0, 3.0)},
+    "spring_load": {"stiffness": (5.0, 30.0), "cubic": (20.0, 100.0)},
+    "tyre_windup": {"stiffness": (200.0, 600.0), "limit": (4.0, 12.0)},
+    "end_stop": {"position": (0.2, 0.4), "stiffness": (100.0, 500.0)},
+    "current_limit": {"coefficient": (0.8, 2.0), "time_constant_s": (0.1, 0.5)},
+    "thermal_drift": {"coefficient": (0.3, 1.0), "time_constant_s": (3.0, 20.0)},
+}
+"""Plausible values per effect (coulomb breakaway: a multiple of the kinetic friction; whole numbers
+are drawn as integers)."""
+PAIRS = (("coulomb_friction", "tyre_windup"), ("backlash", "latency"), ("dead_zone", "spring_load"),
+         ("current_limit", "cogging"), ("saturation", "end_stop"), ("thermal_drift", "backlash"))
+UNDETECTABLE = {"viscous_friction"}
+
+
+@dataclass(frozen=True)
+class SelftestSettings:
+    """Which cases run, and how hard each diagnosis works."""
+
+    seeds: int = 1
+    """Cases per effect and policy (each with its own seed: plant values, data and fits)."""
+    policies: tuple[str, ...] = POLICIES
+    pairs: bool = True
+    """Also withhold the pairs of ``PAIRS``."""
+    episodes: int = 60
+    """Episodes recorded per case."""
+    max_cases: int | None = None
+    """Run only the first this many cases (the CLI's --cases)."""
+    fit: FitSettings = FitSettings(short_starts=400, long_starts=200, max_evaluations=15)
+    nfq_episodes: int = 100
+    """Training episodes of the NFQ policy that collects the nfq data (learned on the shipped plant)."""
+    seed: int = 0
+
+
+@dataclass
+class Case:
+    effects: tuple[str, ...]
+    policy: str
+    seed: int
+    truth: PlantParams = field(default=None, repr=False)
+
+
+def draw_plant(effects: tuple[str, ...], rng: np.random.Generator) -> PlantParams:
+    """The base motor with values from BASE_RANGES plus ``effects`` with values from EFFECT_RANGES."""
+    params = PlantParams().with_effects(only=[*BASE_EFFECTS, *effects])
+    for group, ranges in [*BASE_RANGES.items(), *((e, EFFECT_RANGES[e]) for e in effects)]:
+        values = {}
+        for key, (low, high) in ranges.items():
+            values[key] = int(rng.integers(low, high + 1)) if isinstance(low, int) else float(rng.uniform(low, high))
+        if group == "coulomb_friction":
+            values["breakaway"] *= values["kinetic"]
+        if group == "latency":
+            values["fraction"] = 0.0
+        params = params.with_values(**{group: values})
+    return params
+
+
+def all_cases(settings: SelftestSettings) -> list[Case]:
+    cases, seed = [], settings.seed
+    for repeat in range(settings.seeds):
+        for index, effect in enumerate(EFFECT_RANGES):
+            policy = settings.policies[(index + repeat) % len(settings.policies)]
+            for offset, chosen in enumerate((policy, *[p for p in settings.policies if p != policy])):
+                cases.append(Case((effect,), chosen, seed))
+                seed += 1
+    if settings.pairs:
+        for index, pair in enumerate(PAIRS):
+            cases.append(Case(pair, settings.policies[index % len(settings.policies)], seed))
+            seed += 1
+    return cases[:settings.max_cases] if settings.max_cases else cases
+
+
+def run_case(case: Case, settings: SelftestSettings, nfq_layers, log=print) -> dict:
+    rng = np.random.default_rng(case.seed)
+    case.truth = draw_plant(case.effects, rng)
+    real = collect(case.truth, case.policy, CollectSettings(settings.episodes, seed=case.seed), nfq_layers,
+                   source=f"case{case.seed}")
+    base = tuple(e for e in BASE_EFFECTS if e not in case.effects)
+    diagnosis_settings = DiagnosisSettings(fit=replace(settings.fit, seed=case.seed), policy=None, base=base,
+                                           max_held_starts=1500, drift=False)
+    began = time.time()
+    diagnosis = diagnose(real, "physics", [], diagnosis_settings, log=lambda line: None)
+    report = diagnosis.report
+    verdict = report["verdict"]
+    named, tied = list(verdict["effects"]), list(verdict["tied_with"])
+    if set(case.effects) <= UNDETECTABLE:
+        right = verdict["decision"] == "no significant effect"
+    elif len(case.effects) == 1:  # top-1: named first, or in a tie of two that the first round ended in
+        first_round = named[:1] + (tied if len(named) <= 1 else [])
+        right = case.effects[0] in first_round and len(first_round) <= 2
+    else:
+        right = set(case.effects) <= set(named + tied) and len(tied) <= 1
+    shrink = report["shrink"]["rollout_50"]
+    result = {"effects": list(case.effects), "policy": case.policy, "seed": case.seed, "decision": verdict["decision"],
+              "named": named, "tied_with": verdict["tied_with"], "right": bool(right),
+              "shrink_rollout_50": 1 - shrink[1] / shrink[0], "rollout_50": shrink,
+              "parameter_error": parameter_error(case, verdict["params"]), "seconds": round(time.time() - began, 1),
+              "transitions": len(real)}
+    log(f"selftest: {'+'.join(case.effects):<30} {case.policy:<6} -> {verdict['decision']:<22} "
+        f"{', '.join(named) or '-'}{' ~ ' + ', '.join(verdict['tied_with']) if verdict['tied_with'] else ''} "
+        f"{'RIGHT' if right else 'wrong'}  50-step shrink {100 * result['shrink_rollout_50']:.0f} % "
+        f"({result['seconds']:.0f} s)")
+    return result
+
+
+def parameter_error(case: Case, fitted: dict) -> dict[str, float]:
+    """Relative error of each drawn parameter of the withheld effects that the diagnosis fitted."""
+    out = {}
+    for effect in case.effects:
+        if effect not in fitted:
+            continue
+        for key in EFFECT_RANGES[effect]:
+            true = case.truth.value(effect, key)
+            if key in fitted[effect] and abs(true) > 1e-9:
+                out[f"{effect}.{key}"] = abs(fitted[effect][key] - true) / abs(true)
+    return out
+
+
+def summarise(results: list[dict]) -> dict:
+    singles = [r for r in results if len(r["effects"]) == 1]
+    pairs = [r for r in results if len(r["effects"]) == 2]
+    confusion: dict[str, Counter] = {}
+    for r in singles:
+        label = (("tie:" + "+".join([*r["named"][:1], *r["tied_with"]])) if r["tied_with"]
+                 else (r["named"][0] if r["named"] else r["decision"]))
+        confusion.setdefault(r["effects"][0], Counter())[label] += 1
+    detectable = [r for r in singles if r["effects"][0] not in UNDETECTABLE]
+    shrinks = [r["shrink_rollout_50"] for r in detectable if r["right"]]
+    errors = [v for r in results for v in r["parameter_error"].values()]
+    return {
+        "cases": len(results),
+        "single_cases": len(singles),
+        "top1_accuracy": float(np.mean([r["right"] for r in singles])) if singles else float("nan"),
+        "top1_accuracy_detectable": float(np.mean([r["right"] for r in detectable])) if detectable else float("nan"),
+        "pair_cases": len(pairs),
+        "pair_accuracy": float(np.mean([r["right"] for r in pairs])) if pairs else None,
+        "median_shrink_rollout_50": float(np.median(shrinks)) if shrinks else float("nan"),
+        "median_shrink_rollout_50_all": float(np.median([r["shrink_rollout_50"] for r in detectable])) if detectable
+        else float("nan"),
+        "shrink_at_least_half": float(np.mean([s >= 0.5 for s in shrinks])) if shrinks else float("nan"),
+        "median_parameter_error": float(np.median(errors)) if errors else None,
+        "accuracy_by_policy": {p: float(np.mean([r["right"] for r in singles if r["policy"] == p]))
+                               for p in sorted({r["policy"] for r in singles})},
+        "confusion": {k: dict(v) for k, v in confusion.items()},
+        "wrong": [f"{'+'.join(r['effects'])}/{r['policy']}: {r['decision']} {','.join(r['named'])}"
+                  f"{'~' + ','.join(r['tied_with']) if r['tied_with'] else ''}" for r in results if not r["right"]],
+    }
+
+
+def nfq_policy(settings: SelftestSettings):
+    """A greedy NFQ network learned on the shipped plant (not on any case's plant)."""
+    import torch
+
+    from learner.nfq import NFQSettings, train
+    from simulator.plant import PlantDynamics, load_params
+    torch.set_num_threads(1)
+    return train(NFQSettings(episodes=settings.nfq_episodes, seed=settings.seed), PlantDynamics(load_params())).layers
+
+
+def run_selftest(settings: SelftestSettings = SelftestSettings(), out: Path | None = None, log=print) -> dict:
+    cases = all_cases(settings)
+    layers = nfq_policy(settings) if any(c.policy == "nfq" for c in cases) else None
+    results = [run_case(case, settings, layers, log) for case in cases]
+    summary = summarise(results)
+    summary["not_in_selftest"] = {k: v for k, v in NOT_CANDIDATES.items() if k != "viscous_friction"}
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "selftest.json").write_text(json.dumps({"summary": summary, "cases": results}, indent=1) + "\n")
+    return summary

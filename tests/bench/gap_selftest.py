@@ -1,0 +1,45 @@
+"""The gap diagnosis checked on data whose effect is withheld: every effect, three collection policies, pairs.
+
+    python tests/bench/gap_selftest.py [--seeds 1] [--cases N] [--out runs/gap_selftest]
+
+Each case draws a plant (base motor plus one or two effects, values spread over plausible
+ranges), records it with a random, an epsilon-greedy NFQ or a PD policy, and diagnoses
+``--sim physics`` with the effect withheld (``simulator.gap.selftest``). Prints one line per
+case, then the summary; the last line is one JSON object with at least ``cases``,
+``top1_accuracy``, ``pair_accuracy``, ``median_shrink_rollout_50`` and ``confusion``.
+Targets: top-1 >= 0.9, 50-step shrink >= 0.5, pairs >= 0.7.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+from simulator.gap.selftest import SelftestSettings, run_selftest  # noqa: E402
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--seeds", type=int, default=1, help="cases per effect and policy")
+    parser.add_argument("--cases", type=int, default=None, help="run only the first N cases")
+    parser.add_argument("--no-pairs", action="store_true")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default="runs/gap_selftest")
+    args = parser.parse_args(argv)
+    began = time.time()
+    summary = run_selftest(SelftestSettings(seeds=args.seeds, pairs=not args.no_pairs, max_cases=args.cases,
+                                            seed=args.seed), out=Path(args.out), log=lambda line: print(line, flush=True))
+    summary["seconds"] = round(time.time() - began, 1)
+    targets = {"top1_accuracy": 0.9, "median_shrink_rollout_50": 0.5, "pair_accuracy": 0.7}
+    summary["targets_met"] = {k: (summary[k] is not None and summary[k] >= v) for k, v in targets.items()}
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -132,7 +133,9 @@ def first_format(data: dict) -> dict:
 
 def test_first_format_files_map_onto_the_separate_effects_and_move_alike(tmp_path):
     new = load_params().with_effects(on=["tyre_windup", "current_limit", "spring_load"], off=["end_stop"]).with_values(
-        tyre_windup={"stiffness": 300.0, "limit": 6.0}, current_limit={"coefficient": 1.5, "time_constant_s": 0.3})
+        tyre_windup={"stiffness": 300.0, "limit": 6.0}, current_limit={"coefficient": 1.5, "time_constant_s": 0.3},
+        thermal_drift={k: v[0] for k, v in EFFECTS["thermal_drift"].items()},  # a v1 file had one sag only
+        end_stop={"stiffness": 0.0})  # ... and wrote a lock that is off as stiffness 0
     path = tmp_path / "v1.json"
     path.write_text(json.dumps(first_format(new.to_dict())))
     old = load_params(path)
@@ -417,3 +420,15 @@ def test_advance_refuses_bad_input():
         plant.advance(1.5, 0.02)
     with pytest.raises(ValueError, match="duration_s"):
         plant.advance(0.5, -1.0)
+
+
+def test_the_previously_shipped_first_format_file_still_loads():
+    # tests/data/plant_params_v1.json is the golfcart_params.json shipped before the effects were split.
+    old = load_params(Path(__file__).parent / "data" / "plant_params_v1.json")
+    assert old.enabled("tyre_windup") and old.enabled("current_limit") and not old.enabled("end_stop")
+    assert not old.enabled("thermal_drift")
+    assert old.value("tyre_windup", "stiffness") == pytest.approx(369.0690295530171)
+    assert old.value("current_limit", "time_constant_s") == pytest.approx(0.2035867030880185)
+    plant = Plant(old, seed=0)
+    plant.advance(0.8, 0.5)
+    assert plant.position_rev > 0.01

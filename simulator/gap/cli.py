@@ -17,7 +17,7 @@ from pathlib import Path
 
 from simulator.gap.data import GapError, load_real
 from simulator.gap.diagnose import DiagnosisSettings, check_effect_names, diagnose
-from simulator.gap.models import BASE_EFFECTS
+from simulator.gap.models import BASE_EFFECTS, FitSettings
 
 
 def parse(argv: list[str]) -> argparse.Namespace:
@@ -30,8 +30,16 @@ def parse(argv: list[str]) -> argparse.Namespace:
                         help=f"comma-separated effects of --sim physics (default {','.join(BASE_EFFECTS)})")
     parser.add_argument("--out", default="runs/gap", help="folder for report.json, report.md, figures, report.rrd")
     parser.add_argument("--seed", type=int, default=0, help="seeds the fits' starts, bootstraps and the policy")
+    parser.add_argument("--real-system", default=None, metavar="PARAMS",
+                        help="a plant parameter file the policy is also run on, standing in for the real system "
+                             "(e.g. the shipped identified plant when the simulator under test is 1-NN)")
     parser.add_argument("--no-policy", action="store_true", help="skip the policy gap (NFQ training)")
     parser.add_argument("--policy-episodes", type=int, default=150, help="NFQ episodes for the policy gap")
+    parser.add_argument("--fit-starts", type=int, default=FitSettings.short_starts,
+                        help=f"recorded starts each fit scores at 1-10 steps (half as many at 15-50; default "
+                             f"{FitSettings.short_starts})")
+    parser.add_argument("--fit-evaluations", type=int, default=FitSettings.max_evaluations,
+                        help=f"least-squares evaluations per fit (default {FitSettings.max_evaluations})")
     parser.add_argument("--selftest", action="store_true",
                         help="diagnose plants whose effect is withheld (tests/bench/gap_selftest.py runs the full one)")
     parser.add_argument("--cases", type=int, default=None, help="--selftest: run only the first N cases")
@@ -57,6 +65,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"median 50-step shrink {summary['median_shrink_rollout_50']:.2f} over {summary['cases']} cases; "
                   f"wrote {args.out}")
             return 0
+        if args.fit_starts < 50 or args.fit_evaluations < 1 or args.policy_episodes < 1:
+            raise GapError("--fit-starts must be >= 50, --fit-evaluations and --policy-episodes >= 1")
         if not args.real:
             raise GapError("--real: give the recordings to diagnose against (or --selftest)")
         base = check_effect_names([n.strip() for n in args.base.split(",") if n.strip()], "--base")
@@ -64,11 +74,18 @@ def main(argv: list[str] | None = None) -> int:
         real = load_real(args.real)
         settings = DiagnosisSettings(base=base)
         settings = dataclasses.replace(
-            settings, fit=dataclasses.replace(settings.fit, seed=args.seed),
+            settings, fit=FitSettings(args.fit_starts, args.fit_starts // 2, args.fit_evaluations, args.seed),
             select=dataclasses.replace(settings.select, seed=args.seed),
             policy=None if args.no_policy else dataclasses.replace(settings.policy, seed=args.seed,
                                                                    episodes=args.policy_episodes))
-        diagnosis = diagnose(real, spec, list(args.real), settings)
+        real_system = None
+        if args.real_system:
+            from simulator.plant import ParamsError, load_params
+            try:
+                real_system = load_params(args.real_system)
+            except ParamsError as error:
+                raise GapError(f"--real-system: {error}") from error
+        diagnosis = diagnose(real, spec, list(args.real), settings, real_system=real_system)
     except GapError as error:
         print(f"dcmotor gap: {error}", file=sys.stderr)
         return 2

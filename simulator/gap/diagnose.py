@@ -74,7 +74,7 @@ def diagnose(real: Transitions, sim_spec: str, real_files: list[str], settings: 
         reference = sim
     else:
         reference = fit_model(f"physics plant, base effects ({', '.join(settings.base)})",
-                              base_params(parts.fit, settings.base), fit_episodes, settings.fit)
+                              base_params(parts.fit, settings.base), fit_episodes, settings.fit, fit_observer=True)
     before = squared_errors(sim, held)
     names = [session_label(s) for s in real.sources]
     before_where = where(before, held, sim.distance(held.episodes, held.rows, held.steps), names, settings.where)
@@ -91,7 +91,7 @@ def diagnose(real: Transitions, sim_spec: str, real_files: list[str], settings: 
                                       else "")
     else:
         shrink["policy"] = None
-    drift = session_drift(parts.fit, final, settings) if settings.drift and final.is_physics else []
+    drift = session_drift(real, final, settings) if settings.drift and final.is_physics else []
     report = assemble(sim, reference, selection, before_where, after_where, shrink, shrink_ci, drift, parts, held,
                       settings)
     return Diagnosis(report, before_where["grid"], after_where["grid"], final, selection)
@@ -112,8 +112,8 @@ def assemble(sim: Model, reference: Model, selection: Selection, before_where: d
                         "params": trial.params_dict()})
     last = selection.rounds[-1]
     verdict = {"effects": selection.chosen, "tied_with": last.tied_with, "tie_reason": last.tie_reason,
-               "decision": _decision(selection), "params": {r.winner.effect: r.winner.params_dict()
-                                                            for r in selection.rounds if r.winner is not None}}
+               "decision": _decision(selection), "dropped_again": selection.dropped,
+               "params": {effect: effect_params(selection.final.params, effect) for effect in selection.chosen}}
     if last.undecided is not None:
         verdict["undecided"] = {"effect": last.undecided.effect, "improvement": last.undecided.improvement,
                                 "ci": list(last.undecided.ci),
@@ -142,6 +142,13 @@ def assemble(sim: Model, reference: Model, selection: Selection, before_where: d
     }
 
 
+def effect_params(params: PlantParams, effect: str) -> dict:
+    """An effect's fitted values in the final model, with the refitted motor's."""
+    out = {k: v for k, v in params.effects[effect].items() if k != "enabled"}
+    out["motor"] = {k: params.motor[k] for k in ("speed_per_volt", "time_constant_s")}
+    return out
+
+
 def _decision(selection: Selection) -> str:
     last = selection.rounds[-1]
     if last.tied_with:
@@ -153,9 +160,11 @@ def _decision(selection: Selection) -> str:
     return "no significant effect"
 
 
-def session_drift(fit_part: Transitions, final: Model, settings: DiagnosisSettings) -> list[dict]:
-    """The final model refitted per session (motor and chosen effects), each value with a 1-sigma
-    error; a parameter is flagged when a session's value lies over 3 sigma from the pooled mean."""
+def session_drift(real: Transitions, final: Model, settings: DiagnosisSettings) -> list[dict]:
+    """The final model refitted on each session of ``real`` alone (motor and chosen effects), each value
+    with a 90 % interval; a parameter drifts when a session's value lies over 3 sigma from the pooled
+    mean and the sessions spread over 10 % of it. (Not an improvement figure, so every session counts.)"""
+    fit_part = real
     first = fit_part.episode_starts()
     sessions = fit_part.session[first]
     fits = []

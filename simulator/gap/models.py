@@ -18,7 +18,7 @@ from simulator.gap.data import GapError, load_real
 from simulator.knn import KnnDynamics
 from simulator.plant import EFFECTS, ParamsError, PlantParams, load_params
 from simulator.plant.fidelity import DEFAULT_OBSERVER_GAIN, Episodes, build_episodes, knn_rollout, physics_rollout
-from simulator.plant.fitting import FitResult, Objective, fit
+from simulator.plant.fitting import PRIOR_FIXED, FitResult, Objective, fit
 from simulator.plant.identify import STARTING_VALUES, encoder_effects
 
 BASE_EFFECTS = ("viscous_friction", "saturation", "quantization")
@@ -36,7 +36,7 @@ class FitSettings:
     """Recorded starts of the fitting part scored at 1-10 steps."""
     long_starts: int = 300
     """Recorded starts of the fitting part scored at 15-50 steps."""
-    max_evaluations: int = 20
+    max_evaluations: int = 30
     """Least-squares evaluations per fit (each Jacobian costs one more per free parameter)."""
     seed: int = 0
     """Seeds the choice of fitting starts."""
@@ -147,11 +147,19 @@ def base_params(transitions: Transitions, effects: tuple[str, ...]) -> PlantPara
     return params.with_values(latency={"steps": 0, "fraction": 0.0})
 
 
+HELD_FIXED = (*PRIOR_FIXED, ("viscous_friction", "coefficient"))
+"""Never fitted here: the centres (see ``fitting.PRIOR_FIXED``), and the viscous damping, which
+with a first-order motor is one number with 1/time_constant (a flat direction slows least squares)."""
+
+
 def fit_model(name: str, params: PlantParams, fit_episodes: Episodes, settings: FitSettings,
-              observer_gain: float = DEFAULT_OBSERVER_GAIN, objective: Objective | None = None) -> Model:
-    """The enabled effects' parameters (and the motor's) fitted to the fitting part."""
+              observer_gain: float = DEFAULT_OBSERVER_GAIN, objective: Objective | None = None,
+              fit_observer: bool = False) -> Model:
+    """The enabled effects' parameters (and the motor's) fitted to the fitting part; the warm-up's
+    observer gain only when asked (once, for the simulator under test)."""
     objective = objective or fitting_objective(fit_episodes, settings)
-    result = fit(params, objective, observer_gain, settings.max_evaluations)
+    result = fit(params, objective, observer_gain, settings.max_evaluations, fit_observer=fit_observer,
+                 fixed=HELD_FIXED)
     return Model(name, result.params, result.observer_gain, fit_result=result)
 
 
@@ -190,7 +198,7 @@ def simulator_under_test(spec: str, fit_part: Transitions, real_files: list[str]
     if kind == "physics":
         params = base_params(fit_part, base)
         model = fit_model(f"physics plant, base effects ({', '.join(base)})", params, build_episodes(fit_part),
-                          settings)
+                          settings, fit_observer=True)
         model.note = "identified on the fitting part"
         return model
     raise GapError(f"--sim: '{spec}' names no simulator; use knn:FILES, physics or physics:PARAMS")

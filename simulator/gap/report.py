@@ -111,8 +111,9 @@ def markdown_report(report: dict, figures: list[str]) -> str:
         lines.append(f"| `{r['effect']}` | {r['heldout_rmse_before']:.4g} | {r['heldout_rmse_after']:.4g} | "
                      f"{100 * r['improvement']:+.1f} % [{100 * r['ci'][0]:+.1f}, {100 * r['ci'][1]:+.1f}] | "
                      f"{r['parameters']} | {r['status']} |")
-    lines += ["", "Not tried: " + "; ".join(f"`{k}` ({v})" for k, v in report["excluded"].items()), "",
-              f"![which]({figures[1]})", "", "Fitted parameters of the chosen effects:", ""]
+    if report["excluded"]:
+        lines += ["", "Not tried: " + "; ".join(f"`{k}` ({v})" for k, v in report["excluded"].items())]
+    lines += ["", f"![which]({figures[1]})", "", "Fitted parameters of the chosen effects (motor refitted with them):", ""]
     for effect, params in verdict["params"].items():
         lines.append(f"- `{effect}`: " + ", ".join(f"{k} {v:.4g}" for k, v in params.items() if not isinstance(v, dict)))
     lines += ["", "## How far it shrinks (held out)", "", "| metric | before | after | shrink (90 % interval) |",
@@ -126,8 +127,10 @@ def markdown_report(report: dict, figures: list[str]) -> str:
         lines += ["", f"Policy gap (NFQ trained {policy['training_episodes']} episodes in {policy['trained_in']}):", ""]
         for system in ("simulator_before", "simulator_after", "real"):
             result = policy.get(system)
+            steps = result and result["mean_steps_to_goal"]
             lines.append(f"- {system}: " + (f"success {100 * result['success_rate']:.0f} %, steps to goal "
-                                             f"{result['mean_steps_to_goal']}" if result else policy.get("real_note", "")))
+                                             f"{'-' if steps is None else f'{steps:.1f}'}" if result
+                                             else policy.get("real_note", "")))
     drifting = [d for d in report["drift"] if d["drifts"]]
     if report["drift"]:
         lines += ["", "## Drift between sessions", "",

@@ -1,7 +1,7 @@
 """Which effect: each effect the model lacks is added, fitted on the fitting part, scored held out.
 
 Effects are ranked by their held-out improvement (the drop in the combined squared error of
-``models.combined``) less a penalty per fitted parameter; several are found by forward
+``models.combined``, as a share of the simulator's whole gap) less a penalty per fitted parameter; several are found by forward
 selection, each round on top of the last winner, stopping when the best gain is not
 significant. Significance and ties come from a bootstrap over held-out episodes (errors within
 an episode are correlated; episodes are the independent units):
@@ -75,9 +75,8 @@ class Trial:
     need_more_episodes: int | None = None
 
     def params_dict(self) -> dict:
-        params = self.model.params
-        out = {k: v for k, v in params.effects[self.effect].items() if k != "enabled"}
-        out["motor"] = {k: params.motor[k] for k in ("speed_per_volt", "time_constant_s")}
+        out = {k: v for k, v in self.model.params.effects[self.effect].items() if k != "enabled"}
+        out["motor"] = {k: self.model.params.motor[k] for k in ("speed_per_volt", "time_constant_s")}
         return out
 
 
@@ -97,13 +96,18 @@ class Round:
 class Selection:
     rounds: list[Round] = field(default_factory=list)
     excluded: dict[str, str] = field(default_factory=dict)
+    dropped: list[str] = field(default_factory=list)
+    """Chosen in a forward round, taken out again by ``prune``."""
+    pruned_model: Model | None = None
 
     @property
     def chosen(self) -> list[str]:
-        return [r.winner.effect for r in self.rounds if r.winner is not None]
+        return [r.winner.effect for r in self.rounds if r.winner is not None and r.winner.effect not in self.dropped]
 
     @property
     def final(self) -> Model:
+        if self.pruned_model is not None:
+            return self.pruned_model
         last = [r.winner.model for r in self.rounds if r.winner is not None]
         return last[-1] if last else self.rounds[0].before
 
@@ -145,13 +149,32 @@ def free_count(effect: str) -> int:
 
 
 def run_trial(base: Model, effect: str, fit_episodes: Episodes, objective: Objective, held: Starts,
-              settings: FitSettings) -> Trial:
-    """``effect`` added to ``base`` (physics), fitted from each start; the lowest fitting cost wins."""
+              settings: FitSettings, base_cost: float) -> Trial:
+    """``effect`` added to ``base`` (physics), fitted from each start; the lowest fitting cost wins.
+
+    The base is the effect at zero strength, so a fit that ends above the base's cost has lost its way
+    (least squares from one start finds a local minimum); it is redone from a weak start near the base.
+    """
+    starts = trial_starts(base.params, effect, fit_episodes, base)
     fits = [fit_model(f"{base.name} + {effect}", start, fit_episodes, settings, base.observer_gain, objective)
-            for start in trial_starts(base.params, effect, fit_episodes, base)]
+            for start in starts]
     best = min(fits, key=lambda m: m.fit_result.cost)
+    if best.fit_result.cost > base_cost and effect in WEAK_STARTS:
+        start = base.params.with_values(**{effect: WEAK_STARTS[effect]}).with_effects(on=[effect])
+        retry = fit_model(f"{base.name} + {effect}", start, fit_episodes, settings, base.observer_gain, objective)
+        best = min([best, retry], key=lambda m: m.fit_result.cost)
     errors = squared_errors(best, held)
     return Trial(effect, best, per_episode(combined(errors), held), errors, free_count(effect))
+
+
+WEAK_STARTS = {
+    "dead_zone": {"width": 0.01}, "coulomb_friction": {"kinetic": 0.5, "breakaway": 0.6, "stribeck_speed": 0.5},
+    "backlash": {"width": 0.001}, "saturation": {"limit": 0.98}, "cogging": {"amplitude": 0.1},
+    "spring_load": {"stiffness": 0.3, "cubic": 2.0}, "tyre_windup": {"stiffness": 30.0, "limit": 0.6},
+    "end_stop": {"position": 0.8, "stiffness": 10.0}, "current_limit": {"coefficient": 0.1, "time_constant_s": 0.3},
+    "thermal_drift": {"coefficient": 0.02, "time_constant_s": 60.0},
+}
+"""Starting values near the base (each effect almost vanishing) for the retry of a lost fit."""
 
 
 def per_episode(values: np.ndarray, held: Starts) -> np.ndarray:
@@ -162,19 +185,24 @@ def per_episode(values: np.ndarray, held: Starts) -> np.ndarray:
     return sums[present]
 
 
-def bootstrap_ratio(after: np.ndarray, before: np.ndarray, settings: SelectSettings) -> tuple[float, float, float]:
-    """(1 - sum(after)/sum(before)) and its bootstrap interval over episodes."""
+def bootstrap_ratio(after: np.ndarray, before: np.ndarray, settings: SelectSettings,
+                    gap: np.ndarray | None = None) -> tuple[float, float, float]:
+    """(sum(before) - sum(after)) / sum(gap) and its bootstrap interval over episodes (gap = before
+    unless given)."""
+    gap = before if gap is None else gap
     rng = np.random.default_rng(settings.seed)
     picks = rng.integers(0, len(before), (settings.bootstrap, len(before)))
-    ratio = after[picks].sum(axis=1) / np.maximum(before[picks].sum(axis=1), 1e-300)
+    gain = (before[picks].sum(axis=1) - after[picks].sum(axis=1)) / np.maximum(gap[picks].sum(axis=1), 1e-300)
     tail = (1 - settings.confidence) / 2
-    low, high = np.quantile(1 - ratio, [tail, 1 - tail])
-    return float(1 - after.sum() / before.sum()), float(low), float(high)
+    low, high = np.quantile(gain, [tail, 1 - tail])
+    return float((before.sum() - after.sum()) / gap.sum()), float(low), float(high)
 
 
-def judge(trial: Trial, before: np.ndarray, settings: SelectSettings) -> None:
-    """Improvement, interval and status of one trial against the errors ``before`` it."""
-    trial.improvement, low, high = bootstrap_ratio(trial.episode_errors, before, settings)
+def judge(trial: Trial, before: np.ndarray, settings: SelectSettings, gap: np.ndarray | None = None) -> None:
+    """Improvement, interval and status of one trial against the errors ``before`` it, as a share of
+    ``gap`` (the simulator's whole gap, from the second round on: once the gap is closed down to the
+    recording's noise, a further effect that halves the remainder is still no real gain)."""
+    trial.improvement, low, high = bootstrap_ratio(trial.episode_errors, before, settings, gap)
     trial.ci = (low, high)
     bar = settings.min_gain + settings.penalty_per_parameter * trial.n_params
     if low > bar:
@@ -209,14 +237,17 @@ def select(reference: Model, fit_episodes: Episodes, held: Starts, fit_settings:
     objective = Objective(fit_episodes, fit_settings.short_starts, fit_settings.long_starts, seed=fit_settings.seed + 1)
     selection = Selection()
     current = reference
+    gap = None
     for _ in range(settings.max_effects):
         names, excluded = candidates(current)
         selection.excluded.update(excluded)
         before = per_episode(combined(squared_errors(current, held)), held)
+        gap = before if gap is None else gap
+        base_cost = float(np.mean(objective.residuals(current.params, current.observer_gain) ** 2))
         trials = []
         for effect in names:
-            trial = run_trial(current, effect, fit_episodes, objective, held, fit_settings)
-            judge(trial, before, settings)
+            trial = run_trial(current, effect, fit_episodes, objective, held, fit_settings, base_cost)
+            judge(trial, before, settings, gap)
             log(f"gap: + {effect:<17} held-out improvement {100 * trial.improvement:+6.1f}% "
                 f"[{100 * trial.ci[0]:+.1f}, {100 * trial.ci[1]:+.1f}] {trial.status}")
             trials.append(trial)
@@ -230,7 +261,30 @@ def select(reference: Model, fit_episodes: Episodes, held: Starts, fit_settings:
         if winner is None or ties:
             break  # a tie is not guessed past: the next round would build on a coin toss
         current = winner.model
+    if len(selection.chosen) > 1:
+        prune(selection, fit_episodes, objective, held, fit_settings, settings, gap, log)
     return selection
+
+
+def prune(selection: Selection, fit_episodes: Episodes, objective: Objective, held: Starts,
+          fit_settings: FitSettings, settings: SelectSettings, gap: np.ndarray, log=print) -> None:
+    """The backward half of stepwise selection: each chosen effect is taken out of the final model and
+    the rest refitted; an effect whose removal costs no significant gain goes (an early pick that a
+    later one explains better, e.g. friction standing in for a dead zone)."""
+    for effect in list(selection.chosen):
+        final = selection.final
+        if len(selection.chosen) < 2:
+            return
+        without = fit_model(f"{final.name} - {effect}", final.params.with_effects(off=[effect]), fit_episodes,
+                            fit_settings, final.observer_gain, objective)
+        base = per_episode(combined(squared_errors(without, held)), held)
+        check = Trial(effect, final, per_episode(combined(squared_errors(final, held)), held), {}, free_count(effect))
+        judge(check, base, settings, gap)
+        log(f"gap: - {effect:<17} held-out gain of keeping it {100 * check.improvement:+6.1f}% "
+            f"[{100 * check.ci[0]:+.1f}, {100 * check.ci[1]:+.1f}] {'kept' if check.status == 'significant' else 'dropped'}")
+        if check.status != "significant":
+            selection.dropped.append(effect)
+            selection.pruned_model = without
 
 
 def tie_reason(best: Trial, ties: list[Trial], held: Starts) -> str:

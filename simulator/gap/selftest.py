@@ -65,7 +65,7 @@ class SelftestSettings:
     """Episodes recorded per case."""
     max_cases: int | None = None
     """Run only the first this many cases (the CLI's --cases)."""
-    fit: FitSettings = FitSettings(short_starts=400, long_starts=200, max_evaluations=15)
+    fit: FitSettings = FitSettings(short_starts=400, long_starts=200, max_evaluations=30)
     nfq_episodes: int = 100
     """Training episodes of the NFQ policy that collects the nfq data (learned on the shipped plant)."""
     seed: int = 0

@@ -16,7 +16,7 @@ from simulator.gap.diagnose import DiagnosisSettings, diagnose
 from simulator.gap.models import FitSettings, Model, Starts
 from simulator.gap.report import rerun_entities, write
 from simulator.gap.select import SelectSettings, Trial, judge, tied
-from simulator.gap.selftest import draw_plant
+from simulator.gap.selftest import draw_plant, is_right
 from simulator.gap.where import WhereSettings, labels, shares
 from simulator.plant import PlantParams
 
@@ -173,3 +173,24 @@ def test_a_withheld_effect_is_named_and_the_report_is_written(tmp_path):
 def test_load_real_refuses_nothing_given():
     with pytest.raises(GapError, match="--real"):
         load_real([])
+
+
+@pytest.mark.parametrize("withheld, verdict, right", [
+    (("backlash",), {"effects": ["backlash"], "tied_with": [], "decision": "found"}, True),
+    (("backlash",), {"effects": ["latency", "backlash"], "tied_with": [], "decision": "found"}, False),
+    (("dead_zone",), {"effects": ["coulomb_friction"], "tied_with": ["dead_zone"], "decision": "tie"}, True),
+    (("dead_zone",), {"effects": ["coulomb_friction"], "tied_with": ["dead_zone", "backlash"], "decision": "tie"}, False),
+    (("dead_zone",), {"effects": [], "tied_with": [], "decision": "cannot decide"}, False),
+    (("viscous_friction",), {"effects": [], "tied_with": [], "decision": "no significant effect"}, True),
+    (("backlash", "latency"), {"effects": ["latency", "backlash"], "tied_with": [], "decision": "found"}, True),
+    (("backlash", "latency"), {"effects": ["latency"], "tied_with": [], "decision": "found"}, False),
+])
+def test_the_selftest_scores_a_tie_as_right_only_with_two_members(withheld, verdict, right):
+    assert is_right(withheld, verdict) is right
+
+
+def test_drawn_plants_are_valid_and_spread():
+    drawn = [draw_plant(("coulomb_friction", "latency"), np.random.default_rng(seed)) for seed in range(5)]
+    kinetic = [p.value("coulomb_friction", "kinetic") for p in drawn]
+    assert all(p.value("coulomb_friction", "breakaway") >= p.value("coulomb_friction", "kinetic") for p in drawn)
+    assert np.ptp(kinetic) > 1.0 and {p.value("latency", "steps") for p in drawn} <= {1, 2}

@@ -2,7 +2,7 @@
 
 | policy  | what it does                                                                          |
 |---------|---------------------------------------------------------------------------------------|
-| random  | random actions, each held for 1-8 steps (the command wanders over its whole range)    |
+| random  | random actions held 1-3 steps; past a per-episode command bound (0.3-0.6) it ramps back |
 | nfq     | a greedy NFQ policy, learned on another plant, with epsilon-random actions            |
 | pd      | a PD controller toward a random target per episode, with random gains                 |
 
@@ -74,15 +74,17 @@ _DTYPES = {"action": np.int8, "failed": bool, "episode": np.int32, "step": np.in
 def _policy(policy: str, n: int, rng: np.random.Generator, settings: CollectSettings, nfq_layers):
     if policy == "random":
         action = rng.integers(0, 2, n)
-        hold = rng.integers(1, 9, n)
+        hold = rng.integers(1, 4, n)
+        bound = rng.uniform(0.3, 0.6, n)  # a safety bound, as exploration on the hardware would have
 
         def choose(state, step):
             nonlocal action, hold
             hold -= 1
             renew = hold <= 0
             action = np.where(renew, rng.integers(0, 2, n), action)
-            hold = np.where(renew, rng.integers(1, 9, n), hold)
-            return action
+            hold = np.where(renew, rng.integers(1, 4, n), hold)
+            too_far = np.abs(state[:, 2]) >= bound
+            return np.where(too_far, (state[:, 2] < 0).astype(int), action)
         return choose
     if policy == "pd":
         target = rng.uniform(-0.4, 0.4, n)

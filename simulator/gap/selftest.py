@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from simulator.gap.collect import POLICIES, CollectSettings, collect
+from simulator.gap.data import GapError
 from simulator.gap.diagnose import DiagnosisSettings, diagnose
 from simulator.gap.models import BASE_EFFECTS, FitSettings
 from simulator.gap.select import NOT_CANDIDATES
@@ -118,17 +119,18 @@ def run_case(case: Case, settings: SelftestSettings, nfq_layers, log=print) -> d
     diagnosis_settings = DiagnosisSettings(fit=replace(settings.fit, seed=case.seed), policy=None, base=base,
                                            max_held_starts=1500, drift=False)
     began = time.time()
-    diagnosis = diagnose(real, "physics", [], diagnosis_settings, log=lambda line: None)
+    try:
+        diagnosis = diagnose(real, "physics", [], diagnosis_settings, log=lambda line: None)
+    except GapError as error:  # the recording cannot support a diagnosis: that is the answer, and it is wrong
+        log(f"selftest: {'+'.join(case.effects):<30} {case.policy:<6} -> cannot decide: {error}  wrong")
+        return {"effects": list(case.effects), "policy": case.policy, "seed": case.seed, "decision": "cannot decide",
+                "reason": str(error), "named": [], "tied_with": [], "right": False, "shrink_rollout_50": 0.0,
+                "rollout_50": None, "parameter_error": {}, "seconds": round(time.time() - began, 1),
+                "transitions": len(real)}
     report = diagnosis.report
     verdict = report["verdict"]
     named, tied = list(verdict["effects"]), list(verdict["tied_with"])
-    if set(case.effects) <= UNDETECTABLE:
-        right = verdict["decision"] == "no significant effect"
-    elif len(case.effects) == 1:  # top-1: named first, or in a tie of two that the first round ended in
-        first_round = named[:1] + (tied if len(named) <= 1 else [])
-        right = case.effects[0] in first_round and len(first_round) <= 2
-    else:
-        right = set(case.effects) <= set(named + tied) and len(tied) <= 1
+    right = is_right(case.effects, verdict)
     shrink = report["shrink"]["rollout_50"]
     result = {"effects": list(case.effects), "policy": case.policy, "seed": case.seed, "decision": verdict["decision"],
               "named": named, "tied_with": verdict["tied_with"], "right": bool(right),
@@ -140,6 +142,17 @@ def run_case(case: Case, settings: SelftestSettings, nfq_layers, log=print) -> d
         f"{'RIGHT' if right else 'wrong'}  50-step shrink {100 * result['shrink_rollout_50']:.0f} % "
         f"({result['seconds']:.0f} s)")
     return result
+
+
+def is_right(withheld: tuple[str, ...], verdict: dict) -> bool:
+    """The scoring rule of the module docstring: named first, or in a tie of at most two; both of a pair."""
+    named, tied = list(verdict["effects"]), list(verdict["tied_with"])
+    if set(withheld) <= UNDETECTABLE:
+        return verdict["decision"] == "no significant effect"
+    if len(withheld) == 1:  # top-1: named first, or in a tie of two that the first round ended in
+        first_round = named[:1] + (tied if len(named) <= 1 else [])
+        return withheld[0] in first_round and len(first_round) <= 2
+    return set(withheld) <= set(named + tied) and len(tied) <= 1
 
 
 def parameter_error(case: Case, fitted: dict) -> dict[str, float]:

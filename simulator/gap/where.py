@@ -13,7 +13,7 @@ Each held-out start falls in exactly one region of each map, so shares add up to
 Phases are read off the recording around the start, first match wins: *far from data*, the
 1-NN model's nearest recorded state is over ``far_distance`` away; *saturated*, |command| >=
 ``saturated``; *reversal*, the command or the motion changed sign in the last ``reversal_steps``
-steps; *breakaway*, at rest with a command and moving within ``breakaway_steps`` steps; *at
+steps (counting commands of at least ``reversal_command`` and speeds of at least ``reversal_speed``); *breakaway*, at rest with a command and moving within ``breakaway_steps`` steps; *at
 rest*, not moving; *cruising*, the rest. A share's interval comes from a bootstrap over episodes.
 """
 
@@ -50,6 +50,11 @@ class WhereSettings:
     """|command| at or above this is a saturated command."""
     reversal_steps: int = 5
     """A sign change of command or motion this many steps back or fewer makes a reversal."""
+    reversal_command: float = 0.25
+    """Only commands at least this large count for a reversal of command (a dither about 0 does not)."""
+    reversal_speed: float = 3 / 11208
+    """Only speeds at least this large (rev/step; 3 encoder counts) count for a reversal of motion
+    (the encoder's +-1 count jitter at rest does not)."""
     breakaway_steps: int = 3
     """A wheel at rest that moves within this many steps is breaking away."""
     bootstrap: int = 300
@@ -69,7 +74,9 @@ def labels(starts: Starts, distance: np.ndarray | None, session_names: list[str]
     vel_now = np.where(steps == 0, 0.0, vel_now)
     command = episodes.voltage[rows, column]
     back = column[:, None] - np.arange(settings.reversal_steps + 1)[None, :]
-    past_command, past_motion = np.sign(episodes.voltage[rows[:, None], back]), np.sign(vel[rows[:, None], back])
+    past_command, past_motion = episodes.voltage[rows[:, None], back], vel[rows[:, None], back]
+    past_command = np.where(np.abs(past_command) >= settings.reversal_command - 1e-9, np.sign(past_command), 0.0)
+    past_motion = np.where(np.abs(past_motion) >= settings.reversal_speed - 1e-12, np.sign(past_motion), 0.0)
     reversal = _sign_changed(past_command) | _sign_changed(past_motion)
     ahead = column[:, None] + 1 + np.arange(settings.breakaway_steps)[None, :]
     moves_soon = np.any(vel[rows[:, None], ahead] != 0, axis=1)

@@ -256,7 +256,7 @@ def select(reference: Model, fit_episodes: Episodes, held: Starts, fit_settings:
         winner = significant[0] if significant else None
         undecided = None if winner else next((t for t in trials if t.status == "undecided"), None)
         ties = [t for t in significant[1:] if tied(winner, t, before, settings)] if winner else []
-        reason = tie_reason(winner, ties, held) if ties else ""
+        reason = tie_reason(winner, ties, held, before, settings) if ties else ""
         selection.rounds.append(Round(current, before, trials, winner, [t.effect for t in ties], reason, undecided))
         if winner is None or ties:
             break  # a tie is not guessed past: the next round would build on a coin toss
@@ -287,20 +287,24 @@ def prune(selection: Selection, fit_episodes: Episodes, objective: Objective, he
             selection.pruned_model = without
 
 
-def tie_reason(best: Trial, ties: list[Trial], held: Starts) -> str:
-    """Why the data cannot tell the tied effects apart: how alike their predictions are, and where they
-    could differ but the recordings never go."""
-    truth_error = math.sqrt(np.mean(best.errors["rollout_50"]))
+def tie_reason(best: Trial, ties: list[Trial], held: Starts, before: np.ndarray, settings: SelectSettings) -> str:
+    """Why the data cannot tell the tied effects apart: the interval of their paired difference, how
+    alike their predictions are, and (for known pairs) where they would differ but the recordings never go."""
+    remaining = math.sqrt(np.mean(best.errors["rollout_50"]))
+    a, _ = best.model.predict(held.episodes, held.rows, held.steps)
     parts = []
     for other in ties:
-        a, _ = best.model.predict(held.episodes, held.rows, held.steps)
         b, _ = other.model.predict(held.episodes, held.rows, held.steps)
         apart = math.sqrt(np.mean((a[:, -1] - b[:, -1]) ** 2))
+        difference = (other.episode_errors.sum() - best.episode_errors.sum()) / before.sum()
+        alike = (f"their 50-step predictions are {apart:.4f} rev apart RMS against a remaining error of "
+                 f"{remaining:.4f} rev, so they predict alike" if apart < 0.3 * remaining else
+                 f"their 50-step predictions are {apart:.4f} rev apart RMS against a remaining error of "
+                 f"{remaining:.4f} rev: they explain different starts, equally well overall")
         why = PAIR_REASONS.get(frozenset((best.effect, other.effect)))
-        detail = why(held) if why else ""
-        parts.append(f"{best.effect} and {other.effect} predict the held-out data alike (50-step predictions "
-                     f"{apart:.4f} rev apart RMS, against a remaining error of {truth_error:.4f} rev)" +
-                     (f"; {detail}" if detail else ""))
+        parts.append(f"{best.effect} and {other.effect}: held-out errors differ by {100 * difference:+.1f} % of the "
+                     f"gap, within the bootstrap interval of no difference over {len(before)} held-out episodes; "
+                     f"{alike}" + (f"; {why(held)}" if why else ""))
     return "; ".join(parts)
 
 
@@ -320,7 +324,21 @@ def _long_runs(held: Starts) -> str:
             f"both act as one sag over an episode")
 
 
+def _wide_positions(held: Starts) -> str:
+    pos = np.abs(held.episodes.pos[held.rows, held.steps + held.episodes.pad])
+    return (f"only {100 * np.mean(pos > 0.3):.0f} % of the starts lie beyond 0.3 rev, where a stiffening centring "
+            f"pull and a steering-lock stop would part ways")
+
+
+def _reversals(held: Starts) -> str:
+    vel = held.episodes.vel[held.rows, held.steps + held.episodes.pad]
+    return (f"both hold the wheel back after a reversal; the recorded speeds at the starts are {np.median(np.abs(vel)) * 11208:.0f} "
+            f"counts/step (median), too slow to show a chain's abrupt take-up apart from a tyre's gradual twist")
+
+
 PAIR_REASONS = {
     frozenset(("dead_zone", "coulomb_friction")): _same_sign_share,
     frozenset(("current_limit", "thermal_drift")): _long_runs,
+    frozenset(("spring_load", "end_stop")): _wide_positions,
+    frozenset(("backlash", "tyre_windup")): _reversals,
 }

@@ -7,7 +7,10 @@ policies (``collect.POLICIES``); and runs the diagnosis of ``--sim physics`` wit
 withheld. A case is right when the verdict names the effect, or ties it with at most one other;
 a pair when both effects are named (in order of selection, ties of two allowed). The one effect
 that no data can reveal, ``viscous_friction`` (its damping is one number with the motor's time
-constant), is right when the diagnosis names nothing.
+constant), is right when the diagnosis names nothing. Each case also reports the withheld effect's
+*footprint* on its held-out data (how far the true plant's 50-step predictions move when the effect
+is switched off); the summary gives top-1 over all cases and over the cases where the footprint
+is at least ``VISIBLE`` (an effect the data barely touch cannot be named by any method).
 """
 
 from __future__ import annotations
@@ -21,9 +24,9 @@ from pathlib import Path
 import numpy as np
 
 from simulator.gap.collect import POLICIES, CollectSettings, collect
-from simulator.gap.data import GapError
+from simulator.gap.data import GapError, split
 from simulator.gap.diagnose import DiagnosisSettings, diagnose
-from simulator.gap.models import BASE_EFFECTS, FitSettings
+from simulator.gap.models import BASE_EFFECTS, FitSettings, Model, Starts
 from simulator.gap.select import NOT_CANDIDATES
 from simulator.plant import PlantParams
 
@@ -67,6 +70,8 @@ class SelftestSettings:
     max_cases: int | None = None
     """Run only the first this many cases (the CLI's --cases)."""
     fit: FitSettings = FitSettings(short_starts=400, long_starts=200, max_evaluations=30)
+    shard: tuple[int, int] = (0, 1)
+    """(i, n): run every n-th case starting with the i-th (to spread the cases over processes)."""
     nfq_episodes: int = 100
     """Training episodes of the NFQ policy that collects the nfq data (learned on the shipped plant)."""
     seed: int = 0
@@ -107,7 +112,9 @@ def all_cases(settings: SelftestSettings) -> list[Case]:
         for index, pair in enumerate(PAIRS):
             cases.append(Case(pair, settings.policies[index % len(settings.policies)], seed))
             seed += 1
-    return cases[:settings.max_cases] if settings.max_cases else cases
+    cases = cases[:settings.max_cases] if settings.max_cases else cases
+    first, every = settings.shard
+    return cases[first::every]
 
 
 def run_case(case: Case, settings: SelftestSettings, nfq_layers, log=print) -> dict:
@@ -131,17 +138,34 @@ def run_case(case: Case, settings: SelftestSettings, nfq_layers, log=print) -> d
     verdict = report["verdict"]
     named, tied = list(verdict["effects"]), list(verdict["tied_with"])
     right = is_right(case.effects, verdict)
+    trace = footprint(case, real, diagnosis_settings)
     shrink = report["shrink"]["rollout_50"]
     result = {"effects": list(case.effects), "policy": case.policy, "seed": case.seed, "decision": verdict["decision"],
               "named": named, "tied_with": verdict["tied_with"], "right": bool(right),
               "shrink_rollout_50": 1 - shrink[1] / shrink[0], "rollout_50": shrink,
               "parameter_error": parameter_error(case, verdict["params"]), "seconds": round(time.time() - began, 1),
-              "transitions": len(real)}
+              "transitions": len(real), "footprint_rollout_50": trace, "visible": trace >= VISIBLE}
     log(f"selftest: {'+'.join(case.effects):<30} {case.policy:<6} -> {verdict['decision']:<22} "
         f"{', '.join(named) or '-'}{' ~ ' + ', '.join(verdict['tied_with']) if verdict['tied_with'] else ''} "
         f"{'RIGHT' if right else 'wrong'}  50-step shrink {100 * result['shrink_rollout_50']:.0f} % "
         f"({result['seconds']:.0f} s)")
     return result
+
+
+VISIBLE = 0.005
+"""Footprint (rev) below which a withheld effect counts as invisible in a case's data: a sixth of
+the identified plant's 50-step error on the real cart (0.031 rev), where it would drown."""
+
+
+def footprint(case: Case, real, settings: DiagnosisSettings) -> float:
+    """How much the withheld effects change the held-out 50-step predictions of the true plant (RMS, rev):
+    a case whose data the effect barely touches cannot be diagnosed by any method."""
+    held = Starts.of(split(real, settings.split).held, settings.max_held_starts, settings.fit.seed)
+    truth = Model("truth", case.truth)
+    without = Model("truth without", case.truth.with_effects(off=list(case.effects)))
+    a, _ = truth.predict(held.episodes, held.rows, held.steps)
+    b, _ = without.predict(held.episodes, held.rows, held.steps)
+    return float(np.sqrt(np.mean((a[:, -1] - b[:, -1]) ** 2)))
 
 
 def is_right(withheld: tuple[str, ...], verdict: dict) -> bool:
@@ -177,6 +201,7 @@ def summarise(results: list[dict]) -> dict:
                  else (r["named"][0] if r["named"] else r["decision"]))
         confusion.setdefault(r["effects"][0], Counter())[label] += 1
     detectable = [r for r in singles if r["effects"][0] not in UNDETECTABLE]
+    visible = [r for r in singles if r.get("visible", True) and r["effects"][0] not in UNDETECTABLE]
     shrinks = [r["shrink_rollout_50"] for r in detectable if r["right"]]
     errors = [v for r in results for v in r["parameter_error"].values()]
     return {
@@ -184,6 +209,9 @@ def summarise(results: list[dict]) -> dict:
         "single_cases": len(singles),
         "top1_accuracy": float(np.mean([r["right"] for r in singles])) if singles else float("nan"),
         "top1_accuracy_detectable": float(np.mean([r["right"] for r in detectable])) if detectable else float("nan"),
+        "top1_accuracy_visible": float(np.mean([r["right"] for r in visible])) if visible else float("nan"),
+        "invisible_cases": [f"{r['effects'][0]}/{r['policy']}: footprint {r.get('footprint_rollout_50', 0):.4f} rev"
+                            for r in singles if not r.get("visible", True)],
         "pair_cases": len(pairs),
         "pair_accuracy": float(np.mean([r["right"] for r in pairs])) if pairs else None,
         "median_shrink_rollout_50": float(np.median(shrinks)) if shrinks else float("nan"),

@@ -1,6 +1,8 @@
 """The gap diagnosis checked on data whose effect is withheld: every effect, three collection policies, pairs.
 
     python tests/bench/gap_selftest.py [--seeds 1] [--cases N] [--out runs/gap_selftest]
+    python tests/bench/gap_selftest.py --shard 0/2 --out A & python tests/bench/gap_selftest.py --shard 1/2 --out B
+    python tests/bench/gap_selftest.py --merge A/selftest.json B/selftest.json     # one summary of both
 
 Each case draws a plant (base motor plus one or two effects, values spread over plausible
 ranges), records it with a random, an epsilon-greedy NFQ or a PD policy, and diagnoses
@@ -20,7 +22,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from simulator.gap.selftest import SelftestSettings, run_selftest  # noqa: E402
+from simulator.gap.selftest import SelftestSettings, run_selftest, summarise  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -29,12 +31,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cases", type=int, default=None, help="run only the first N cases")
     parser.add_argument("--no-pairs", action="store_true")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--shard", default=None, help="i/n: run every n-th case from the i-th (two cores: two shards)")
+    parser.add_argument("--merge", nargs="+", default=None, help="summarise the selftest.json files of shards")
     parser.add_argument("--out", default="runs/gap_selftest")
     args = parser.parse_args(argv)
     began = time.time()
-    summary = run_selftest(SelftestSettings(seeds=args.seeds, pairs=not args.no_pairs, max_cases=args.cases,
-                                            seed=args.seed), out=Path(args.out), log=lambda line: print(line, flush=True))
-    summary["seconds"] = round(time.time() - began, 1)
+    if args.merge:
+        documents = [json.loads(Path(p).read_text()) for p in args.merge]
+        results = [case for document in documents for case in document["cases"]]
+        summary = summarise(results)
+        summary["seconds"] = round(sum(case["seconds"] for case in results), 1)
+    else:
+        shard = tuple(int(x) for x in args.shard.split("/")) if args.shard else (0, 1)
+        summary = run_selftest(SelftestSettings(seeds=args.seeds, pairs=not args.no_pairs, max_cases=args.cases,
+                                                seed=args.seed, shard=shard), out=Path(args.out),
+                               log=lambda line: print(line, flush=True))
+        summary["seconds"] = round(time.time() - began, 1)
     targets = {"top1_accuracy": 0.9, "median_shrink_rollout_50": 0.5, "pair_accuracy": 0.7}
     summary["targets_met"] = {k: (summary[k] is not None and summary[k] >= v) for k, v in targets.items()}
     print(json.dumps(summary))

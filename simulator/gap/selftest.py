@@ -240,7 +240,15 @@ def nfq_policy(settings: SelftestSettings):
 def run_selftest(settings: SelftestSettings = SelftestSettings(), out: Path | None = None, log=print) -> dict:
     cases = all_cases(settings)
     layers = nfq_policy(settings) if any(c.policy == "nfq" for c in cases) else None
-    results = [run_case(case, settings, layers, log) for case in cases]
+    results = []
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "selftest.jsonl").write_text("")
+    for case in cases:
+        results.append(run_case(case, settings, layers, log))
+        if out is not None:  # one line per case as it ends: a run cut short still leaves its cases
+            with open(out / "selftest.jsonl", "a") as lines:
+                lines.write(json.dumps(results[-1]) + "\n")
     summary = summarise(results)
     summary["not_in_selftest"] = {k: v for k, v in NOT_CANDIDATES.items() if k != "viscous_friction"}
     if out is not None:

@@ -32,13 +32,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-pairs", action="store_true")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--shard", default=None, help="i/n: run every n-th case from the i-th (two cores: two shards)")
-    parser.add_argument("--merge", nargs="+", default=None, help="summarise the selftest.json files of shards")
+    parser.add_argument("--merge", nargs="+", default=None,
+                        help="summarise the selftest.json (or, of a run cut short, selftest.jsonl) files of shards")
     parser.add_argument("--out", default="runs/gap_selftest")
     args = parser.parse_args(argv)
     began = time.time()
     if args.merge:
-        documents = [json.loads(Path(p).read_text()) for p in args.merge]
-        results = [case for document in documents for case in document["cases"]]
+        results = []
+        for path in map(Path, args.merge):  # selftest.json of a finished shard, or selftest.jsonl of any
+            text = path.read_text()
+            results += ([json.loads(line) for line in text.splitlines() if line.strip()] if path.suffix == ".jsonl"
+                        else json.loads(text)["cases"])
         summary = summarise(results)
         summary["seconds"] = round(sum(case["seconds"] for case in results), 1)
     else:

@@ -65,6 +65,8 @@ class SelftestSettings:
     policies: tuple[str, ...] = POLICIES
     pairs: bool = True
     """Also withhold the pairs of ``PAIRS``."""
+    singles: bool = True
+    """Withhold each effect on its own (False: the pairs only)."""
     episodes: int = 60
     """Episodes recorded per case."""
     max_cases: int | None = None
@@ -105,9 +107,10 @@ def all_cases(settings: SelftestSettings) -> list[Case]:
     for repeat in range(settings.seeds):
         for index, effect in enumerate(EFFECT_RANGES):
             policy = settings.policies[(index + repeat) % len(settings.policies)]
-            for offset, chosen in enumerate((policy, *[p for p in settings.policies if p != policy])):
+            for chosen in (policy, *[p for p in settings.policies if p != policy]):
                 cases.append(Case((effect,), chosen, seed))
                 seed += 1
+    cases = cases if settings.singles else []
     if settings.pairs:
         for index, pair in enumerate(PAIRS):
             cases.append(Case(pair, settings.policies[index % len(settings.policies)], seed))

@@ -30,6 +30,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, default=1, help="cases per effect and policy")
     parser.add_argument("--cases", type=int, default=None, help="run only the first N cases")
     parser.add_argument("--no-pairs", action="store_true")
+    parser.add_argument("--pairs-only", action="store_true")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--shard", default=None, help="i/n: run every n-th case from the i-th (two cores: two shards)")
     parser.add_argument("--merge", nargs="+", default=None,
@@ -38,17 +39,22 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     began = time.time()
     if args.merge:
-        results = []
+        results, seen = [], set()
         for path in map(Path, args.merge):  # selftest.json of a finished shard, or selftest.jsonl of any
             text = path.read_text()
-            results += ([json.loads(line) for line in text.splitlines() if line.strip()] if path.suffix == ".jsonl"
-                        else json.loads(text)["cases"])
+            cases = ([json.loads(line) for line in text.splitlines() if line.strip()] if path.suffix == ".jsonl"
+                     else json.loads(text)["cases"])
+            for case in cases:  # shards that overlap count each case once
+                key = (tuple(case["effects"]), case["policy"], case["seed"])
+                if key not in seen:
+                    seen.add(key)
+                    results.append(case)
         summary = summarise(results)
         summary["seconds"] = round(sum(case["seconds"] for case in results), 1)
     else:
         shard = tuple(int(x) for x in args.shard.split("/")) if args.shard else (0, 1)
         summary = run_selftest(SelftestSettings(seeds=args.seeds, pairs=not args.no_pairs, max_cases=args.cases,
-                                                seed=args.seed, shard=shard), out=Path(args.out),
+                                                seed=args.seed, shard=shard, singles=not args.pairs_only), out=Path(args.out),
                                log=lambda line: print(line, flush=True))
         summary["seconds"] = round(time.time() - began, 1)
     targets = {"top1_accuracy": 0.9, "median_shrink_rollout_50": 0.5, "pair_accuracy": 0.7}

@@ -67,6 +67,8 @@ class SelftestSettings:
     """Also withhold the pairs of ``PAIRS``."""
     singles: bool = True
     """Withhold each effect on its own (False: the pairs only)."""
+    skip: frozenset = frozenset()
+    """(effects, policy, seed) of cases already run (a resumed run leaves them out)."""
     episodes: int = 60
     """Episodes recorded per case."""
     max_cases: int | None = None
@@ -103,19 +105,22 @@ def draw_plant(effects: tuple[str, ...], rng: np.random.Generator) -> PlantParam
 
 
 def all_cases(settings: SelftestSettings) -> list[Case]:
+    """Every effect under every policy (then the pairs), ordered so that each pass over the effects
+    uses every effect once: a run cut short still covers the whole library."""
     cases, seed = [], settings.seed
     for repeat in range(settings.seeds):
         for index, effect in enumerate(EFFECT_RANGES):
             policy = settings.policies[(index + repeat) % len(settings.policies)]
-            for chosen in (policy, *[p for p in settings.policies if p != policy]):
-                cases.append(Case((effect,), chosen, seed))
+            for offset, chosen in enumerate((policy, *[p for p in settings.policies if p != policy])):
+                cases.append((repeat, offset, index, Case((effect,), chosen, seed)))
                 seed += 1
-    cases = cases if settings.singles else []
+    cases = [case for *_, case in sorted(cases, key=lambda entry: entry[:3])] if settings.singles else []
     if settings.pairs:
         for index, pair in enumerate(PAIRS):
             cases.append(Case(pair, settings.policies[index % len(settings.policies)], seed))
             seed += 1
     cases = cases[:settings.max_cases] if settings.max_cases else cases
+    cases = [c for c in cases if (c.effects, c.policy, c.seed) not in settings.skip]
     first, every = settings.shard
     return cases[first::every]
 

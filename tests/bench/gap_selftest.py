@@ -31,6 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cases", type=int, default=None, help="run only the first N cases")
     parser.add_argument("--no-pairs", action="store_true")
     parser.add_argument("--pairs-only", action="store_true")
+    parser.add_argument("--skip", nargs="+", default=(), help="selftest.jsonl files whose cases are not run again")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--shard", default=None, help="i/n: run every n-th case from the i-th (two cores: two shards)")
     parser.add_argument("--merge", nargs="+", default=None,
@@ -52,9 +53,12 @@ def main(argv: list[str] | None = None) -> int:
         summary = summarise(results)
         summary["seconds"] = round(sum(case["seconds"] for case in results), 1)
     else:
+        done = {(tuple(c["effects"]), c["policy"], c["seed"]) for path in args.skip
+                for c in map(json.loads, filter(str.strip, Path(path).read_text().splitlines()))}
         shard = tuple(int(x) for x in args.shard.split("/")) if args.shard else (0, 1)
         summary = run_selftest(SelftestSettings(seeds=args.seeds, pairs=not args.no_pairs, max_cases=args.cases,
-                                                seed=args.seed, shard=shard, singles=not args.pairs_only), out=Path(args.out),
+                                                seed=args.seed, shard=shard, singles=not args.pairs_only,
+                                                skip=frozenset(done)), out=Path(args.out),
                                log=lambda line: print(line, flush=True))
         summary["seconds"] = round(time.time() - began, 1)
     targets = {"top1_accuracy": 0.9, "median_shrink_rollout_50": 0.5, "pair_accuracy": 0.7}

@@ -63,6 +63,17 @@ def advance(state: np.ndarray, rows: np.ndarray, earlier: np.ndarray, applied: n
             _hold(state, rows[i], applied[i], duration - split, co)
 
 
+def warm_up() -> None:
+    """Compile the kernel (or load it from numba's cache) now, not in the middle of a real-time loop:
+    a cold compile takes a few seconds, a cached load a few tenths."""
+    state = np.zeros((1, STATE_COLUMNS))
+    rows, command = np.zeros(1, dtype=np.int64), np.zeros(1)
+    co = np.zeros(COEFFICIENTS)
+    co[SPEED] = co[TAU] = co[SUBSTEP] = co[SATURATION] = co[THERMAL_TAU] = co[LIMIT_TAU] = 1.0
+    co.setflags(write=False)  # as Coefficients.vector is: numba compiles read-only arrays apart
+    advance(state, rows, command, command, 0.0, 1e-3, co)
+
+
 @njit(cache=True)
 def _hold(state: np.ndarray, row: int, command: float, duration: float, co: np.ndarray) -> None:
     """Hold one command for ``duration`` s in equal sub-steps of at most ``co[SUBSTEP]``."""

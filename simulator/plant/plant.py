@@ -13,6 +13,7 @@ import numpy as np
 
 from simulator.dynamics import Dynamics, StepResult
 from simulator.plant.effects import PlantParams
+from simulator.plant import kernel
 from simulator.plant.kernel import GRIP, MOTOR_POS, WHEEL_POS
 from simulator.plant.model import Coefficients, WheelState, integrate, integrate_step, read_encoder
 
@@ -27,6 +28,7 @@ class Plant:
     def __init__(self, params: PlantParams, seed: int | None = None):
         self.params = params
         self._co = Coefficients.from_params(params)
+        kernel.warm_up()  # compiled here, before any real-time loop calls advance
         self._rng = np.random.default_rng(seed)
         self._state = WheelState(1)
         self._row = np.zeros(1, dtype=np.int64)
@@ -101,6 +103,7 @@ class PlantDynamics(Dynamics):
         self.params = params
         self.n = n
         self._co = Coefficients.from_params(params)
+        kernel.warm_up()
         self._rng = np.random.default_rng(seed)
         self._state = WheelState(n)
         self._buffer = np.zeros((n, self._co.latency_steps + 2))

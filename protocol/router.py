@@ -1,7 +1,7 @@
 """``dcmotor router``: a Zenoh session in router mode, for set-ups where peers cannot reach each
 other directly (actors and the learner on different networks, many sim actors on other
 machines). No zenohd binary ships on PyPI or in Debian; where a user has zenohd, it does the
-same job with ``deploy/zenoh/router.json5``.
+same job with the router config ``dcmotor keys`` writes (``deploy/zenoh/README.md``).
 """
 
 from __future__ import annotations

@@ -39,7 +39,7 @@ def bad_config(tmp_path) -> Path:
     (("sim-actor", "--params", "/nonexistent.json"), "--params"),
     (("sim-actor", "--sim", "knn", "--data", "/nonexistent"), "--sim knn"),
     (("router", "--listen", "nonsense"), "router"),
-    (("learner", "--zenoh-config", "deploy/zenoh/router/client.json5", "--connect", "tcp/127.0.0.1:9", "--state-dir", "{tmp}"),
+    (("learner", "--zenoh-config", "deploy/zenoh/insecure/client.json5", "--connect", "tcp/127.0.0.1:9", "--state-dir", "{tmp}"),
      "Unable to connect to any of [Single(tcp/127.0.0.1:9)]"),
     (("up", "--minutes", "0"), "--minutes must be > 0"),
     (("up", "--port", "/dev/nonexistent-cart"), "--port /dev/nonexistent-cart: no such serial device"),

@@ -13,6 +13,9 @@ $(STAMP): pyproject.toml
 	# the pinned CPU wheel first: the range in pyproject then installs nothing more
 	$(PIP) install -q torch==2.13.0
 	$(PIP) install -q -e '.[test]'
+	# the fit's C kernel, built here once (training never compiles); without a C compiler this
+	# says so and training uses the torch path
+	-$(PY) -m learner.fused
 	touch $(STAMP)
 
 setup: $(STAMP)

@@ -12,9 +12,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from learner.evaluate import evaluate, greedy_episodes, load_policy, save_policy
+from learner.evaluate import evaluate, greedy_episodes, read_policy, save_policy
 from learner.figures import plot_run, plot_trajectories
 from learner.nfq import LaneResult, NFQSettings, train
+from learner.settings import PRESETS
 from protocol.golfcart import DEFAULT_DATA_DIR
 from protocol.task import TaskSettings
 from simulator.dynamics import Dynamics
@@ -61,7 +62,8 @@ def make_dynamics(args: argparse.Namespace) -> tuple[Dynamics, str]:
 
 def summarize(result: LaneResult, wall_s: float, dynamics: Dynamics, task: TaskSettings) -> dict:
     """The figures a run is judged by, as a flat dict."""
-    evaluation = evaluate([result.layers], dynamics, task, scales=[result.settings.input_scale])[0]
+    evaluation = evaluate([result.layers], dynamics, task, scales=[result.settings.input_scale],
+                          features=result.settings.features)[0]
     return {
         "episodes": result.settings.episodes, "seed": result.settings.seed, "wall_s": round(wall_s, 3),
         "train_successes": result.train_successes, "transitions": result.transitions,
@@ -77,31 +79,38 @@ def write_run(out: Path, result: LaneResult, summary: dict, dynamics: Dynamics, 
     """Policy, per-episode log, summary and figures of one run, into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     save_policy(out / "policy.json", result.layers, result.settings.input_scale,
-                meta={"settings": dataclasses.asdict(result.settings), "summary": summary})
+                meta={"settings": dataclasses.asdict(result.settings), "summary": summary}, features=result.settings.features)
     (out / "log.json").write_text(json.dumps([dataclasses.asdict(e) for e in result.log]))
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     loss = np.array([e.loss for e in result.log])
     success = np.array([e.success for e in result.log], dtype=float)
     plot_run({"NFQ": {"loss": loss, "success": success}}, out / "training.png",
              title=f"NFQ, {result.settings.parameters} parameters, seed {result.settings.seed}")
-    played = greedy_episodes([result.layers], dynamics, task, scales=[result.settings.input_scale])
+    played = greedy_episodes([result.layers], dynamics, task, scales=[result.settings.input_scale],
+                             features=result.settings.features)
     positions = np.where(played.live, played.next_states[..., 0], np.nan)
     plot_trajectories(np.arange(1, len(positions) + 1), positions, out / "trajectories.png")
 
 
 def train_main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="dcmotor train", description="NFQ in simulation (the paper's best settings by default)")
+    parser = argparse.ArgumentParser(prog="dcmotor train", description="NFQ in simulation (the tuned preset by default)")
     add_simulator_options(parser)
+    parser.add_argument("--preset", default="tuned", help=f"NFQ settings to start from: {', '.join(PRESETS)} (default tuned)")
     parser.add_argument("--episodes", type=int, default=None, help="episodes (default 300)")
     parser.add_argument("--seed", type=int, default=None, help="seed (default 0)")
-    parser.add_argument("--faithful", action="store_true", help="the authors' fit: exactly 150 Rprop epochs per iteration")
+    parser.add_argument("--faithful", action="store_true",
+                        help="the paper preset with the authors' fit: exactly 150 Rprop epochs per iteration")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="any NFQSettings field, e.g. gamma=0.98")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--out", default="runs/latest", help="folder for policy, log and figures")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
+    if args.preset not in PRESETS:
+        parser.error(f"argument --preset: unknown '{args.preset}'; choose one of {', '.join(PRESETS)}")
+    if args.faithful and "--preset" in argv and args.preset != "paper":
+        parser.error("argument --faithful: the authors' fit goes with the paper preset, not --preset tuned")
     try:
-        settings = NFQSettings.faithful() if args.faithful else NFQSettings()
+        settings = NFQSettings.faithful() if args.faithful else NFQSettings.preset(args.preset)
         if args.episodes is not None:
             settings = settings.replace(episodes=args.episodes)
         if args.seed is not None:
@@ -135,9 +144,12 @@ def evaluate_main(argv: list[str]) -> int:
     parser.add_argument("policy", help="policy.json written by 'dcmotor train'")
     add_simulator_options(parser)
     args = parser.parse_args(argv)
-    weights, scale, _ = load_policy(args.policy)
+    try:
+        saved = read_policy(args.policy)
+    except ValueError as error:
+        parser.error(str(error))
     dynamics, description = make_dynamics(args)
-    result = evaluate([weights], dynamics, scales=[scale])[0]
+    result = evaluate([saved.weights], dynamics, scales=[saved.input_scale], features=saved.features)[0]
     print(f"simulator: {description}")
     print(json.dumps(result.as_dict()))
     return 0

@@ -6,14 +6,41 @@ import json
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Protocol, Sequence
 
 import numpy as np
 
-from protocol.policy import GreedyPolicy, Weights
+from protocol.policy import DEFAULT_FEATURES, GreedyPolicy, Weights, feature_columns
 from learner.rollout import Episodes, run_episodes
 from protocol.task import TaskSettings
 from simulator.dynamics import Dynamics
 from simulator.env import GolfCartVecEnv
+
+
+class Controller(Protocol):
+    """Anything that steers wheels: plain numpy, one call per control step for n wheels at once."""
+
+    def reset(self, n: int) -> None:
+        """Start an episode for ``n`` wheels (clears integrators, step counters)."""
+
+    def act(self, states: np.ndarray) -> np.ndarray:
+        """(n,) actions (0 or 1) for (n, 4) rows (pos, vel, voltage, pending): ``protocol.policy.FEATURES``."""
+
+
+class GreedyController:
+    """One Q network's greedy policy as a ``Controller`` (for loops that hand it 4-wide rows)."""
+
+    def __init__(self, weights: Weights, input_scale=None, features: Sequence[str] = DEFAULT_FEATURES):
+        stacked = [(np.asarray(w)[None], np.asarray(b)[None, None, :]) for w, b in weights]
+        scale = None if input_scale is None else np.asarray(input_scale, np.float32)[None]
+        self.policy = GreedyPolicy(stacked, scale, features)
+
+    def reset(self, n: int) -> None:
+        pass
+
+    def act(self, states: np.ndarray) -> np.ndarray:
+        return self.policy(np.asarray(states)[None, :, self.policy.columns])[0]
+
 
 EVAL_SEED = 20210507
 EVAL_STARTS = 100
@@ -41,45 +68,70 @@ class Evaluation:
 
 
 def greedy_episodes(policies: list[Weights], dynamics: Dynamics, task: TaskSettings = TaskSettings(),
-                    starts: np.ndarray | None = None, scales: list | None = None) -> Episodes:
+                    starts: np.ndarray | None = None, scales: list | None = None,
+                    features: Sequence[str] = DEFAULT_FEATURES) -> Episodes:
     """Every policy run greedily from every start in one batch; wheel i*k + j is policy i, start j."""
     starts = fixed_starts(task=task) if starts is None else np.asarray(starts, dtype=np.float64)
     lanes, k = len(policies), len(starts)
     stacked = [(np.stack([p[layer][0] for p in policies]), np.stack([p[layer][1] for p in policies])[:, None, :])
                for layer in range(len(policies[0]))]
-    policy = GreedyPolicy(stacked, None if scales is None else np.asarray(scales, np.float32))
+    policy = GreedyPolicy(stacked, None if scales is None else np.asarray(scales, np.float32), features)
     env = GolfCartVecEnv(dynamics, lanes * k, task, seed=EVAL_SEED)  # the same noise for every evaluation
-    return run_episodes(env, lambda states, t: policy(states.reshape(lanes, k, 3)).reshape(-1), np.tile(starts, lanes))
+    if tuple(features) == DEFAULT_FEATURES:  # the paper's state: no column selection on the acting path
+        return run_episodes(env, lambda states, t: policy(states.reshape(lanes, k, 3)).reshape(-1), np.tile(starts, lanes))
+    width = len(policy.columns)
+    return run_episodes(env, lambda states, t: policy(states[:, policy.columns].reshape(lanes, k, width)).reshape(-1),
+                        np.tile(starts, lanes), with_pending=True)
 
 
-def evaluate(policies: list[Weights], dynamics: Dynamics, task: TaskSettings = TaskSettings(),
-             starts: np.ndarray | None = None, scales: list | None = None) -> list[Evaluation]:
-    """Run each policy greedily from every start at once; one Evaluation per policy."""
-    starts = fixed_starts(task=task) if starts is None else np.asarray(starts, dtype=np.float64)
-    lanes, k = len(policies), len(starts)
-    played = greedy_episodes(policies, dynamics, task, starts, scales)
-    success = played.success(task.episode_steps, task).reshape(lanes, k)
-    steps = played.steps_to_goal(task.episode_steps, task).reshape(lanes, k)
-    cost = played.total_cost.reshape(lanes, k)
-    failures = (played.terminal.any(axis=0)).reshape(lanes, k)
+def summarise(played: Episodes, lanes: int, task: TaskSettings) -> list[Evaluation]:
+    """One Evaluation per lane of ``played``, whose wheels are ``lanes`` blocks of equal size."""
+    success = played.success(task.episode_steps, task).reshape(lanes, -1)
+    steps = played.steps_to_goal(task.episode_steps, task).reshape(lanes, -1)
+    cost = played.total_cost.reshape(lanes, -1)
+    failures = (played.terminal.any(axis=0)).reshape(lanes, -1)
     results = []
     for lane in range(lanes):
         reached = steps[lane][~np.isnan(steps[lane])]
         results.append(Evaluation(
             success_rate=float(success[lane].mean()),
             mean_steps_to_goal=float(reached.mean()) if reached.size else float("nan"),
-            mean_cost=float(cost[lane].mean()), failures=int(failures[lane].sum()), episodes=k))
+            mean_cost=float(cost[lane].mean()), failures=int(failures[lane].sum()), episodes=success.shape[1]))
     return results
+
+
+def evaluate(policies: list[Weights], dynamics: Dynamics, task: TaskSettings = TaskSettings(),
+             starts: np.ndarray | None = None, scales: list | None = None,
+             features: Sequence[str] = DEFAULT_FEATURES) -> list[Evaluation]:
+    """Run each policy greedily from every start at once; one Evaluation per policy."""
+    return summarise(greedy_episodes(policies, dynamics, task, starts, scales, features), len(policies), task)
+
+
+def controller_episodes(controller: Controller, dynamics: Dynamics, task: TaskSettings = TaskSettings(),
+                        starts: np.ndarray | None = None) -> Episodes:
+    """A controller (``learner.controllers.Controller``) run from every start at once, as ``greedy_episodes``."""
+    starts = fixed_starts(task=task) if starts is None else np.asarray(starts, dtype=np.float64)
+    env = GolfCartVecEnv(dynamics, len(starts), task, seed=EVAL_SEED)
+    controller.reset(len(starts))
+    return run_episodes(env, lambda states, t: controller.act(states), starts, with_pending=True)
+
+
+def evaluate_controller(controller: Controller, dynamics: Dynamics, task: TaskSettings = TaskSettings(),
+                        starts: np.ndarray | None = None) -> Evaluation:
+    """The same figures as ``evaluate`` for any controller acting on (pos, vel, voltage, pending) rows."""
+    return summarise(controller_episodes(controller, dynamics, task, starts), 1, task)[0]
 
 
 POLICY_FORMAT = "dcmotor-rl/q-network"
 POLICY_VERSION = 1
 
 
-def save_policy(path: str | os.PathLike, weights: Weights, input_scale, meta: dict | None = None) -> None:
-    """Write a Q network as JSON (no pickle): layer shapes and values, input scale, metadata."""
+def save_policy(path: str | os.PathLike, weights: Weights, input_scale, meta: dict | None = None,
+                features: Sequence[str] = DEFAULT_FEATURES) -> None:
+    """Write a Q network as JSON (no pickle): layer shapes and values, the features it reads, input scale, metadata."""
     document = {
         "format": POLICY_FORMAT, "version": POLICY_VERSION,
+        "features": list(features),
         "input_scale": [float(v) for v in input_scale],
         "layers": [{"weight": np.asarray(w, np.float64).tolist(), "bias": np.asarray(b, np.float64).tolist()}
                    for w, b in weights],
@@ -88,7 +140,18 @@ def save_policy(path: str | os.PathLike, weights: Weights, input_scale, meta: di
     Path(path).write_text(json.dumps(document, indent=1))
 
 
-def load_policy(path: str | os.PathLike) -> tuple[Weights, np.ndarray, dict]:
+@dataclass
+class SavedPolicy:
+    """A policy file's content (``read_policy``)."""
+
+    weights: Weights
+    input_scale: np.ndarray
+    features: tuple[str, ...]
+    """State features the network reads (files without the field: the paper's three)."""
+    meta: dict
+
+
+def read_policy(path: str | os.PathLike) -> SavedPolicy:
     """Read a policy written by save_policy; errors name the file and what is wrong."""
     path = Path(path)
     try:
@@ -105,13 +168,21 @@ def load_policy(path: str | os.PathLike) -> tuple[Weights, np.ndarray, dict]:
         weights = [(np.asarray(layer["weight"], np.float32), np.asarray(layer["bias"], np.float32))
                    for layer in document["layers"]]
         scale = np.asarray(document["input_scale"], np.float32)
+        features = tuple(document.get("features", DEFAULT_FEATURES))
+        feature_columns(features)
     except (KeyError, TypeError, ValueError) as error:
         raise ValueError(f"{path}: malformed field in policy ({error})") from error
-    fan_in = 4
+    fan_in = len(features) + 1
     for index, (w, b) in enumerate(weights):
         if w.ndim != 2 or w.shape[0] != fan_in or b.shape != (w.shape[1],):
             raise ValueError(f"{path}: layer {index} has weight {w.shape} and bias {b.shape}, which do not chain")
         fan_in = w.shape[1]
-    if fan_in != 1 or scale.shape != (3,):
-        raise ValueError(f"{path}: the network must end in one output and input_scale hold 3 factors")
-    return weights, scale, document.get("meta", {})
+    if fan_in != 1 or scale.shape != (len(features),):
+        raise ValueError(f"{path}: the network must end in one output and input_scale hold {len(features)} factors")
+    return SavedPolicy(weights, scale, features, document.get("meta", {}))
+
+
+def load_policy(path: str | os.PathLike) -> tuple[Weights, np.ndarray, dict]:
+    """(weights, input_scale, meta) of a policy file (``read_policy`` has the features too)."""
+    saved = read_policy(path)
+    return saved.weights, saved.input_scale, saved.meta

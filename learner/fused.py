@@ -1,19 +1,21 @@
-"""The fused C kernel (learner/fused.c) for StackedMLP: compiled on first use, loaded with ctypes.
+"""The fused C kernel (learner/fused.c) for StackedMLP: built by the set-up step, loaded with ctypes.
 
 The kernel runs a full-batch loss-and-gradient pass (and a forward pass) block by block with
 everything in L1, several times faster than the torch element-wise ops on one thread, and the
-Rprop step in one call instead of a dozen small torch ops. It is
-compiled with the system C compiler into a cache directory, keyed by a hash of the source, the
-compiler, its flags and the CPU (``-march=native``), and renamed into place atomically so parallel
-processes never load a half-written library.
+Rprop step in one call instead of a dozen small torch ops. ``python -m learner.fused`` (run by
+``make setup``) compiles it with the system C compiler into a cache directory, keyed by a hash of
+the source, the compiler, its flags and the CPU (``-march=native``), renamed into place atomically
+so parallel processes never load a half-written library. Training never compiles: it loads the
+library that matches, or (after one warning saying how to build it) keeps the torch path.
 
 Environment:
 - ``DCMOTOR_FUSED=0`` forces the torch path.
 - ``DCMOTOR_CC`` names the C compiler (default ``gcc``).
 - ``DCMOTOR_CACHE_DIR`` (else ``$XDG_CACHE_HOME/dcmotor-rl``, else ``~/.cache/dcmotor-rl``).
 
-If no compiler is available or the build fails, ``kernel()`` warns once and returns None, and
-StackedMLP keeps its torch path.
+If no library was built for this source, compiler and CPU (no compiler, a failed build, set-up
+skipped), ``kernel()`` warns once and returns None, and StackedMLP keeps its torch path: the same
+fit, 5-7x slower (README: "The fit kernel").
 """
 
 from __future__ import annotations
@@ -70,14 +72,19 @@ def _run(command: list[str]) -> subprocess.CompletedProcess:
         raise FusedUnavailable(f"running {command[0]!r} failed: {error}") from error
 
 
-def build(compiler: str, directory: Path, source: Path = SOURCE) -> Path:
-    """The shared library of ``source`` for this compiler and CPU, compiled into ``directory`` unless cached."""
+def library_path(compiler: str, directory: Path, source: Path = SOURCE) -> Path:
+    """Where the library of ``source`` for this compiler and CPU is (or would be) built."""
     if shutil.which(compiler) is None:
         raise FusedUnavailable(f"C compiler {compiler!r} not found (set DCMOTOR_CC)")
     version = _run([compiler, "--version"]).stdout
     key = hashlib.sha256("\0".join([source.read_text(), compiler, version, *COMPILE_FLAGS, _cpu_signature()])
                          .encode()).hexdigest()[:16]
-    library = directory / f"{source.stem}-{key}.so"
+    return directory / f"{source.stem}-{key}.so"
+
+
+def build(compiler: str, directory: Path, source: Path = SOURCE) -> Path:
+    """The shared library of ``source`` for this compiler and CPU, compiled into ``directory`` unless cached."""
+    library = library_path(compiler, directory, source)
     if library.exists():
         return library
     directory.mkdir(parents=True, exist_ok=True)
@@ -205,8 +212,13 @@ def kernel() -> Kernel | None:
 def _load() -> Kernel | None:
     if os.environ.get("DCMOTOR_FUSED", "1").strip().lower() in ("0", "false", "no", "off"):
         return None
+    compiler = os.environ.get("DCMOTOR_CC") or "gcc"
     try:
-        return Kernel(build(os.environ.get("DCMOTOR_CC") or "gcc", cache_dir()))
+        library = library_path(compiler, cache_dir())
+        if not library.exists():
+            raise FusedUnavailable(f"not built for {compiler!r} on this CPU (run 'python -m learner.fused'; "
+                                   "'make setup' does)")
+        return Kernel(library)
     except (FusedUnavailable, OSError) as error:
         warnings.warn(f"fused NFQ kernel unavailable, using the slower torch path: {error}", RuntimeWarning,
                       stacklevel=3)
@@ -227,3 +239,20 @@ def torch_path() -> Iterator[None]:
         yield
     finally:
         _switched_off -= 1
+
+
+def main() -> int:
+    """Build the kernel for this machine (``make setup`` runs this); exit status 1 if it cannot."""
+    compiler = os.environ.get("DCMOTOR_CC") or "gcc"
+    try:
+        library = build(compiler, cache_dir())
+        Kernel(library)
+    except (FusedUnavailable, OSError) as error:
+        print(f"fused NFQ kernel not built ({error}); training will use the torch path, 5-7x slower")
+        return 1
+    print(f"fused NFQ kernel: {library}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

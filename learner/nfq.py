@@ -49,87 +49,16 @@ import numpy as np
 import torch
 
 from learner.fit import FitReport, RpropSettings, StackedMLP, StackedRprop, fit
-from learner.network import init_weights, layer_sizes
-from protocol.policy import VALUE_TRANSFORMS, GreedyPolicy
+from learner.network import init_weights
 from learner.patterns import PatternSet
 from learner.rollout import Episodes, run_episodes
-from learner.schedules import EXPLORATIONS, STARTS, epsilon, start_limit, start_position
-from protocol.task import TaskSettings, replace_fields
+from learner.schedules import epsilon, exploration_draws, start_limit, start_position
+# NFQSettings and the value transforms live in learner.settings; imported from here as before
+from learner.settings import LOG_SPREAD, VALUE_TRANSFORMS, NFQSettings, from_network, to_network  # noqa: F401
+from protocol.policy import DEFAULT_FEATURES, GreedyPolicy, feature_columns
+from protocol.task import TaskSettings
 from simulator.dynamics import Dynamics
 from simulator.env import GolfCartVecEnv
-
-
-@dataclass(frozen=True)
-class NFQSettings:
-    """One learning run; defaults are the paper's best simulation settings with our fitting schedule."""
-
-    episodes: int = 300
-    """Episodes to learn for (one NFQ iteration after each)."""
-    parameters: int = 91
-    """Q network size: 39, 61, 91, 121 or 171 parameters (4-4-3-1 ... 4-10-10-1)."""
-    hint_percent: float = 2.0
-    """Hint-to-goal rows, as a percentage of the transitions collected so far."""
-    hint_voltage: float = 0.2
-    """Hint states draw their voltage uniformly in [-hint_voltage, hint_voltage]."""
-    exploration: str = "linear"
-    """Exploration schedule: none, constant_2, constant_10, linear or exponential."""
-    reset_every: int = 50
-    """Re-initialise network and optimiser every this many episodes (0: never)."""
-    reset_until: float = 1.0
-    """No resets after this fraction of the run (1: reset all along, as the paper)."""
-    starts: str = "curriculum_exponential"
-    """Start positions: gaussian_0.15, gaussian_0.3, uniform, curriculum_linear, curriculum_exponential."""
-    curriculum_full_at: float = 2 / 3
-    """Fraction of the run after which a curriculum reaches the full start range."""
-    curriculum_rate: float = 1.0
-    """Growth of the exponential curriculum's range per episode, in e-folds (the authors: 1)."""
-    gamma: float = 1.0
-    """Discount factor (the authors' code: 1, a minimum-time task with a terminal failure)."""
-    max_epochs: int = 150
-    """Rprop epochs per NFQ iteration at most (the authors: exactly 150)."""
-    tolerance: float = 1e-4
-    """Stop Rprop when the loss fell by less than this fraction over ``window`` epochs; 0 = fixed epochs."""
-    window: int = 10
-    """Epochs over which convergence is judged."""
-    min_epochs: int = 20
-    """Epochs always run in an iteration before convergence may stop it."""
-    reset_epochs: int = 300
-    """Rprop epochs at most in the iteration right after a network reset (a fit from scratch)."""
-    iterations: int = 1
-    """NFQ iterations (new targets, then a fit) after each episode (the paper: 1)."""
-    action_gap: float = 0.0
-    """Advantage-learning factor in [0, 1): the worse action's target rises by this share of its gap (0: plain NFQ)."""
-    value_transform: str = "log"
-    """What the sigmoid output is fitted to: the Q value itself (the paper), its square root, or log(1+1000Q)."""
-    input_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    """Factors on (pos, vel, voltage) before they enter the network (the paper: none)."""
-    seed: int = 0
-    """Seeds network initialisation, start positions, exploration and hint rows."""
-
-    def __post_init__(self) -> None:
-        layer_sizes(self.parameters)
-        if self.exploration not in EXPLORATIONS:
-            raise ValueError(f"unknown exploration '{self.exploration}'; choose one of {', '.join(EXPLORATIONS)}")
-        if self.value_transform not in VALUE_TRANSFORMS:
-            raise ValueError(f"unknown value_transform '{self.value_transform}'; choose one of {', '.join(VALUE_TRANSFORMS)}")
-        if self.starts not in STARTS:
-            raise ValueError(f"unknown starts '{self.starts}'; choose one of {', '.join(STARTS)}")
-        if self.episodes < 1 or self.iterations < 1 or self.max_epochs < 1 or self.reset_epochs < 1 or self.reset_every < 0 or not 0 <= self.hint_percent < 100:
-            raise ValueError(f"NFQSettings out of range: episodes={self.episodes}, iterations={self.iterations}, max_epochs={self.max_epochs}, "
-                             f"reset_every={self.reset_every}, hint_percent={self.hint_percent}")
-        if not 0 <= self.action_gap < 1:
-            raise ValueError(f"NFQSettings.action_gap must lie in [0, 1), got {self.action_gap}")
-        if not 0 < self.gamma <= 1:
-            raise ValueError(f"NFQSettings.gamma must lie in (0, 1], got {self.gamma}")
-
-    @classmethod
-    def faithful(cls, **changes) -> "NFQSettings":
-        """The authors' fitting schedule: exactly 150 Rprop epochs in every iteration."""
-        return cls(**{"tolerance": 0.0, "min_epochs": 0, "reset_epochs": 150, "value_transform": "identity", **changes})
-
-    def replace(self, **changes) -> "NFQSettings":
-        """A copy with some fields changed; unknown field names raise a clear error."""
-        return replace_fields(self, changes, "NFQ setting")
 
 
 @dataclass
@@ -168,29 +97,6 @@ class LaneResult:
         return self.log[-1].transitions if self.log else 0
 
 
-LOG_SPREAD = 1000.0
-"""The log transform maps Q in [0, 1] to log(1 + 1000 Q) / log(1001): one step's cost (0.001) to 0.1."""
-
-
-def to_network(q: torch.Tensor, transform: str) -> torch.Tensor:
-    """A Q value (cost-to-go in [0, 1]) to the value the network's sigmoid output is fitted to."""
-    q = q.clamp(0.0, 1.0)
-    if transform == "sqrt":
-        return q.sqrt()
-    if transform == "log":
-        return torch.log1p(LOG_SPREAD * q) / np.log1p(LOG_SPREAD)
-    return q
-
-
-def from_network(y: torch.Tensor, transform: str) -> torch.Tensor:
-    """Inverse of to_network: the network's output back to a cost-to-go."""
-    if transform == "sqrt":
-        return y * y
-    if transform == "log":
-        return torch.expm1(y * np.log1p(LOG_SPREAD)) / LOG_SPREAD
-    return y
-
-
 @torch.no_grad()
 def compute_targets(net: StackedMLP, next_states: torch.Tensor, costs: torch.Tensor,
                     bootstrap: torch.Tensor, gamma: torch.Tensor, transform: str = "identity",
@@ -200,12 +106,12 @@ def compute_targets(net: StackedMLP, next_states: torch.Tensor, costs: torch.Ten
     Returned in the network's output space (see ``to_network``); the transforms are monotonic,
     so the greedy action (the smaller output) is the same in either space.
     """
-    lanes, _, rows = next_states.shape
-    both = torch.empty(lanes, 4, 2 * rows)
-    both[:, :3, :rows] = next_states
-    both[:, :3, rows:] = next_states
-    both[:, 3, :rows] = 0.0
-    both[:, 3, rows:] = 1.0
+    lanes, width, rows = next_states.shape
+    both = torch.empty(lanes, width + 1, 2 * rows)
+    both[:, :width, :rows] = next_states
+    both[:, :width, rows:] = next_states
+    both[:, width, :rows] = 0.0
+    both[:, width, rows:] = 1.0
     q = net.forward(both)
     best_next = from_network(torch.minimum(q[:, :rows], q[:, rows:]), transform)
     target = costs + gamma.view(-1, 1) * best_next * bootstrap
@@ -213,10 +119,10 @@ def compute_targets(net: StackedMLP, next_states: torch.Tensor, costs: torch.Ten
         # advantage learning (Baird 1999; Bellemare et al. 2016): push Q(s, a) of the worse
         # action up by a fraction of its gap to the best action, so that the fitted network's
         # errors flip fewer greedy choices. Hint and terminal rows keep their plain targets.
-        both[:, :3, :rows] = inputs[:, :3]
-        both[:, :3, rows:] = inputs[:, :3]
+        both[:, :width, :rows] = inputs[:, :width]
+        both[:, :width, rows:] = inputs[:, :width]
         here = from_network(net.forward(both), transform)
-        own = torch.where(inputs[:, 3] > 0.5, here[:, rows:], here[:, :rows])
+        own = torch.where(inputs[:, width] > 0.5, here[:, rows:], here[:, :rows])
         gap = own - torch.minimum(here[:, :rows], here[:, rows:])
         target = target + action_gap * gap * bootstrap
     return to_network(target, transform)
@@ -250,22 +156,26 @@ class NFQ:
     def __init__(self, lane_settings: list[NFQSettings], task: TaskSettings = TaskSettings(),
                  capacity: int | None = None):
         first = lane_settings[0]
-        shared = ("parameters", "episodes", "value_transform", "tolerance", "window", "min_epochs", "iterations", "action_gap")
+        shared = ("parameters", "hidden", "features", "explore_run", "weigh_repeats", "mirror", "episodes", "value_transform", "tolerance", "window", "min_epochs",
+                  "iterations", "action_gap")
         for name in shared:
             if any(getattr(s, name) != getattr(first, name) for s in lane_settings):
                 raise ValueError(f"lanes trained together must share {', '.join(shared)}; '{name}' differs")
         self.settings = list(lane_settings)
         self.task = task
         self.lanes = len(lane_settings)
-        self.sizes = layer_sizes(first.parameters)
+        self.sizes = first.sizes
+        self.features = tuple(first.features)
+        self._columns = feature_columns(self.features)  # where the features sit in a FEATURES-ordered row
         self.rngs = [np.random.default_rng(s.seed) for s in lane_settings]
         self._init_rngs = [np.random.default_rng([s.seed, 1]) for s in lane_settings]
         self.net = StackedMLP(_fresh_layers(self.sizes, self._init_rngs, np.arange(self.lanes)))
         self.rprop = RpropSettings(max_epochs=max(max(s.max_epochs, s.reset_epochs) for s in lane_settings),
                                    tolerance=first.tolerance, window=first.window, min_epochs=first.min_epochs)
         self.optimizer = StackedRprop(self.net, self.rprop)
-        self.patterns = PatternSet(self.lanes, capacity or min(first.episodes, 400) * task.episode_steps)
-        self.scale = np.array([s.input_scale for s in lane_settings], dtype=np.float32)  # (lanes, 3)
+        self.patterns = PatternSet(self.lanes, capacity or min(first.episodes, 400) * task.episode_steps,
+                                   width=len(self.features))
+        self.scale = np.array([s.input_scale for s in lane_settings], dtype=np.float32)  # (lanes, features)
         self._gamma = torch.tensor([s.gamma for s in lane_settings])
         self._budget = np.array([s.max_epochs for s in lane_settings])
         self._reset_epochs = np.array([s.reset_epochs for s in lane_settings])
@@ -284,6 +194,10 @@ class NFQ:
         s = self.settings[lane]
         return epsilon(s.exploration, int(self.episodes[lane]), s.episodes)
 
+    def explore_run(self, lane: int = 0) -> int:
+        """Longest run of one repeated random action when exploring (``learner.schedules.exploration_draws``)."""
+        return int(self.settings[lane].explore_run)
+
     def start_limit(self, lane: int = 0) -> float:
         """Half-width of the start range the curriculum allows for the next episode."""
         s = self.settings[lane]
@@ -300,15 +214,38 @@ class NFQ:
 
     def add_transitions(self, lane: int, states: np.ndarray, actions: np.ndarray, costs: np.ndarray,
                         next_states: np.ndarray, terminal: np.ndarray, source: int = 0) -> None:
-        """Append transitions (unscaled (n, 3) states) to a lane and top its hint rows up.
+        """Append transitions to a lane and top its hint rows up.
 
+        States and next states are unscaled rows in ``protocol.policy.FEATURES`` order: 4 wide
+        (pos, vel, voltage, pending; what the wire delivers) or 3 wide (the paper's state, for
+        learners that do not read the pending command); the learner keeps its ``features``.
         ``source`` tags the rows (0 for hint rows and a synchronous run; ``source_weights``
-        weighs sources against each other)."""
+        weighs sources against each other).
+        """
+        states, next_states = self._select(states), self._select(next_states)
+        costs = np.asarray(costs, np.float64)
+        factor = self.settings[lane].step_cost_factor
+        if factor != 1.0:  # step costs only: goal rows cost 0, failures the task's forbidden cost
+            costs = np.where((costs > 0) & (costs < self.task.forbidden_cost), costs * factor, costs)
+        actions = np.asarray(actions, np.float64)
+        bootstrap = (~np.asarray(terminal, bool)).astype(np.float64)
+        if self.settings[lane].mirror:
+            # the wheel's mirror image: every feature changes sign and the other action ramps the
+            # same way; cost and failure are symmetric about the target
+            states, next_states = np.concatenate([states, -states]), np.concatenate([next_states, -next_states])
+            actions, costs, bootstrap = np.concatenate([actions, 1 - actions]), np.tile(costs, 2), np.tile(bootstrap, 2)
         scale = self.scale[lane]
-        inputs = np.concatenate([states * scale, np.asarray(actions, np.float64)[:, None]], axis=1)
-        self.patterns.append(lane, inputs, next_states * scale, costs, (~np.asarray(terminal, bool)).astype(np.float64),
-                             source=source)
+        inputs = np.concatenate([states * scale, actions[:, None]], axis=1)
+        self.patterns.append(lane, inputs, next_states * scale, costs, bootstrap, source=source)
         self._top_up_hints(lane)
+
+    def _select(self, rows: np.ndarray) -> np.ndarray:
+        rows = np.asarray(rows, dtype=np.float64)
+        if rows.ndim != 2 or rows.shape[1] not in (3, 4) or rows.shape[1] <= self._columns.max():
+            raise ValueError(f"NFQ.add_transitions: states must be (n, 4) rows (pos, vel, voltage, pending) or (n, 3) "
+                             f"without pending; this learner reads {', '.join(self.features)}; got shape {rows.shape}")
+        return rows if rows.shape[1] == len(self._columns) and (self._columns == np.arange(len(self._columns))).all() \
+            else rows[:, self._columns]
 
     def end_episodes(self, lane: int, count: int = 1) -> None:
         """Count finished episodes of a lane (their transitions were added already)."""
@@ -321,14 +258,18 @@ class NFQ:
         missing = wanted - int(self.patterns.hints[lane])
         if missing <= 0:
             return
-        hint_inputs = np.stack([
+        hint_states = np.stack([
             rng.uniform(-task.goal_pos, task.goal_pos, missing),
             rng.uniform(-task.goal_vel, task.goal_vel, missing),
-            rng.uniform(-settings.hint_voltage, settings.hint_voltage, missing),
-            rng.integers(0, 2, missing).astype(np.float64)], axis=1)
-        hint_inputs[:, :3] *= self.scale[lane]
+            rng.uniform(-settings.hint_voltage, settings.hint_voltage, missing)], axis=1)
+        action = rng.integers(0, 2, missing).astype(np.float64)
+        if "pending" in self.features:  # a pending command one ramp step from the voltage, as the wheel makes
+            step = np.where(rng.integers(0, 2, missing) == 1, task.voltage_step, -task.voltage_step)
+            pending = np.clip(hint_states[:, 2] + step, -task.max_voltage, task.max_voltage)
+            hint_states = np.column_stack([hint_states, pending])
+        hint_inputs = np.column_stack([hint_states[:, self._columns] * self.scale[lane], action])
         zeros = np.zeros(missing)
-        self.patterns.append(lane, hint_inputs, np.zeros((missing, 3)), zeros, zeros, hint=True)
+        self.patterns.append(lane, hint_inputs, np.zeros((missing, len(self.features))), zeros, zeros, hint=True)
 
     # -- the iteration ---------------------------------------------------------------------
 
@@ -351,7 +292,7 @@ class NFQ:
         """``iterations`` NFQ iterations on every row so far: targets from the current network,
         a reset where due (after the first targets, as the authors do), then Rprop."""
         first = self.settings[0]
-        inputs, next_states, costs, bootstrap, row_weight = self.patterns.view(self.source_weights)
+        inputs, next_states, costs, bootstrap, row_weight = self.patterns.view(self.source_weights, first.weigh_repeats)
         reset = self.resets_due()
         epochs_run = np.zeros(self.lanes, dtype=np.int64)
         for iteration in range(first.iterations):
@@ -381,7 +322,7 @@ class NFQ:
 
     def policy(self) -> GreedyPolicy:
         """The greedy policy of every lane's current network, in numpy."""
-        return GreedyPolicy(self.stacked_layers(), self.scale)
+        return GreedyPolicy(self.stacked_layers(), self.scale, self.features)
 
 
 ProgressCallback = Callable[[int, list[LaneResult]], None]
@@ -398,16 +339,17 @@ def train_lanes(lane_settings: list[NFQSettings], dynamics: Dynamics, task: Task
     # seeded from the lanes' seeds: a stochastic simulator (the plant's sensor noise) replays too
     env = GolfCartVecEnv(dynamics, lanes, task, seed=int(np.random.SeedSequence([s.seed for s in lane_settings]).generate_state(1)[0]))
     results = [LaneResult(s) for s in lane_settings]
+    uses_pending = "pending" in learner.features
 
     for episode in range(episodes):
         starts = np.array([learner.draw_start(lane, rng) for lane, rng in enumerate(learner.rngs)])
         eps = np.array([learner.epsilon(lane) for lane in range(lanes)])
         began = time.perf_counter()
-        played = _play(env, learner.policy(), starts, eps, learner.rngs, task)
+        played = _play(env, learner.policy(), starts, eps, learner.rngs, task, uses_pending, lane_settings[0].explore_run)
         acted = time.perf_counter()
         successes = played.success(task.episode_steps, task)
         for lane in range(lanes):
-            learner.add_transitions(lane, *played.lane_rows(lane))
+            learner.add_transitions(lane, *played.lane_rows(lane, uses_pending))
             learner.end_episodes(lane)
         report = learner.iterate()
         fitted = time.perf_counter()
@@ -440,17 +382,19 @@ def _fresh_layers(sizes: tuple[int, ...], init_rngs: list[np.random.Generator], 
 
 
 def _play(env: GolfCartVecEnv, policy: GreedyPolicy, starts: np.ndarray, eps: np.ndarray,
-          rngs: list[np.random.Generator], task: TaskSettings) -> Episodes:
+          rngs: list[np.random.Generator], task: TaskSettings, with_pending: bool = False, run: int = 1) -> Episodes:
     """One epsilon-greedy episode per lane; the random draws are made up front, per lane."""
     steps = task.episode_steps
-    explore = np.stack([rng.random(steps) < e for rng, e in zip(rngs, eps)], axis=1)      # (T, lanes)
-    random_actions = np.stack([rng.integers(0, 2, steps) for rng in rngs], axis=1)
+    draws = [exploration_draws(rng, steps, e, run) for rng, e in zip(rngs, eps)]
+    explore = np.stack([d[0] for d in draws], axis=1)                                     # (T, lanes)
+    random_actions = np.stack([d[1] for d in draws], axis=1)
+    columns = policy.columns
 
     def act(states: np.ndarray, t: int) -> np.ndarray:
-        greedy = policy(states[:, None, :])[:, 0]
+        greedy = policy((states[:, columns] if with_pending else states)[:, None, :])[:, 0]
         return np.where(explore[t], random_actions[t], greedy)
 
-    return run_episodes(env, act, starts)
+    return run_episodes(env, act, starts, with_pending)
 
 
 def train(settings: NFQSettings, dynamics: Dynamics, task: TaskSettings = TaskSettings(),

@@ -20,10 +20,12 @@ import torch
 class PatternSet:
     """Each lane's pattern set, feature-major, padded to a common length; duplicates carry a count."""
 
-    def __init__(self, lanes: int, capacity: int):
+    def __init__(self, lanes: int, capacity: int, width: int = 3):
         self.capacity = capacity
-        self.inputs = torch.zeros(lanes, 4, capacity)      # pos, vel, voltage, action
-        self.next_states = torch.zeros(lanes, 3, capacity)
+        self.width = width
+        """State features per row (3: pos, vel, voltage; 4 with the pending command)."""
+        self.inputs = torch.zeros(lanes, width + 1, capacity)      # the state's features, then the action
+        self.next_states = torch.zeros(lanes, width, capacity)
         self.costs = torch.zeros(lanes, capacity)
         self.bootstrap = torch.zeros(lanes, capacity)      # 0 on terminal and hint rows
         self.counts = torch.zeros(lanes, capacity)         # how often each distinct row occurred
@@ -95,10 +97,11 @@ class PatternSet:
         self._grow(start + len(rows))
         new = torch.from_numpy(np.ascontiguousarray(rows.T))
         span = slice(start, start + len(rows))
-        self.inputs[lane, :, span] = new[0:4]
-        self.next_states[lane, :, span] = new[4:7]
-        self.costs[lane, span] = new[7]
-        self.bootstrap[lane, span] = new[8]
+        w = self.width
+        self.inputs[lane, :, span] = new[0:w + 1]
+        self.next_states[lane, :, span] = new[w + 1:2 * w + 1]
+        self.costs[lane, span] = new[2 * w + 1]
+        self.bootstrap[lane, span] = new[2 * w + 2]
         self.counts[lane, span] = 1.0
         self.source[lane, span] = source
         self.last_seen[lane, span] = self._calls
@@ -109,17 +112,18 @@ class PatternSet:
         return torch.cat([self.inputs[lane][:, index], self.next_states[lane][:, index],
                           self.costs[lane][index][None], self.bootstrap[lane][index][None]]).T.contiguous().numpy()
 
-    def view(self, source_weights: torch.Tensor | None = None
+    def view(self, source_weights: torch.Tensor | None = None, repeats: bool = True
              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """(inputs, next_states, costs, bootstrap, row_weight) trimmed to the longest lane.
 
         ``row_weight`` is count / (rows collected, repeats included): each lane's loss is the
         mean squared error over its whole pattern set; padding weighs 0. With
         ``source_weights`` (one factor per source index) each row's count is first multiplied
-        by its source's factor.
+        by its source's factor. With ``repeats`` off every distinct row counts once (a wheel
+        that sat still for 200 steps weighs as one row).
         """
         used = int(self.rows.max())
-        counts = self.counts[:, :used]
+        counts = self.counts[:, :used] if repeats else (self.counts[:, :used] > 0).to(self.counts.dtype)
         if source_weights is not None:
             counts = counts * source_weights[self.source[:, :used]]
         weight = counts / counts.sum(dim=1, keepdim=True).clamp_min(1.0)

@@ -75,3 +75,30 @@ def start_position(strategy: str, episode: int, episodes: int, rng: np.random.Ge
         return float(np.clip(rng.normal(0.0, std), -full_range, full_range))
     limit = start_limit(strategy, episode, episodes, full_range, full_at, rate)
     return float(rng.uniform(-limit, limit))
+
+
+def exploration_draws(rng: np.random.Generator, steps: int, eps: float, run: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Which of ``steps`` steps explore, and the random action each exploring step takes.
+
+    ``run`` 1 is plain epsilon-greedy: each step explores with probability ``eps``. With ``run``
+    > 1 an exploring step starts a run of 1..run steps (uniform) that repeat one random action
+    (temporally extended epsilon-greedy, Dabney et al. 2021): single random actions only jiggle
+    the +-0.1 ramp, a run can ramp the command through the breakaway level. Runs start with
+    probability ``eps / mean run length``, so about ``eps`` of the steps still explore.
+    """
+    if run <= 1:
+        return rng.random(steps) < eps, rng.integers(0, 2, steps)
+    explore = np.zeros(steps, dtype=bool)
+    actions = np.zeros(steps, dtype=np.int64)
+    starts = rng.random(steps) < eps / ((run + 1) / 2)
+    lengths = rng.integers(1, run + 1, steps)
+    chosen = rng.integers(0, 2, steps)
+    t = 0
+    while t < steps:
+        if starts[t]:
+            end = min(steps, t + int(lengths[t]))
+            explore[t:end], actions[t:end] = True, chosen[t]
+            t = end
+        else:
+            t += 1
+    return explore, actions

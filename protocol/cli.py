@@ -12,6 +12,7 @@ import sys
 SUBCOMMANDS = {
     "train": ("learner.commands:train_main", "learn in simulation (the main job): NFQ on the 1-NN or physics simulator"),
     "evaluate": ("learner.commands:evaluate_main", "run a saved policy greedily from the 100 fixed starts"),
+    "reference": ("learner.references:main", "the controllers NFQ is measured against (oracle, PID, bang-bang, the authors' nets, SB3 DQN)"),
     "reproduce": ("learner.sweeps:main", "the paper's Fig. 3 sweeps and best-settings run, next to the paper's numbers"),
     "identify": ("simulator.plant.identify:main", "fit the physics plant's effects to golf-cart sessions"),
     "virtual-cart": ("simulator.virtual_cart:main", "serve the physics plant on a pseudo-terminal, speaking the firmware's protocol"),

@@ -78,7 +78,8 @@ def test_train_writes_policy_log_summary_and_figures(trained_run):
     # the summary is also printed as one JSON line
     assert summary in json_lines(stdout)
     weights, scale, meta = load_policy(out / "policy.json")
-    assert sum(w.size + b.size for w, b in weights) == meta["settings"]["parameters"]
+    from learner.nfq import NFQSettings
+    assert sum(w.size + b.size for w, b in weights) == NFQSettings(**meta["settings"]).parameter_count
     assert meta["settings"]["episodes"] == 3 and meta["summary"] == summary
     np.testing.assert_array_equal(scale, meta["settings"]["input_scale"])
 

@@ -212,7 +212,7 @@ def test_success_and_steps_to_goal_measures():
     live = np.ones((steps, wheels), dtype=bool)
     live[3:, 2] = False                             # wheel 2 ended early ...
     next_states[:, 2, 0] = 0.0                      # ... though always in the goal
-    episodes = Episodes(states=np.zeros_like(next_states), actions=np.zeros((steps, wheels), int),
+    episodes = Episodes(states=np.zeros_like(next_states), pending=np.zeros((steps, wheels)), actions=np.zeros((steps, wheels), int),
                         costs=np.zeros((steps, wheels)), next_states=next_states,
                         terminal=np.zeros((steps, wheels), bool), live=live, max_distance=np.zeros(wheels))
     np.testing.assert_array_equal(episodes.success(steps, TASK), [True, True, False])

@@ -31,6 +31,7 @@ def fresh_kernel_choice():
 def kernel() -> fused.Kernel:
     if shutil.which("gcc") is None:
         pytest.skip("no gcc on this machine: the fused kernel cannot be built (the torch path is used)")
+    fused.build("gcc", fused.cache_dir())  # what the set-up step does; training itself never compiles
     built = fused.kernel()
     assert built is not None, "gcc is installed but the fused kernel did not build"
     return built
@@ -242,3 +243,15 @@ def test_mismatched_shapes_are_refused(kernel):
         net.forward(x[:, :3])
     with pytest.raises(ValueError, match="lanes=2"):
         net.forward(x[:1])
+
+
+def test_training_never_compiles_the_kernel(monkeypatch, tmp_path):
+    if shutil.which("gcc") is None:
+        pytest.skip("no gcc on this machine")
+    monkeypatch.setenv("DCMOTOR_CACHE_DIR", str(tmp_path / "cache"))
+    with pytest.warns(RuntimeWarning, match="not built.*python -m learner.fused"):
+        assert fused.kernel() is None
+    assert not any(tmp_path.glob("cache/*.so"))
+    assert fused.main() == 0  # the set-up step
+    fused.reset()
+    assert fused.kernel() is not None and len(list(tmp_path.glob("cache/*.so"))) == 1

@@ -7,8 +7,10 @@ For each pattern-set size it times, on random rows, side by side in one process:
 both actions in one network pass and one full-batch Rprop epoch, each with the fused C kernel
 (learner/fused.py; the default where it builds) and with the torch code of the stacked network
 (the fallback); the same epoch with torch autograd and torch.optim.Rprop (the authors' way); and
-one fused epoch of 5 lanes batched into one pass (per lane). Last line: one JSON object with
-milliseconds per item and size, and the speed-ups of the fused kernel.
+one fused epoch of 5 lanes batched into one pass (per lane); and, where numba is installed (the
+``bench`` extra), the loss-and-gradient pass of the numba version of the kernel
+(``tests/bench/numba_fit.py``, plain and with fastmath) beside the C kernel's. Last line: one JSON
+object with milliseconds per item and size, and the speed-ups of the fused kernel.
 """
 
 from __future__ import annotations
@@ -29,6 +31,12 @@ from learner import fused  # noqa: E402
 from learner.fit import RpropSettings, StackedMLP, StackedRprop  # noqa: E402
 from learner.network import init_weights, layer_sizes  # noqa: E402
 from learner.nfq import compute_targets  # noqa: E402
+
+try:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import numba_fit  # noqa: E402  (the optional bench extra)
+except ImportError:
+    numba_fit = None
 
 
 def best_of(function, repeats: int) -> float:
@@ -84,6 +92,14 @@ def main() -> int:
 
             def epoch() -> None:
                 optimizer.update(net.loss_and_gradients(x, target, weight)[1], active)
+            if lanes == 1 and numba_fit is not None:
+                flat, xs, ts, ws = net.flat.numpy(), x.numpy(), target.numpy(), weight.numpy()
+                for _ in range(2):  # alternated with the C kernel, as below
+                    figures["loss_grad_fused"] = min(figures.get("loss_grad_fused", np.inf), best_of(
+                        lambda: net.loss_and_gradients(x, target, weight), args.repeats))
+                    for variant in numba_fit.KERNELS:
+                        figures[f"loss_grad_{variant}"] = min(figures.get(f"loss_grad_{variant}", np.inf), best_of(
+                            lambda: numba_fit.loss_and_gradients(sizes, flat, xs, ts, ws, variant), args.repeats))
             if lanes == 1:
                 next_states = torch.rand(1, 3, rows)
 
@@ -101,7 +117,9 @@ def main() -> int:
         figures["ns_per_row_epoch_torch"] = 1e6 * figures["epoch_torch"] / rows
         figures["ns_per_row_epoch_fused"] = 1e6 * figures["epoch_fused"] / rows
         report["ms"][rows] = {k: round(v, 3) for k, v in figures.items()}
-        report["speedup"][rows] = {
+        numba_share = ({f"{variant}_share_of_fused_speed": round(figures["loss_grad_fused"] / figures[f"loss_grad_{variant}"], 3)
+                        for variant in numba_fit.KERNELS} if numba_fit is not None else {})
+        report["speedup"][rows] = {**numba_share,
             "epoch_fused_vs_torch": round(figures["epoch_torch"] / figures["epoch_fused"], 2),
             "epoch_fused_vs_autograd": round(figures["epoch_autograd"] / figures["epoch_fused"], 2),
             "targets_fused_vs_torch": round(figures["targets_both_actions_torch"] / figures["targets_both_actions_fused"], 2)}

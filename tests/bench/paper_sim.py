@@ -1,12 +1,13 @@
 """The paper's 300-episode best-settings run in the 1-NN simulator built from all shared sessions.
 
-    python tests/bench/paper_sim.py [--episodes N] [--seed S | --seeds S ...] [--faithful] [--authors DIR] [--data DIR]
+    python tests/bench/paper_sim.py [--episodes N] [--seed S | --seeds S ...] [--faithful] [--tuned] [--authors DIR] [--data DIR]
 
 Prints progress, then one JSON object as the last line: episodes, wall_s, train_successes,
 greedy_success_rate (100 fixed starts), mean_steps_to_goal, transitions, seed, epochs, and the
 time split (acting vs fitting). ``--faithful`` also runs the authors' fitting schedule
 (exactly 150 Rprop epochs per episode) in the same process, one after the other, and reports
-it beside the fast run with the wall-time ratio. ``--authors DIR`` also runs the authors'
+it beside the fast run with the wall-time ratio; ``--tuned`` does the same for the ``tuned`` preset
+(README: "A controller that works"). ``--authors DIR`` also runs the authors'
 published code, rebuilt outside the repository as ``tests/bench/authors_baseline.md`` says, as a
 subprocess in the same run (same seed, same data), and reports its figures and the ratios.
 """
@@ -71,6 +72,7 @@ def main() -> int:
                         help="several seeds, each learner run per seed in turn; figures are means (overrides --seed)")
     parser.add_argument("--data", default=str(DEFAULT_DATA_DIR))
     parser.add_argument("--faithful", action="store_true", help="also time the fixed 150-epoch schedule")
+    parser.add_argument("--tuned", action="store_true", help="also run the tuned preset, seed by seed beside the paper's")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--authors", default=None, metavar="DIR",
                         help="a runnable copy of the authors' code (see tests/bench/authors_baseline.md)")
@@ -79,17 +81,20 @@ def main() -> int:
         print(json.dumps({"skipped": f"no golf-cart data at {args.data}"}))
         return 0
     torch.set_num_threads(args.threads)
-    kernel = fused.kernel()  # built (once per machine, ~7 s) before any clock starts
+    kernel = fused.kernel()  # loaded (built by make setup) before any clock starts
     task = TaskSettings()
     dynamics = KnnDynamics.from_files(args.data)
     seeds = args.seeds or [args.seed]
-    runs: dict[str, list[dict]] = {"fast": [], "faithful": [], "authors": []}
+    runs: dict[str, list[dict]] = {"fast": [], "faithful": [], "tuned": [], "authors": []}
     for seed in seeds:  # per seed, every learner in turn: load drift on the machine hits all alike
         runs["fast"].append(run(NFQSettings(episodes=args.episodes, seed=seed), dynamics, task))
         print(f"fast: {runs['fast'][-1]}", file=sys.stderr)
         if args.faithful:
             runs["faithful"].append(run(NFQSettings.faithful(episodes=args.episodes, seed=seed), dynamics, task))
             print(f"faithful: {runs['faithful'][-1]}", file=sys.stderr)
+        if args.tuned:
+            runs["tuned"].append(run(NFQSettings.tuned(episodes=args.episodes, seed=seed), dynamics, task))
+            print(f"tuned: {runs['tuned'][-1]}", file=sys.stderr)
         if args.authors:
             runs["authors"].append(run_authors(Path(args.authors), args.data, args.episodes, seed))
             print(f"authors: {runs['authors'][-1]}", file=sys.stderr)
@@ -97,6 +102,9 @@ def main() -> int:
     if args.faithful:
         report["faithful"] = mean_report(runs["faithful"])
         report["faithful_over_fast_wall"] = round(report["faithful"]["wall_s"] / report["wall_s"], 2)
+    if args.tuned:
+        report["tuned"] = mean_report(runs["tuned"])
+        report["tuned_over_fast_wall"] = round(report["tuned"]["wall_s"] / report["wall_s"], 2)
     if args.authors:
         report["authors"] = mean_report(runs["authors"])
         report["authors_over_fast_wall_s"] = round(report["authors"]["wall_s"] / report["wall_s"], 2)

@@ -1,0 +1,180 @@
+"""NFQ's settings: one dataclass, a docstring per field, and its presets.
+
+``NFQSettings()`` is the paper's best simulation setting with our fitting schedule (the
+``paper`` preset); ``NFQSettings.faithful()`` the authors' fitting schedule on top of it;
+``NFQSettings.tuned()`` the preset that learns a controller that works (README: "A controller
+that works"). A preset is only values of these fields: there is one NFQ.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from learner.network import layer_sizes
+from learner.schedules import EXPLORATIONS, STARTS
+from protocol.policy import DEFAULT_FEATURES, VALUE_TRANSFORMS, feature_columns
+from protocol.task import replace_fields
+
+LOG_SPREAD = 1000.0
+"""The log transform maps Q in [0, 1] to log(1 + 1000 Q) / log(1001): one step's cost (0.001) to 0.1."""
+
+
+def to_network(q: torch.Tensor, transform: str) -> torch.Tensor:
+    """A Q value (cost-to-go in [0, 1]) to the value the network's sigmoid output is fitted to."""
+    q = q.clamp(0.0, 1.0)
+    if transform == "sqrt":
+        return q.sqrt()
+    if transform == "log":
+        return torch.log1p(LOG_SPREAD * q) / np.log1p(LOG_SPREAD)
+    return q
+
+
+def from_network(y: torch.Tensor, transform: str) -> torch.Tensor:
+    """Inverse of to_network: the network's output back to a cost-to-go."""
+    if transform == "sqrt":
+        return y * y
+    if transform == "log":
+        return torch.expm1(y * np.log1p(LOG_SPREAD)) / LOG_SPREAD
+    return y
+
+
+@dataclass(frozen=True)
+class NFQSettings:
+    """One learning run; defaults are the paper's best simulation settings with our fitting schedule."""
+
+    episodes: int = 300
+    """Episodes to learn for (one NFQ iteration after each)."""
+    parameters: int = 91
+    """Q network size: 39, 61, 91, 121 or 171 parameters (4-4-3-1 ... 4-10-10-1)."""
+    hint_percent: float = 2.0
+    """Hint-to-goal rows, as a percentage of the transitions collected so far."""
+    hint_voltage: float = 0.2
+    """Hint states draw their voltage uniformly in [-hint_voltage, hint_voltage]."""
+    exploration: str = "linear"
+    """Exploration schedule: none, constant_2, constant_10, linear or exponential."""
+    explore_run: int = 1
+    """Exploring steps come in runs of 1..explore_run repeats of one random action (1: plain epsilon-greedy)."""
+    reset_every: int = 50
+    """Re-initialise network and optimiser every this many episodes (0: never)."""
+    reset_until: float = 1.0
+    """No resets after this fraction of the run (1: reset all along, as the paper)."""
+    starts: str = "curriculum_exponential"
+    """Start positions: gaussian_0.15, gaussian_0.3, uniform, curriculum_linear, curriculum_exponential."""
+    curriculum_full_at: float = 2 / 3
+    """Fraction of the run after which a curriculum reaches the full start range."""
+    curriculum_rate: float = 1.0
+    """Growth of the exponential curriculum's range per episode, in e-folds (the authors: 1)."""
+    gamma: float = 1.0
+    """Discount factor (the authors' code: 1, a minimum-time task with a terminal failure)."""
+    max_epochs: int = 150
+    """Rprop epochs per NFQ iteration at most (the authors: exactly 150)."""
+    tolerance: float = 1e-4
+    """Stop Rprop when the loss fell by less than this fraction over ``window`` epochs; 0 = fixed epochs."""
+    window: int = 10
+    """Epochs over which convergence is judged."""
+    min_epochs: int = 20
+    """Epochs always run in an iteration before convergence may stop it."""
+    reset_epochs: int = 300
+    """Rprop epochs at most in the iteration right after a network reset (a fit from scratch)."""
+    step_cost_factor: float = 1.0
+    """The learner weighs each step's cost (0.001, 0.002 moving away) by this factor; failure stays 1. Above 1
+    a long stall costs as much as a failure, so stalling below the breakaway command stops being the safe choice."""
+    mirror: bool = False
+    """Also learn from every transition's mirror image (all features negated, the other action): the task is
+    symmetric about the target, so the network sees both directions of every manoeuvre."""
+    weigh_repeats: bool = True
+    """A transition seen k times weighs k in the fit (the full batch); off: every distinct row weighs the same."""
+    iterations: int = 1
+    """NFQ iterations (new targets, then a fit) after each episode (the paper: 1)."""
+    action_gap: float = 0.0
+    """Advantage-learning factor in [0, 1): the worse action's target rises by this share of its gap (0: plain NFQ)."""
+    value_transform: str = "log"
+    """What the sigmoid output is fitted to: the Q value itself (the paper), its square root, or log(1+1000Q)."""
+    input_scale: tuple[float, ...] = (1.0, 1.0, 1.0)
+    """Factors on the state features (in ``features`` order) before they enter the network (the paper: none)."""
+    features: tuple[str, ...] = DEFAULT_FEATURES
+    """State features the network reads, from pos, vel, voltage, pending (the paper: the first three).
+    ``pending`` is the command already sent: with the actuation delay, the state without it is not Markov."""
+    hidden: tuple[int, ...] = ()
+    """Hidden layer widths (at most 16 each); empty: those of ``parameters``' paper shape."""
+    seed: int = 0
+    """Seeds network initialisation, start positions, exploration and hint rows."""
+
+    def __post_init__(self) -> None:
+        layer_sizes(self.parameters)
+        feature_columns(self.features)
+        if len(self.input_scale) != len(self.features):
+            raise ValueError(f"NFQSettings.input_scale needs one factor per feature ({', '.join(self.features)}), "
+                             f"got {len(self.input_scale)}")
+        if not 0 < self.step_cost_factor <= 100:
+            raise ValueError(f"NFQSettings.step_cost_factor must lie in (0, 100], got {self.step_cost_factor}")
+        if self.explore_run < 1:
+            raise ValueError(f"NFQSettings.explore_run must be >= 1, got {self.explore_run}")
+        if any(not 1 <= int(width) <= 16 for width in self.hidden):
+            raise ValueError(f"NFQSettings.hidden widths must lie in 1..16, got {self.hidden}")
+        if self.exploration not in EXPLORATIONS:
+            raise ValueError(f"unknown exploration '{self.exploration}'; choose one of {', '.join(EXPLORATIONS)}")
+        if self.value_transform not in VALUE_TRANSFORMS:
+            raise ValueError(f"unknown value_transform '{self.value_transform}'; choose one of {', '.join(VALUE_TRANSFORMS)}")
+        if self.starts not in STARTS:
+            raise ValueError(f"unknown starts '{self.starts}'; choose one of {', '.join(STARTS)}")
+        if self.episodes < 1 or self.iterations < 1 or self.max_epochs < 1 or self.reset_epochs < 1 or self.reset_every < 0 or not 0 <= self.hint_percent < 100:
+            raise ValueError(f"NFQSettings out of range: episodes={self.episodes}, iterations={self.iterations}, max_epochs={self.max_epochs}, "
+                             f"reset_every={self.reset_every}, hint_percent={self.hint_percent}")
+        if not 0 <= self.action_gap < 1:
+            raise ValueError(f"NFQSettings.action_gap must lie in [0, 1), got {self.action_gap}")
+        if not 0 < self.gamma <= 1:
+            raise ValueError(f"NFQSettings.gamma must lie in (0, 1], got {self.gamma}")
+
+    @classmethod
+    def paper(cls, **changes) -> "NFQSettings":
+        """The paper's best simulation settings (with our fitting schedule): the defaults."""
+        return cls(**changes)
+
+    @classmethod
+    def tuned(cls, **changes) -> "NFQSettings":
+        """The preset that learns a controller that works (``TUNED``; README: "A controller that works")."""
+        return cls(**{**TUNED, **changes})
+
+    @classmethod
+    def preset(cls, name: str, **changes) -> "NFQSettings":
+        """``paper`` or ``tuned``, with ``changes`` on top."""
+        if name not in PRESETS:
+            raise ValueError(f"unknown preset '{name}'; choose one of {', '.join(PRESETS)}")
+        return cls.tuned(**changes) if name == "tuned" else cls.paper(**changes)
+
+    @classmethod
+    def faithful(cls, **changes) -> "NFQSettings":
+        """The authors' fitting schedule: exactly 150 Rprop epochs in every iteration."""
+        return cls(**{"tolerance": 0.0, "min_epochs": 0, "reset_epochs": 150, "value_transform": "identity", **changes})
+
+    @property
+    def sizes(self) -> tuple[int, ...]:
+        """Layer sizes of the Q network: the features and the action in, hidden layers, one output."""
+        hidden = tuple(int(width) for width in self.hidden) or layer_sizes(self.parameters)[1:-1]
+        return (len(self.features) + 1, *hidden, 1)
+
+    @property
+    def parameter_count(self) -> int:
+        """Weights and biases of the Q network (``parameters`` for the paper's shapes)."""
+        return sum(fan_in * fan_out + fan_out for fan_in, fan_out in zip(self.sizes[:-1], self.sizes[1:]))
+
+    def replace(self, **changes) -> "NFQSettings":
+        """A copy with some fields changed; unknown field names raise a clear error."""
+        return replace_fields(self, changes, "NFQ setting")
+
+
+
+
+PRESETS = ("paper", "tuned")
+TUNED: dict = {
+    # the delay makes (pos, vel, voltage) non-Markov: the command already sent decides the next steps
+    "features": ("pos", "vel", "voltage", "pending"),
+    "input_scale": (1.0, 1.0, 1.0, 1.0),
+    # the Q values that decide the breakaway differ by less than the 91-parameter fit's error
+    "hidden": (16, 16),
+}
+"""What the ``tuned`` preset changes from the paper's settings (each change's share: README ablation)."""

@@ -1,0 +1,171 @@
+"""Every controller on the same 100 starts, in both simulators: the table "a controller that works".
+
+    python tests/bench/controllers.py [--seeds 0 1 ... 7] [--starts-seed S] [--sims knn physics]
+                                      [--sb3-seeds 0 1] [--cart-starts 20] [--cart-seeds 0 1] [--episodes N] [--data DIR]
+
+Per simulator and controller: success rate, mean steps to the goal, failures (entered the
+forbidden set), mean cost, through ``learner.evaluate`` (success = in the goal set at step 250).
+``oracle`` knows the simulator (exact DP on the 1-NN model, beam search on the plant); ``pid`` and
+``bang_bang`` are tuned by search on the physics plant (on starts of their own seed); ``authors_nets``
+are the authors' final hardware networks (mean, min and max over the 8 sessions); ``sb3_dqn`` is
+Stable-Baselines3 DQN with default settings and 75,000 steps (where installed, means over
+``--sb3-seeds``); ``nfq_paper`` and ``nfq_tuned`` train 300 episodes per seed (lanes of one run, means
+and standard deviations over ``--seeds``; training never sees the evaluation's starts). For
+``nfq_*`` also the steps ratio to the oracle on the starts both solve. ``cart`` runs the classical
+controllers on the virtual cart in real time from the first ``--cart-starts`` starts (0: skip).
+``cart``: the classical controllers and the ``nfq_tuned`` networks of ``--cart-seeds`` on the virtual
+cart. A real-time run must not be starved of the CPU: with the learning under ``nice``, run the cart
+part on its own (``--cart-starts 0 --save-networks DIR``, then ``cart_loop.py DIR``); ``transfer.py
+DIR`` runs the saved networks in the other simulator. Last line: one JSON object, keys ``knn``, ``physics``
+(controller -> figures), ``cart``, ``seeds``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from learner.evaluate import (EVAL_SEED, controller_episodes, fixed_starts,  # noqa: E402
+                              greedy_episodes, save_policy, summarise)
+from learner.nfq import NFQSettings, train_lanes  # noqa: E402
+from learner.references import authors_networks, oracle_for, tuned_classical  # noqa: E402
+from learner.sb3_baseline import available as sb3_available  # noqa: E402
+from protocol.golfcart import DEFAULT_DATA_DIR  # noqa: E402
+from protocol.task import TaskSettings  # noqa: E402
+
+TASK = TaskSettings()
+
+
+def figures(played, lanes: int) -> tuple[list[dict], np.ndarray]:
+    """Per lane: the evaluation's figures; and steps to goal per (lane, start), NaN where it failed."""
+    steps = played.steps_to_goal(TASK.episode_steps, TASK).reshape(lanes, -1)
+    return [e.as_dict() for e in summarise(played, lanes, TASK)], steps
+
+
+def mean_over(rows: list[dict], extra: dict | None = None) -> dict:
+    """Means (and spread) of the numeric figures of several runs."""
+    out = {}
+    for key in ("success_rate", "mean_steps_to_goal", "failures", "mean_cost"):
+        values = np.array([r[key] for r in rows], dtype=np.float64)
+        finite = values[np.isfinite(values)]
+        out[key] = round(float(finite.mean()), 4) if finite.size else None
+        out[f"{key}_std"] = round(float(finite.std()), 4) if finite.size else None
+    out["per_seed"] = rows
+    return {**out, **(extra or {})}
+
+
+def ratio_to_oracle(steps: np.ndarray, oracle_steps: np.ndarray) -> float | None:
+    """Mean steps over the starts both solve, divided by the oracle's mean there (pooled over lanes)."""
+    both = np.isfinite(steps) & np.isfinite(oracle_steps)[None, :]
+    if not both.any():
+        return None
+    return round(float(steps[both].mean() / np.broadcast_to(oracle_steps, steps.shape)[both].mean()), 3)
+
+
+def nfq(settings: NFQSettings, seeds: list[int], dynamics, starts: np.ndarray, oracle_steps: np.ndarray,
+        networks: list | None = None) -> dict:
+    """Train one lane per seed, run the final networks greedily; their weights go into ``networks``."""
+    started = time.perf_counter()
+    results = train_lanes([settings.replace(seed=s) for s in seeds], dynamics, TASK)
+    if networks is not None:
+        networks.extend(r.layers for r in results)
+    wall = time.perf_counter() - started
+    played = greedy_episodes([r.layers for r in results], dynamics, TASK, starts,
+                             [r.settings.input_scale for r in results], settings.features)
+    rows, steps = figures(played, len(seeds))
+    for row, result in zip(rows, results):
+        row["train_successes"] = result.train_successes
+    return mean_over(rows, {"steps_ratio_to_oracle": ratio_to_oracle(steps, oracle_steps),
+                            "wall_s_per_seed": round(wall / len(seeds), 1), "parameters": settings.parameter_count})
+
+
+def make_simulator(name: str, args: argparse.Namespace):
+    if name == "knn":
+        from simulator.knn import KnnDynamics
+        return KnnDynamics.from_files(args.data)
+    from simulator.plant import PlantDynamics, load_params
+    return PlantDynamics(load_params())
+
+
+def simulator(name: str, dynamics, args: argparse.Namespace, classical: dict, starts: np.ndarray,
+              tuned_networks: list) -> dict:
+    report = {}
+    started = time.perf_counter()
+    rows, oracle_steps = figures(controller_episodes(oracle_for(dynamics, TASK, args.beam), dynamics, TASK, starts), 1)
+    report["oracle"] = {**rows[0], "wall_s": round(time.perf_counter() - started, 1),
+                        "solvable_starts": int(np.isfinite(oracle_steps).sum())}
+    oracle_steps = oracle_steps[0]
+    for key, (controller, tuning) in classical.items():
+        rows, steps = figures(controller_episodes(controller, dynamics, TASK, starts), 1)
+        report[key] = {**rows[0], "steps_ratio_to_oracle": ratio_to_oracle(steps, oracle_steps), **tuning}
+    networks = authors_networks(args.data)
+    rows, _ = figures(greedy_episodes(list(networks.values()), dynamics, TASK, starts), len(networks))
+    report["authors_nets"] = {**mean_over(rows), "success_min": min(r["success_rate"] for r in rows),
+                              "success_max": max(r["success_rate"] for r in rows)}
+    if sb3_available() and args.sb3_seeds:
+        from learner.sb3_baseline import train_dqn
+        started = time.perf_counter()
+        runs = [figures(controller_episodes(train_dqn(dynamics, seed, TASK), dynamics, TASK, starts), 1)[0][0]
+                for seed in args.sb3_seeds]
+        report["sb3_dqn"] = mean_over(runs, {"seeds": args.sb3_seeds,
+                                             "wall_s_per_seed": round((time.perf_counter() - started) / len(runs), 1)})
+    for key, settings in (("nfq_paper", NFQSettings.paper(episodes=args.episodes)),
+                          ("nfq_tuned", NFQSettings.tuned(episodes=args.episodes))):
+        report[key] = nfq(settings, args.seeds, dynamics, starts, oracle_steps,
+                          tuned_networks if key == "nfq_tuned" else None)
+        print(f"{name} {key}: {report[key]['success_rate']} +- {report[key]['success_rate_std']}", file=sys.stderr)
+    return report
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seeds", type=int, nargs="+", default=list(range(8)))
+    parser.add_argument("--starts-seed", type=int, default=EVAL_SEED)
+    parser.add_argument("--sims", nargs="+", default=["knn", "physics"], choices=["knn", "physics"])
+    parser.add_argument("--sb3-seeds", type=int, nargs="*", default=[0, 1])
+    parser.add_argument("--cart-starts", type=int, default=20)
+    parser.add_argument("--cart-seeds", type=int, nargs="*", default=[0, 1], help="nfq_tuned seeds run on the cart")
+    parser.add_argument("--episodes", type=int, default=300, help="NFQ training episodes (300: the issue's budget)")
+    parser.add_argument("--save-networks", metavar="DIR", help="write the nfq_tuned networks as policy files here "
+                        "(for tests/bench/cart_loop.py, which runs them on the cart at normal priority)")
+    parser.add_argument("--beam", type=int, default=256)
+    parser.add_argument("--data", default=str(DEFAULT_DATA_DIR))
+    args = parser.parse_args()
+    if "knn" in args.sims and not Path(args.data).exists():
+        print(f"no golf-cart data at {args.data}: the 1-NN simulator is left out", file=sys.stderr)
+        args.sims = [s for s in args.sims if s != "knn"]
+    torch.set_num_threads(1)
+    starts = fixed_starts(seed=args.starts_seed, task=TASK)
+    classical = {name: tuned_classical(name, TASK) for name in ("pid", "bang_bang")}
+    report: dict = {"seeds": args.seeds, "starts_seed": args.starts_seed, "episodes": args.episodes}
+    tuned = {name: [] for name in args.sims}
+    for name in args.sims:
+        dynamics = make_simulator(name, args)
+        report[name] = simulator(name, dynamics, args, classical, starts, tuned[name])
+    settings = NFQSettings.tuned()
+    if args.save_networks:
+        folder = Path(args.save_networks)
+        folder.mkdir(parents=True, exist_ok=True)
+        for learned, networks in tuned.items():
+            for seed, network in zip(args.seeds, networks):
+                save_policy(folder / f"tuned_{learned}_seed{seed}.json", network, settings.input_scale,
+                            {"learned_in": learned, "seed": seed}, settings.features)
+    if args.cart_starts:
+        from cart_loop import cart_report
+        report["cart"] = cart_report(classical, {learned: [tuned[learned][args.seeds.index(s)] for s in args.cart_seeds]
+                                                 for learned in args.sims}, starts[:args.cart_starts], settings)
+    print(json.dumps(report))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

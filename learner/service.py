@@ -39,6 +39,7 @@ import zenoh
 from learner.checkpoint import CheckpointError
 from learner.ingest import Ingest
 from learner.nfq import NFQSettings
+from learner.settings import PRESETS
 from learner.store import DatasetStore
 from learner.trainer import TrainerConfig, run_trainer
 from protocol import telemetry, transport, wire
@@ -51,8 +52,9 @@ log = logging.getLogger("dcmotor.learner")
 class LearnerSettings:
     """The learner process; ``nfq`` is the algorithm, the rest how it is fed and kept."""
 
-    nfq: NFQSettings = field(default_factory=NFQSettings)
-    """NFQ settings; ``episodes`` is the horizon of the schedules, counted in episodes received."""
+    nfq: NFQSettings = field(default_factory=NFQSettings.tuned)
+    """NFQ settings (default: the tuned preset); ``episodes`` is the horizon of the schedules,
+    counted in episodes received."""
     sim_weight: float = 1.0
     """Weight of a simulated row relative to a real one."""
     sim_weight_halflife: int = 0
@@ -201,6 +203,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="dataset, checkpoint and version reservation (default ~/.local/state/dcmotor-rl/<run>/learner); "
                              "a restart with the same directory resumes")
     parser.add_argument("--data", nargs="+", metavar="NPZ", help="recorded golf-cart sessions to learn from before any actor comes")
+    parser.add_argument("--preset", choices=PRESETS, default="tuned", help="NFQ settings to start from (default tuned)")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="NFQSettings fields, e.g. gamma=0.98")
     parser.add_argument("--sim-weight", type=float, default=1.0, help="weight of a simulated row against a real one")
     parser.add_argument("--sim-weight-halflife", type=int, default=0, metavar="ROWS",
@@ -230,8 +233,8 @@ def main(argv: list[str]) -> int:
     try:
         if args.threads < 1:
             raise ValueError(f"--threads must be >= 1, got {args.threads}")
-        settings = LearnerSettings(parse_overrides(args.set, NFQSettings()), args.sim_weight, args.sim_weight_halflife,
-                                   args.sim_window)
+        settings = LearnerSettings(parse_overrides(args.set, NFQSettings.preset(args.preset)), args.sim_weight,
+                                   args.sim_weight_halflife, args.sim_window)
         config = transport.config_from_options(args, listens_by_default=True)
         data = [str(p) for p in session_files(args.data)] if args.data else None
         if data:

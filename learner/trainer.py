@@ -27,6 +27,7 @@ import torch
 
 from learner.checkpoint import Checkpoint, CheckpointError, VersionCounter
 from learner.nfq import NFQ, from_network
+from learner.rollout import recorded_rows
 from protocol import telemetry, wire
 from protocol.keys import actor_source
 from protocol.recordlog import RecordLog
@@ -106,8 +107,9 @@ class Trainer:
     # -- rows in ---------------------------------------------------------------------------
 
     def _feed_recorded(self, recorded) -> None:
-        self.nfq.add_transitions(0, recorded.states, recorded.action, recorded.cost, recorded.next_states,
-                                 recorded.failed.astype(bool), source=RECORDED)
+        states, next_states = recorded_rows(recorded)
+        self.nfq.add_transitions(0, states, recorded.action, recorded.cost, next_states, recorded.failed.astype(bool),
+                                 source=RECORDED)
         self.real_rows += len(recorded)
         self.rows_by_actor["recorded"] = len(recorded)
 
@@ -118,7 +120,7 @@ class Trainer:
             source = self.sources[actor] = FIRST_ACTOR_SOURCE + len(self.sources)
             self.source_kind[source] = actor_source(actor)
         end = batch["end"]
-        self.nfq.add_transitions(0, batch["state"][:, :3], batch["action"], batch["cost"], batch["next_state"][:, :3],
+        self.nfq.add_transitions(0, batch["state"], batch["action"], batch["cost"], batch["next_state"],
                                  end == wire.END_CODES["forbidden"], source=source)
         self.nfq.end_episodes(0, int(np.isin(end, (wire.END_CODES["forbidden"], wire.END_CODES["time_limit"])).sum()))
         self.rows_by_actor[actor] = self.rows_by_actor.get(actor, 0) + batch.count
@@ -174,7 +176,7 @@ class Trainer:
         rule = "gaussian" if s.starts.startswith("gaussian_") else "uniform"
         width = float(s.starts.split("_", 1)[1]) if rule == "gaussian" else nfq.start_limit(0)
         return wire.Snapshot(self.config.learner_id, max(self.version, 1), nfq.iterations, self.stored_rows, nfq.layers(0),
-                             ("pos", "vel", "voltage"), tuple(float(v) for v in nfq.scale[0]), s.value_transform,
+                             tuple(nfq.features), tuple(float(v) for v in nfq.scale[0]), s.value_transform,
                              wire.Directions(nfq.epsilon(0), rule, min(width, 1.0)))
 
     def checkpoint(self) -> None:

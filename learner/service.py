@@ -100,6 +100,7 @@ class LearnerService:
         self.trainer_figures: dict[str, float] = {}
         self._latest_payload: bytes | None = None
         self._trainer_starts = 0
+        self._trainer_deaths: list[float] = []
         self._start_trainer()
         self.ingest = Ingest(session, self.keys, self.store, self.id, settings.commit_interval_s, settings.ack_every_s,
                              settings.latency_window_s)
@@ -167,6 +168,10 @@ class LearnerService:
                 self._take_from_trainer(0.05)
                 if not self._trainer.is_alive():
                     log.error("the fit process exited (status %s); starting it again", self._trainer.exitcode)
+                    recent = [t for t in self._trainer_deaths if t > time.monotonic() - 300] + [time.monotonic()]
+                    self._trainer_deaths = recent
+                    if len(recent) > 5:
+                        raise RuntimeError("the fit process failed 6 times in 5 minutes; see the log above")
                     self._start_trainer()
                 if time.monotonic() - last_status >= self.settings.status_every_s:
                     self._publish_status()
@@ -263,4 +268,7 @@ def main(argv: list[str]) -> int:
     except (transport.TransportError, CheckpointError) as error:
         print(f"{prog}: {error}", file=sys.stderr)
         return 2
+    except RuntimeError as error:
+        print(f"{prog}: {error}", file=sys.stderr)
+        return 1
     return 0

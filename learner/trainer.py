@@ -225,8 +225,9 @@ def q_maps(nfq: NFQ, size: int = 64) -> tuple[np.ndarray, np.ndarray]:
     pos = np.linspace(-0.7, 0.7, size)
     vel = np.linspace(0.04, -0.04, size)
     grid = np.stack(np.meshgrid(pos, vel), axis=-1).reshape(-1, 2)
-    states = np.column_stack([grid, np.zeros(len(grid))])
-    outputs = nfq.policy().q_values(states[None])[0]
+    rows = np.column_stack([grid, np.zeros((len(grid), 2))])  # FEATURES order: pos, vel, voltage 0, pending 0
+    policy = nfq.policy()
+    outputs = policy.q_values(rows[None, :, policy.columns])[0]
     q = from_network(torch.from_numpy(outputs.min(axis=1).astype(np.float32)), nfq.settings[0].value_transform).numpy()
     q_image = matplotlib.colormaps["viridis"](np.clip(q, 0, 1).reshape(size, size))[..., :3]
     greedy = (outputs[:, 1] < outputs[:, 0]).reshape(size, size)

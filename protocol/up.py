@@ -320,11 +320,12 @@ def _evaluate(snapshot: wire.Snapshot, out: Path):
     from learner.evaluate import evaluate, save_policy
     from simulator.plant import PlantDynamics, load_params
 
-    evaluation = evaluate([snapshot.layers], PlantDynamics(load_params()), scales=[snapshot.input_scale])[0]
+    evaluation = evaluate([snapshot.layers], PlantDynamics(load_params()), scales=[snapshot.input_scale],
+                          features=snapshot.features)[0]
     path = out / "policy.json"
     save_policy(path, snapshot.layers, snapshot.input_scale,
                 meta={"snapshot_version": snapshot.version, "learner": snapshot.learner, "trained_on": "dcmotor up",
-                      "greedy_physics": evaluation.as_dict()})
+                      "greedy_physics": evaluation.as_dict()}, features=snapshot.features)
     return evaluation, path
 
 

@@ -337,3 +337,12 @@ def test_a_short_run_improves_on_a_random_policy(knn):
                f"random cost {random_cost:.3f}, Q gaps {np.round(gaps, 3).tolist()}")
     assert float(np.median([e.mean_cost for e in learned])) <= 0.8 * random_cost, summary
     assert float(np.median(gaps)) >= 0.2, summary
+
+
+def test_the_learner_draws_its_q_function_for_any_features():
+    """The Rerun images of the Q function and greedy policy, for the paper's state and the tuned one."""
+    from learner.trainer import q_maps
+
+    for settings in (NFQSettings.paper(episodes=3), NFQSettings.tuned(episodes=3)):
+        q, greedy = q_maps(NFQ([settings]), size=8)
+        assert q.shape == greedy.shape == (8, 8, 3) and q.dtype == greedy.dtype == np.uint8

@@ -89,7 +89,8 @@ def _greedy(snapshot: wire.Snapshot) -> dict:
     from learner.evaluate import evaluate
     from simulator.plant import PlantDynamics, load_params
 
-    return evaluate([snapshot.layers], PlantDynamics(load_params()), scales=[snapshot.input_scale])[0].as_dict()
+    return evaluate([snapshot.layers], PlantDynamics(load_params()), scales=[snapshot.input_scale],
+                    features=snapshot.features)[0].as_dict()
 
 
 def _port(processes: Processes) -> str:

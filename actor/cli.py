@@ -46,6 +46,9 @@ def _common_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, metavar="N", help="stop after N episodes (default: run until stopped)")
     parser.add_argument("--seconds", type=float, metavar="S", help="stop after S seconds")
     parser.add_argument("--seed", type=int, default=None, help="seed of starts and exploration")
+    parser.add_argument("--drain-seconds", type=float, default=3.0, metavar="S",
+                        help="at a stop, wait this long for the learner to acknowledge what is left (the rest stays "
+                             "in the journal and goes out at the next start)")
     parser.add_argument("--verify-key", metavar="FILE", help="the learner's public key (dcmotor keys: snapshot-verify.pub): "
                                                            "act only on snapshots it signed")
     parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
@@ -244,7 +247,7 @@ def _run_actor(args: argparse.Namespace, actor: str, simulator: str, env, settin
                seed: int | None, courier_in_thread: bool) -> int:
     state_dir = Path(args.state_dir) if args.state_dir else default_state_dir(args.run, actor)
     courier_settings = {"run": args.run, "actor": actor, "simulator": simulator, "state_dir": str(state_dir),
-                        "verify_key": args.verify_key,
+                        "verify_key": args.verify_key, "drain_seconds": args.drain_seconds,
                         "zenoh_config": args.zenoh_config, "connect": args.connect, "listen": args.listen,
                         "rerun_save": args.rerun_save, "rerun_connect": args.rerun_connect}
     stop = _stop_flag(args.seconds)

@@ -62,7 +62,9 @@ class CourierSettings:
     long, up to ``resend_max_s``. A batch the learner has overtaken (it holds later ones) was
     lost on the way and goes again at once, as does everything when a learner (re)appears."""
     resend_max_s: float = 30.0
-    resend_bytes_per_tick: int = 2 << 20
+    resend_window: int = 32
+    """Batches sent again and not yet acknowledged, at most: resending keeps pace with what the
+    learner takes in (as TCP's window does) instead of flooding it after an outage."""
     sync_every_s: float = 0.5
     status_every_s: float = 1.0
     telemetry_every_s: float = 0.25
@@ -188,9 +190,14 @@ class Courier:
             self._take_rows()
         self._close_aborted()
         self.journal.sync()
+        self._publish_status()
+        last_status = time.monotonic()
         while self.journal.entries and time.monotonic() < deadline:
             self._take_acks()
             self._resend()
+            if time.monotonic() - last_status >= self.settings.status_every_s:
+                self._publish_status()  # so that a watcher sees the backlog go down
+                last_status = time.monotonic()
             time.sleep(self.settings.tick_s)
         self._publish_status()
         self._log_telemetry()
@@ -314,8 +321,9 @@ class Courier:
                     entry.sent_at, entry.tries = 0.0, 0
         s, now = self.settings, time.monotonic()
         stalled = now - self._ack_progress_at > s.resend_after_s
-        budget = s.resend_bytes_per_tick
-        for entry in self.journal.entries:
+        in_flight = sum(1 for e in self.journal.entries if e.tries > 1 and now - e.sent_at < s.resend_after_s)
+        budget = s.resend_window - in_flight
+        for entry in self.journal.entries:  # oldest first
             if budget <= 0:
                 break
             overtaken = entry.end_seq <= self.journal.highest_stored and now - entry.sent_at > s.resend_after_s / 4
@@ -325,7 +333,7 @@ class Courier:
             self._put(self._pub_transitions, self.journal.read(entry))
             entry.sent_at = now
             entry.tries += 1
-            budget -= entry.length
+            budget -= 1
             self.counters.resent_batches += 1
 
     # -- snapshots in ----------------------------------------------------------------------
@@ -446,7 +454,8 @@ def run_courier(block: SharedBlock, options: dict, should_stop: Callable[[], boo
     args = argparse.Namespace(run=options["run"], zenoh_config=options.get("zenoh_config"),
                               connect=options.get("connect"), listen=options.get("listen"))
     settings = CourierSettings(run=options["run"], actor=options["actor"], simulator=options["simulator"],
-                               state_dir=Path(options["state_dir"]), verify_key=options.get("verify_key"))
+                               state_dir=Path(options["state_dir"]), verify_key=options.get("verify_key"),
+                               drain_timeout_s=float(options.get("drain_seconds", 3.0)))
     telemetry = Telemetry(options["run"], options.get("rerun_save"), options.get("rerun_connect"))
     with transport.open_session(transport.config_from_options(args), f"session of {options['actor']}") as session:
         Courier(settings, block, session, telemetry).run(should_stop)

@@ -210,8 +210,8 @@ class Trainer:
             t.image("learner/q_function", q, **when)
             t.image("learner/greedy_policy", greedy, **when)
 
-    def close(self) -> None:
-        if self.nfq.iterations:
+    def close(self, checkpoint: bool = True) -> None:
+        if checkpoint and self.nfq.iterations:
             self.checkpoint()
         self.dataset.close()
         self.telemetry.close()
@@ -250,9 +250,11 @@ def run_trainer(connection: Connection, config: TrainerConfig) -> None:
         return
     connection.send(("ready", trainer.figures()))
     last_checkpoint = last_map = last_figures = time.monotonic()
+    orderly = False
     try:
         while os.getppid() == parent:
             if connection.poll(0) and connection.recv() == "stop":
+                orderly = True
                 break
             began = time.monotonic()
             payload = trainer.iterate()
@@ -271,7 +273,9 @@ def run_trainer(connection: Connection, config: TrainerConfig) -> None:
             if rest > 0:
                 time.sleep(rest)
     finally:
-        trainer.close()
+        # a learner process that was killed may already have a successor: only an orderly stop
+        # writes the last checkpoint (the periodic ones are there either way)
+        trainer.close(checkpoint=orderly)
         try:
             connection.send(("figures", trainer.figures()))
         except (BrokenPipeError, OSError):

@@ -98,11 +98,19 @@ class Watcher:
         self.status: dict[str, dict[str, float]] = {}
         self.versions: list[int] = []
         self.in_use: dict[str, list[int]] = {}
+        self.refused = 0
 
     def poll(self) -> None:
         for subscriber in self._statuses:
             while (sample := subscriber.try_recv()) is not None:
-                status = wire.decode(sample.payload.to_bytes())
+                try:
+                    status = wire.decode(sample.payload.to_bytes(), expect="status")
+                except wire.WireError:
+                    self.refused += 1  # a hostile message on a status key: a watcher shrugs too
+                    continue
+                if self.keys.actor_of(str(sample.key_expr)) not in (None, status.id):
+                    self.refused += 1
+                    continue
                 self.status[status.id if status.role == "actor" else "learner"] = status.values
                 if status.role == "actor":
                     self.in_use.setdefault(status.id, []).append(int(status.values["snapshot_in_use"]))

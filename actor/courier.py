@@ -44,6 +44,12 @@ CART_SIGNALS = {"position": ("next_state", 0), "velocity": ("next_state", 1), "v
 """Rerun entity under actor/<id>/ -> ring column (and index) for the hardware actor."""
 
 
+HARDWARE_BATCHING = {"min_batch_rows": 2048, "max_batch_wait_s": 0.1}
+"""How the hardware actor sends (CourierSettings): what 0.1 s gathered (5 rows at 50 Hz)."""
+SIMULATOR_BATCHING = {"min_batch_rows": 1024, "max_batch_wait_s": 0.25, "max_unacked_rows": 200_000}
+"""How simulators send: large batches, and no further ahead of the learner than 200k rows."""
+
+
 @dataclass(frozen=True)
 class CourierSettings:
     """Where an actor's courier sends, and how often it does what."""
@@ -56,15 +62,27 @@ class CourierSettings:
     tick_s: float = 0.01
     batch_rows: int = 2048
     """Transitions per message at most."""
+    min_batch_rows: int = 1
+    """Rows gathered before a batch goes out, unless ``max_batch_wait_s`` has passed since the last
+    one. The hardware actor sends every tick (1, 0 s: latency matters); simulators gather (a
+    message costs the learner about as much as a thousand rows in it)."""
+    max_batch_wait_s: float = 0.0
+    max_unacked_rows: int = 0
+    """Take no more rows from the loop while this many are unacknowledged (0: no bound, the
+    hardware actor: its loop never waits). A simulator then waits on its full ring, so that it
+    produces no faster than the learner stores: flow control, as a rate limiter would."""
     resend_after_s: float = 2.0
     """Send a batch again when it is unacknowledged this long and the learner has acknowledged
     nothing new meanwhile (a slow learner is not flooded); each further resend waits twice as
     long, up to ``resend_max_s``. A batch the learner has overtaken (it holds later ones) was
     lost on the way and goes again at once, as does everything when a learner (re)appears."""
     resend_max_s: float = 30.0
-    resend_window: int = 32
-    """Batches sent again and not yet acknowledged, at most: resending keeps pace with what the
-    learner takes in (as TCP's window does) instead of flooding it after an outage."""
+    resend_every_s: float = 0.1
+    """How often the journal is scanned for batches to send again."""
+    resend_window_rows: int = 65_536
+    """Rows sent in the last ``resend_after_s`` and not yet acknowledged, at most, before a resend
+    waits: resending keeps pace with what the learner takes in (as TCP's window does) instead of
+    flooding it after an outage."""
     sync_every_s: float = 0.5
     status_every_s: float = 1.0
     telemetry_every_s: float = 0.25
@@ -127,7 +145,7 @@ class Courier:
         self._reply_ms: deque[float] = deque(maxlen=3000)  # the loop's own view of its recent replies
         self._switch_ms: deque[tuple[float, float]] = deque(maxlen=5000)  # (when, snapshot made -> used)
         self._switches_seen = 0
-        self._ack_progress_at = time.monotonic()
+        self._ack_progress_at = self._last_batch_at = time.monotonic()
         self._acked_seen = 0
         self._syncing = threading.Event()
         self._closing = threading.Event()
@@ -135,7 +153,7 @@ class Courier:
         self._syncer.start()
         self._episode_log: list[tuple[int, float, float]] = []
         now = time.monotonic()
-        self._last_sync = self._last_status = self._last_telemetry = now
+        self._last_sync = self._last_status = self._last_telemetry = self._last_resend = now
         key = settings.actor
         drop = zenoh.CongestionControl.DROP
         self._pub_transitions = session.declare_publisher(self.keys.transitions(key), congestion_control=drop)
@@ -158,8 +176,10 @@ class Courier:
         self._take_rows()
         self._take_snapshots()
         self._take_acks()
-        self._resend()
         now = time.monotonic()
+        if now - self._last_resend >= self.settings.resend_every_s:  # a scan of the journal: not every tick
+            self._resend()
+            self._last_resend = now
         if now - self._last_sync >= self.settings.sync_every_s and not self._syncing.is_set():
             self._syncing.set()  # the fsync runs beside the tick: a busy disk must not delay sending
             self._last_sync = now
@@ -187,7 +207,7 @@ class Courier:
         """Send what is left in the ring and wait a little for its acknowledgement."""
         deadline = time.monotonic() + self.settings.drain_timeout_s
         while self.reader.pending:
-            self._take_rows()
+            self._take_rows(flush=True)
         self._close_aborted()
         self.journal.sync()
         self._publish_status()
@@ -224,7 +244,14 @@ class Courier:
 
     # -- transitions out -------------------------------------------------------------------
 
-    def _take_rows(self) -> None:
+    def _take_rows(self, flush: bool = False) -> None:
+        s = self.settings
+        if not flush:
+            if s.max_unacked_rows and self.journal.unacked_rows >= s.max_unacked_rows:
+                return
+            if self.reader.pending < s.min_batch_rows and time.monotonic() - self._last_batch_at < s.max_batch_wait_s:
+                return
+        self._last_batch_at = time.monotonic()
         while True:
             rows = self.reader.take(self.settings.batch_rows)
             if len(rows) == 0:
@@ -321,8 +348,8 @@ class Courier:
                     entry.sent_at, entry.tries = 0.0, 0
         s, now = self.settings, time.monotonic()
         stalled = now - self._ack_progress_at > s.resend_after_s
-        in_flight = sum(1 for e in self.journal.entries if e.tries > 1 and now - e.sent_at < s.resend_after_s)
-        budget = s.resend_window - in_flight
+        in_flight = sum(e.length for e in self.journal.entries if now - e.sent_at < s.resend_after_s)  # sent, unacked
+        budget = s.resend_window_rows - in_flight
         for entry in self.journal.entries:  # oldest first
             if budget <= 0:
                 break
@@ -333,7 +360,7 @@ class Courier:
             self._put(self._pub_transitions, self.journal.read(entry))
             entry.sent_at = now
             entry.tries += 1
-            budget -= 1
+            budget -= entry.length
             self.counters.resent_batches += 1
 
     # -- snapshots in ----------------------------------------------------------------------
@@ -453,9 +480,11 @@ def run_courier(block: SharedBlock, options: dict, should_stop: Callable[[], boo
 
     args = argparse.Namespace(run=options["run"], zenoh_config=options.get("zenoh_config"),
                               connect=options.get("connect"), listen=options.get("listen"))
+    simulated = actor_source(options["actor"]) == "sim"
     settings = CourierSettings(run=options["run"], actor=options["actor"], simulator=options["simulator"],
                                state_dir=Path(options["state_dir"]), verify_key=options.get("verify_key"),
-                               drain_timeout_s=float(options.get("drain_seconds", 3.0)))
+                               drain_timeout_s=float(options.get("drain_seconds", 3.0)),
+                               **(SIMULATOR_BATCHING if simulated else HARDWARE_BATCHING))
     telemetry = Telemetry(options["run"], options.get("rerun_save"), options.get("rerun_connect"))
     with transport.open_session(transport.config_from_options(args), f"session of {options['actor']}") as session:
         Courier(settings, block, session, telemetry).run(should_stop)

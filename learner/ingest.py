@@ -5,8 +5,8 @@ every actor of the run as they come, refuses what fails validation or arrives on
 actor's key, and appends the rows the store does not hold yet (``learner.store``). The
 *committer*, every ``commit_interval_s``, takes what was appended so far and the
 acknowledgements it allows, makes it durable (one fdatasync for all of it: a group commit),
-and only then publishes the acknowledgements and hands the rows to the fit. So what an actor
-sees acknowledged is on disk, and the fit learns only from rows that are.
+and only then publishes the acknowledgements. So what an actor sees acknowledged is on disk.
+The fit process follows the dataset file on its own.
 """
 
 from __future__ import annotations
@@ -73,11 +73,9 @@ class Ingest:
         """A row's step at its actor -> durable in the dataset, and so acknowledged."""
         self.commit_time = Latencies(latency_window_s)
         self._sub_transitions = session.declare_subscriber(keys.transitions(), zenoh.handlers.FifoChannel(8192))
-        self._sub_episodes = session.declare_subscriber(keys.episodes(), zenoh.handlers.FifoChannel(4096))
         self._lock = threading.Lock()       # store.add and the committer's view of it
         self._appended: list[wire.Transitions] = []
         self._dirty: set[str] = set()
-        self._committed: list[wire.Transitions] = []
         self._stop = threading.Event()
         self._threads = [threading.Thread(target=self._receive_loop, name="receiver", daemon=True),
                          threading.Thread(target=self._commit_loop, name="committer", daemon=True)]
@@ -92,22 +90,10 @@ class Ingest:
             if thread.is_alive():
                 thread.join(timeout=5)
         self._commit()  # whatever came last is durable and acknowledged too
-        for entity in (self._sub_episodes, self._sub_transitions):
-            try:
-                entity.undeclare()
-            except zenoh.ZError:
-                pass
-
-    def take_committed(self, max_rows: int = 100_000) -> list[wire.Transitions]:
-        """Durable batches for the fit, oldest first, about ``max_rows`` rows at most per call (a
-        backlog goes in over several iterations, each publishing a snapshot)."""
-        with self._lock:
-            taken, rows = 0, 0
-            while taken < len(self._committed) and rows < max_rows:
-                rows += self._committed[taken].count
-                taken += 1
-            batches, self._committed = self._committed[:taken], self._committed[taken:]
-        return batches
+        try:
+            self._sub_transitions.undeclare()  # (episode summaries are for watchers: the rows carry the ends)
+        except zenoh.ZError:
+            pass
 
     # -- the receiver ----------------------------------------------------------------------
 
@@ -115,8 +101,6 @@ class Ingest:
         while not self._stop.is_set():
             sample = self._sub_transitions.try_recv()
             if sample is None:
-                while self._sub_episodes.try_recv() is not None:
-                    pass  # episode summaries are for watchers (dcmotor up, Rerun); the rows carry the ends
                 time.sleep(0.001)
                 continue
             self._accept(sample)
@@ -164,8 +148,6 @@ class Ingest:
         self.commit_time.extend("learner", [(committed - began) * 1e3])
         for batch in batches:
             self.durable_latency.extend(batch.actor, (committed - batch["t_monotonic"]) * 1e3)
-        with self._lock:
-            self._committed.extend(batches)
         for ack in acks:
             self._publish_ack(ack)
 

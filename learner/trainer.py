@@ -84,8 +84,10 @@ class Trainer:
 
             self._feed_recorded(load_transitions(list(config.data)))
         self.dataset = RecordLog(self.state_dir / "dataset.log", read_only=True)
-        for payload in self.dataset.records():
+        for index, payload in enumerate(self.dataset.records()):
             self._feed(wire.decode(payload, expect="transitions"))
+            if index % 1000 == 999:
+                self._evict_sim_rows()  # keep the replay's memory and hashing to the window
         self._restore_checkpoint()
         log.info("fit: %d stored transitions from %d actors, iteration %d, versions from %d", self.stored_rows,
                  len(self.sources), self.nfq.iterations, self.versions.last + 1)
@@ -138,11 +140,16 @@ class Trainer:
             taken += batch.count
         return taken
 
-    def _fit_weights(self) -> None:
+    def _evict_sim_rows(self) -> None:
+        """Keep the ``sim_window`` most recently seen simulated rows (once they are 20 % over)."""
         s, patterns = self.settings, self.nfq.patterns
         sims = torch.tensor([i for i, kind in self.source_kind.items() if kind == "sim"], dtype=torch.long)
         if s.sim_window and len(sims) and patterns.source_rows(0, sims) > 1.2 * s.sim_window:
             patterns.evict(0, sims, s.sim_window)
+
+    def _fit_weights(self) -> None:
+        s = self.settings
+        self._evict_sim_rows()
         sim_weight = s.sim_weight * (0.5 ** (self.real_rows / s.sim_weight_halflife) if s.sim_weight_halflife else 1.0)
         weights = torch.ones(FIRST_ACTOR_SOURCE + len(self.sources))
         for index, kind in self.source_kind.items():
@@ -272,6 +279,8 @@ def run_trainer(connection: Connection, config: TrainerConfig) -> None:
             rest = (s.min_iteration_s if payload is not None else 0.02) - (time.monotonic() - began)
             if rest > 0:
                 time.sleep(rest)
+    except (BrokenPipeError, EOFError, ConnectionResetError):
+        log.info("the learner process is gone; the fit stops")  # it was killed: a successor takes over
     finally:
         # a learner process that was killed may already have a successor: only an orderly stop
         # writes the last checkpoint (the periodic ones are there either way)

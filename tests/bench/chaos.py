@@ -16,7 +16,7 @@ and unplugs it for 3 s. At the end the actors are stopped and drained, and:
 - ``late_replies_outside_stalls``: device timeouts other than those the stall and unplug cause;
 - ``crashes``: processes that ended without being killed by the schedule;
 - ``motor_zero_after_device_faults``: after each device fault, the device's next command is 0;
-- ``learning_after_faults``: the learner's iteration count grew after each fault;
+- ``learning_after_faults``: after each fault the learner published a snapshot newer than any before it;
 - ``hostile_messages`` sent, ``hostile_rejected`` refused (counted by the receivers).
 
 Needs root (the network namespace); the last line is one JSON object.
@@ -139,7 +139,7 @@ def main() -> int:
     expected_exits: dict[str, int] = {}
     faults: dict[str, int] = {}
     crashes: list[str] = []
-    iterations_at: list[tuple[str, float, float]] = []   # (fault, time, learner iteration then)
+    iterations_at: list[tuple[str, float, float]] = []   # (fault, time, newest snapshot version then)
     carts: list[Path] = []
     link = out / "cart-port"
 
@@ -186,6 +186,20 @@ def main() -> int:
 
     watcher = None
     hostile_sent = hostile_round = 0
+    refused_total: dict[str, float] = {}   # summed over each process's lives (a restart starts from 0)
+    refused_last: dict[str, float] = {}
+    versions: list[tuple[float, float]] = []  # (when, the learner's snapshot version then)
+
+    def observe() -> None:
+        watcher.poll()
+        for name in ["learner", *actors]:
+            value = watcher.get(name, "refused_messages")
+            last = refused_last.get(name, 0.0)
+            refused_total[name] = refused_total.get(name, 0.0) + (value - last if value >= last else value)
+            refused_last[name] = value
+        version = watcher.get("learner", "version")
+        if version and (not versions or version != versions[-1][1]):
+            versions.append((time.monotonic(), version))
     try:
         start_router()
         time.sleep(1)
@@ -213,8 +227,8 @@ def main() -> int:
             while schedule and now >= schedule[0][0] * total:
                 _, kind = schedule.pop(0)
                 faults[kind] = faults.get(kind, 0) + 1
-                watcher.poll()
-                iterations_at.append((kind, time.monotonic(), watcher.get("learner", "iteration")))
+                observe()
+                iterations_at.append((kind, time.monotonic(), max((v for _, v in versions), default=0.0)))
                 if kind == "learner_kill":
                     kill("learner")
                     time.sleep(2)
@@ -249,11 +263,12 @@ def main() -> int:
                 if process.poll() is not None and name not in expected_exits:
                     crashes.append(f"{name} (status {process.returncode})")
                     expected_exits[name] = process.returncode
-            watcher.poll()
+            observe()
             time.sleep(0.5)
-        watcher.poll()
-        learning = [(kind, watcher.get("learner", "iteration") > then) for kind, _, then in iterations_at]
-        refused = {name: watcher.get(name, "refused_messages") for name in ["learner", *actors]}
+        observe()
+        # learning went on after a fault: a snapshot newer than every one before it was published
+        learning = [(kind, any(t > when and v > then for t, v in versions)) for kind, when, then in iterations_at]
+        refused = dict(refused_total, watcher=float(watcher.refused))
         forged = sum(watcher.get(a, "forged_snapshots") for a in actors)
         names = {actor: "actor" if actor == "cart-0" else actor for actor in actors}
         for actor in actors:                      # stop acting; each courier stays until what it sent is stored

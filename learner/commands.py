@@ -1,4 +1,9 @@
-"""``dcmotor train`` and ``dcmotor evaluate``: the simulated learning run and its greedy test."""
+"""``dcmotor train`` and ``dcmotor evaluate``: the simulated learning run and its greedy test.
+
+Every input (options, settings, the simulator's files, the policy file, the output folder) is
+checked before any work, and a refusal is one line naming what is wrong, exit status 2
+(``protocol.cli_input``). Which simulator runs: ``learner.simulators``.
+"""
 
 from __future__ import annotations
 
@@ -12,52 +17,41 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from learner.evaluate import evaluate, greedy_episodes, read_policy, save_policy
+from learner.evaluate import PolicyError, evaluate, greedy_episodes, read_policy, save_policy
 from learner.figures import plot_run, plot_trajectories
 from learner.nfq import LaneResult, NFQSettings, train
 from learner.settings import PRESETS
-from protocol.golfcart import DEFAULT_DATA_DIR
+from learner.simulators import SimulatorChoice, add_simulator_options, build_simulator, choose_simulator
+from protocol.cli_input import InputError, Parser, fail, output_dir, whole
 from protocol.task import TaskSettings
 from simulator.dynamics import Dynamics
 
+__all__ = ["add_simulator_options", "make_dynamics", "parse_overrides", "train_main", "evaluate_main"]
+
 
 def parse_overrides(pairs: list[str], settings: NFQSettings) -> NFQSettings:
-    """``key=value`` pairs onto NFQSettings; values are Python literals or bare words."""
+    """``key=value`` pairs onto NFQSettings; values are Python literals or bare words (strings).
+
+    Raises ValueError naming the pair or the field (NFQSettings checks every value's type)."""
     changes = {}
     for pair in pairs:
         if "=" not in pair:
             raise ValueError(f"--set expects key=value, got '{pair}'")
         key, raw = pair.split("=", 1)
+        key = key.strip()
+        if key in changes:
+            raise ValueError(f"--set gives '{key}' twice")
         try:
-            value = ast.literal_eval(raw)
-        except (ValueError, SyntaxError):
+            value = ast.literal_eval(raw.strip())
+        except (ValueError, SyntaxError, MemoryError, RecursionError):
             value = raw
-        changes[key.strip()] = value
+        changes[key] = value
     return settings.replace(**changes)
 
 
-def add_simulator_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--sim", choices=("auto", "knn", "physics"), default="auto",
-                        help="simulator: the paper's 1-NN over recorded data, the identified physics plant, "
-                             "or auto (1-NN where the data is present, else physics)")
-    parser.add_argument("--data", nargs="+", default=None,
-                        help=f"golf-cart .npz files or directories for the 1-NN simulator (default {DEFAULT_DATA_DIR})")
-    parser.add_argument("--params", default=None, help="physics plant parameter file (default: the shipped one)")
-
-
-def make_dynamics(args: argparse.Namespace) -> tuple[Dynamics, str]:
-    """The simulator the options ask for, and a one-line description of it."""
-    kind = args.sim
-    data = args.data if args.data else [DEFAULT_DATA_DIR]
-    if kind == "auto":
-        kind = "knn" if args.data or DEFAULT_DATA_DIR.exists() else "physics"
-    if kind == "knn":
-        from simulator.knn import KnnDynamics
-        dynamics = KnnDynamics.from_files(data)
-        return dynamics, f"1-NN over {len(dynamics)} recorded transitions ({len(dynamics.transitions.sources)} files)"
-    from simulator.plant import PlantDynamics, load_params
-    params = load_params(args.params)
-    return PlantDynamics(params), f"physics plant ({args.params or 'shipped parameters'})"
+def make_dynamics(args: argparse.Namespace, **uses: bool) -> tuple[Dynamics, str]:
+    """The simulator the options ask for, loaded, and a one-line description (``learner.simulators``)."""
+    return build_simulator(choose_simulator(args, **uses))
 
 
 def summarize(result: LaneResult, wall_s: float, dynamics: Dynamics, task: TaskSettings) -> dict:
@@ -75,11 +69,13 @@ def summarize(result: LaneResult, wall_s: float, dynamics: Dynamics, task: TaskS
     }
 
 
-def write_run(out: Path, result: LaneResult, summary: dict, dynamics: Dynamics, task: TaskSettings) -> None:
+def write_run(out: Path, result: LaneResult, summary: dict, dynamics: Dynamics, task: TaskSettings,
+              simulator: SimulatorChoice | None = None) -> None:
     """Policy, per-episode log, summary and figures of one run, into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     save_policy(out / "policy.json", result.layers, result.settings.input_scale,
-                meta={"settings": dataclasses.asdict(result.settings), "summary": summary}, features=result.settings.features)
+                meta={"settings": dataclasses.asdict(result.settings), "summary": summary}, features=result.settings.features,
+                simulator=None if simulator is None else simulator.record())
     (out / "log.json").write_text(json.dumps([dataclasses.asdict(e) for e in result.log]))
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     loss = np.array([e.loss for e in result.log])
@@ -93,18 +89,18 @@ def write_run(out: Path, result: LaneResult, summary: dict, dynamics: Dynamics, 
 
 
 def train_main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="dcmotor train", description="NFQ in simulation (the tuned preset by default)")
+    parser = Parser(prog="dcmotor train", description="NFQ in simulation (the tuned preset by default)")
     add_simulator_options(parser)
     parser.add_argument("--preset", default="tuned", help=f"NFQ settings to start from: {', '.join(PRESETS)} (default tuned)")
-    parser.add_argument("--episodes", type=int, default=None, help="episodes (default 300)")
-    parser.add_argument("--seed", type=int, default=None, help="seed (default 0)")
+    parser.add_argument("--episodes", type=whole(1), default=None, help="episodes (default 300)")
+    parser.add_argument("--seed", type=whole(0), default=None, help="seed, a whole number >= 0 (default 0)")
     parser.add_argument("--faithful", action="store_true",
                         help="the paper preset with the authors' fit: exactly 150 Rprop epochs per iteration")
-    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="any NFQSettings field, e.g. gamma=0.98")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
-    parser.add_argument("--out", default="runs/latest", help="folder for policy, log and figures")
+    parser.add_argument("--set", nargs="*", action="extend", default=[], metavar="KEY=VALUE",
+                        help="any NFQSettings field, e.g. gamma=0.98 input_scale=(1.0,25.0,1.0) mirror=True")
+    parser.add_argument("--threads", type=whole(1), default=1, help="torch threads (default 1)")
+    parser.add_argument("--out", default="runs/latest", help="folder for policy, log and figures (checked before training)")
     args = parser.parse_args(argv)
-    torch.set_num_threads(args.threads)
     if args.preset not in PRESETS:
         parser.error(f"argument --preset: unknown '{args.preset}'; choose one of {', '.join(PRESETS)}")
     if args.faithful and "--preset" in argv and args.preset != "paper":
@@ -118,8 +114,14 @@ def train_main(argv: list[str]) -> int:
         settings = parse_overrides(args.set, settings)
     except ValueError as error:
         parser.error(str(error))
+    try:
+        choice = choose_simulator(args)
+        dynamics, description = build_simulator(choice)
+        out = output_dir(args.out)  # last: a refused input leaves no folder behind
+    except InputError as error:
+        parser.error(str(error))
+    torch.set_num_threads(args.threads)
     task = TaskSettings()
-    dynamics, description = make_dynamics(args)
     print(f"simulator: {description}")
     print(f"settings: {settings}")
     started = time.perf_counter()
@@ -133,22 +135,26 @@ def train_main(argv: list[str]) -> int:
     result = train(settings, dynamics, task, progress)
     wall = time.perf_counter() - started
     summary = summarize(result, wall, dynamics, task)
-    write_run(Path(args.out), result, summary, dynamics, task)
+    write_run(out, result, summary, dynamics, task, choice)
     print(json.dumps(summary))
-    print(f"wrote {args.out}/policy.json, log.json, summary.json, training.png, trajectories.png")
+    print(f"wrote {out}/policy.json, log.json, summary.json, training.png, trajectories.png")
     return 0
 
 
 def evaluate_main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="dcmotor evaluate", description="greedy run of a saved policy from the 100 fixed starts")
+    parser = Parser(prog="dcmotor evaluate", description="greedy run of a saved policy from the 100 fixed starts, on the "
+                                                         "simulator it was trained on unless told otherwise")
     parser.add_argument("policy", help="policy.json written by 'dcmotor train'")
-    add_simulator_options(parser)
+    add_simulator_options(parser, recorded=True)
     args = parser.parse_args(argv)
     try:
         saved = read_policy(args.policy)
-    except ValueError as error:
-        parser.error(str(error))
-    dynamics, description = make_dynamics(args)
+        if saved.simulator is None and args.sim is None and not args.data and not args.params:
+            print(f"{args.policy} does not record its simulator (written before policies kept it); using --sim auto")
+        choice = choose_simulator(args, saved.simulator, args.policy)
+        dynamics, description = build_simulator(choice)
+    except (PolicyError, InputError) as error:
+        fail(parser.prog, error)
     result = evaluate([saved.weights], dynamics, scales=[saved.input_scale], features=saved.features)[0]
     print(f"simulator: {description}")
     print(json.dumps(result.as_dict()))

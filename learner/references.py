@@ -2,6 +2,10 @@
 
     dcmotor reference oracle|pid|bang_bang|authors_nets|sb3_dqn [--sim auto|knn|physics] [--starts-seed S]
 
+Which simulator runs follows ``learner.simulators`` (``--params`` alone: physics; ``--data``:
+1-NN); ``pid`` and ``bang_bang`` are tuned on the ``--params`` plant whatever ``--sim`` is, and
+``authors_nets`` reads its networks from ``--data`` whatever ``--sim`` is.
+
 | controller     | what it is                                                                      |
 |----------------|----------------------------------------------------------------------------------|
 | oracle         | knows the simulator: exact DP on the 1-NN model (``learner.oracle``), beam search on copies of the plant (``learner.plant_planner``) |
@@ -25,25 +29,49 @@ from pathlib import Path
 
 import numpy as np
 
-from learner.commands import add_simulator_options, make_dynamics
 from learner.controllers import CONTROLLERS, tune
 from learner.evaluate import EVAL_SEED, Controller, evaluate, evaluate_controller, fixed_starts
-from protocol.golfcart import DEFAULT_DATA_DIR, session_files
-from protocol.policy import Weights
+from learner.simulators import add_simulator_options, build_simulator, choose_simulator
+from protocol.cli_input import InputError, Parser, whole
+from protocol.golfcart import DEFAULT_DATA_DIR, DataError, load_session, session_files
+from protocol.policy import Weights, check_chain
 from protocol.task import TaskSettings
 from simulator.dynamics import Dynamics
 
 REFERENCES = ("oracle", "pid", "bang_bang", "authors_nets", "sb3_dqn")
 
 
+AUTHORS_LAYERS = (0, 2, 4)
+"""torch.nn.Sequential indices of the authors' three Linear layers (sigmoids between them)."""
+
+
 def authors_networks(data=None) -> dict[str, Weights]:
-    """The final hardware Q network of every session file (4-5-5-1 over (pos, vel, voltage, action))."""
+    """The final hardware Q network of every session file (4-5-5-1 over (pos, vel, voltage, action)).
+
+    A file that is not a session, or holds no ``final_net_layers_*`` arrays, raises InputError naming it."""
     networks = {}
-    for path in session_files(data if data else DEFAULT_DATA_DIR):
+    try:
+        files = session_files(data if data else DEFAULT_DATA_DIR)
+        for path in files:
+            load_session(path)  # a text file, a damaged archive, a pickle: refused by name
+    except DataError as error:
+        raise InputError(f"--data: {error}") from None
+    for path in files:
+        names = [f"final_net_layers_{i}_{part}" for i in AUTHORS_LAYERS for part in ("weight", "bias")]
         with np.load(path, allow_pickle=False) as archive:
+            missing = [name for name in names if name not in archive.files]
+            if missing:
+                raise InputError(f"--data: {path}: holds no authors' network (missing {', '.join(missing)})")
             # stored as torch Linear layers: weight (fan_out, fan_in)
-            networks[Path(path).stem] = [(archive[f"final_net_layers_{i}_weight"].T.astype(np.float32),
-                                          archive[f"final_net_layers_{i}_bias"].astype(np.float32)) for i in (0, 2, 4)]
+            layers = [(archive[f"final_net_layers_{i}_weight"].T.astype(np.float32),
+                       archive[f"final_net_layers_{i}_bias"].astype(np.float32)) for i in AUTHORS_LAYERS]
+        try:
+            check_chain(layers, 3)
+        except ValueError as error:
+            raise InputError(f"--data: {path}: the authors' network does not chain ({error})") from None
+        if not all(np.isfinite(w).all() and np.isfinite(b).all() for w, b in layers):
+            raise InputError(f"--data: {path}: the authors' network holds non-finite weights")
+        networks[Path(path).stem] = layers
     return networks
 
 
@@ -70,26 +98,34 @@ def tuned_classical(name: str, task: TaskSettings = TaskSettings(), params_path:
 
 
 def main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="dcmotor reference", description=__doc__.splitlines()[0])
+    parser = Parser(prog="dcmotor reference", description=__doc__.splitlines()[0])
     parser.add_argument("controller", help=f"one of {', '.join(REFERENCES)}")
     add_simulator_options(parser)
-    parser.add_argument("--starts-seed", type=int, default=EVAL_SEED,
+    parser.add_argument("--starts-seed", type=whole(0), default=EVAL_SEED,
                         help=f"evaluate on 100 uniform starts from this seed (default {EVAL_SEED}, the fixed evaluation)")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds (sb3_dqn)")
-    parser.add_argument("--beam", type=int, default=256, help="beam width of the plant's planner (oracle on physics)")
+    parser.add_argument("--seeds", type=whole(0), nargs="+", default=[0], help="training seeds (sb3_dqn)")
+    parser.add_argument("--beam", type=whole(1), default=256, help="beam width of the plant's planner (oracle on physics)")
     args = parser.parse_args(argv)
     if args.controller not in REFERENCES:
         parser.error(f"argument controller: unknown '{args.controller}'; choose one of {', '.join(REFERENCES)}")
-    if args.beam < 1:
-        parser.error(f"argument --beam: must be >= 1, got {args.beam}")
     if args.controller == "sb3_dqn":
         from learner.sb3_baseline import available
         if not available():
             parser.error("sb3_dqn needs stable-baselines3, an optional extra: pip install -e '.[bench]'")
     task = TaskSettings()
+    tuned = args.controller in CONTROLLERS  # their gains are tuned on the --params plant, whatever --sim is
     try:
-        dynamics, description = make_dynamics(args)
-    except (ValueError, OSError) as error:
+        choice = choose_simulator(args, data_used_otherwise=args.controller == "authors_nets",
+                                  params_used_otherwise=tuned)
+        dynamics, description = build_simulator(choice)
+        networks = authors_networks(args.data) if args.controller == "authors_nets" else {}
+        if tuned and args.params:
+            from simulator.plant import ParamsError, load_params
+            try:
+                load_params(args.params)
+            except ParamsError as error:
+                raise InputError(f"--params: {error}") from None
+    except InputError as error:
         parser.error(str(error))
     starts = fixed_starts(seed=args.starts_seed, task=task)
     print(f"simulator: {description}; starts seed {args.starts_seed}", file=sys.stderr)
@@ -97,11 +133,10 @@ def main(argv: list[str]) -> int:
     started = time.perf_counter()
     if args.controller == "oracle":
         report["results"]["oracle"] = evaluate_controller(oracle_for(dynamics, task, args.beam), dynamics, task, starts).as_dict()
-    elif args.controller in CONTROLLERS:
+    elif tuned:
         controller, tuning = tuned_classical(args.controller, task, args.params)
         report["results"][args.controller] = {**evaluate_controller(controller, dynamics, task, starts).as_dict(), **tuning}
     elif args.controller == "authors_nets":
-        networks = authors_networks(args.data)
         for name, result in zip(networks, evaluate(list(networks.values()), dynamics, task, starts)):
             report["results"][name] = result.as_dict()
     else:

@@ -4,14 +4,25 @@
 ``paper`` preset); ``NFQSettings.faithful()`` the authors' fitting schedule on top of it;
 ``NFQSettings.tuned()`` the preset that learns a controller that works (README: "A controller
 that works"). A preset is only values of these fields: there is one NFQ.
+
+Every field's value is checked against its annotation by msgspec (strict: no bool for a number,
+no float for a whole number, a sequence where a tuple is due, bounds from ``Meta``) before the
+checks that relate fields; lists become tuples, whole numbers floats where a float is due, numpy
+scalars Python ones. A wrong value fails here, with the field named, not later inside torch.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import functools
+import math
+import typing
+from dataclasses import dataclass, fields
+from typing import Annotated, Any
 
+import msgspec
 import numpy as np
 import torch
+from msgspec import Meta
 
 from learner.network import layer_sizes
 from learner.schedules import EXPLORATIONS, STARTS
@@ -51,7 +62,7 @@ class NFQSettings:
     """Q network size: 39, 61, 91, 121 or 171 parameters (4-4-3-1 ... 4-10-10-1)."""
     hint_percent: float = 2.0
     """Hint-to-goal rows, as a percentage of the transitions collected so far."""
-    hint_voltage: float = 0.2
+    hint_voltage: Annotated[float, Meta(ge=0, le=1)] = 0.2
     """Hint states draw their voltage uniformly in [-hint_voltage, hint_voltage]."""
     exploration: str = "linear"
     """Exploration schedule: none, constant_2, constant_10, linear or exponential."""
@@ -59,23 +70,23 @@ class NFQSettings:
     """Exploring steps come in runs of 1..explore_run repeats of one random action (1: plain epsilon-greedy)."""
     reset_every: int = 50
     """Re-initialise network and optimiser every this many episodes (0: never)."""
-    reset_until: float = 1.0
+    reset_until: Annotated[float, Meta(ge=0, le=1)] = 1.0
     """No resets after this fraction of the run (1: reset all along, as the paper)."""
     starts: str = "curriculum_exponential"
     """Start positions: gaussian_0.15, gaussian_0.3, uniform, curriculum_linear, curriculum_exponential."""
-    curriculum_full_at: float = 2 / 3
+    curriculum_full_at: Annotated[float, Meta(gt=0, le=1)] = 2 / 3
     """Fraction of the run after which a curriculum reaches the full start range."""
-    curriculum_rate: float = 1.0
+    curriculum_rate: Annotated[float, Meta(gt=0)] = 1.0
     """Growth of the exponential curriculum's range per episode, in e-folds (the authors: 1)."""
     gamma: float = 1.0
     """Discount factor (the authors' code: 1, a minimum-time task with a terminal failure)."""
     max_epochs: int = 150
     """Rprop epochs per NFQ iteration at most (the authors: exactly 150)."""
-    tolerance: float = 1e-4
+    tolerance: Annotated[float, Meta(ge=0)] = 1e-4
     """Stop Rprop when the loss fell by less than this fraction over ``window`` epochs; 0 = fixed epochs."""
-    window: int = 10
+    window: Annotated[int, Meta(ge=1)] = 10
     """Epochs over which convergence is judged."""
-    min_epochs: int = 20
+    min_epochs: Annotated[int, Meta(ge=0)] = 20
     """Epochs always run in an iteration before convergence may stop it."""
     reset_epochs: int = 300
     """Rprop epochs at most in the iteration right after a network reset (a fit from scratch)."""
@@ -100,10 +111,20 @@ class NFQSettings:
     ``pending`` is the command already sent: with the actuation delay, the state without it is not Markov."""
     hidden: tuple[int, ...] = ()
     """Hidden layer widths (at most 16 each); empty: those of ``parameters``' paper shape."""
-    seed: int = 0
+    seed: Annotated[int, Meta(ge=0)] = 0
     """Seeds network initialisation, start positions, exploration and hint rows."""
 
     def __post_init__(self) -> None:
+        for name, annotation in _field_types().items():
+            value = _plain(getattr(self, name))
+            try:
+                checked = msgspec.convert(value, annotation, strict=True)
+            except msgspec.ValidationError as error:
+                raise ValueError(_type_message(name, value, error)) from None
+            for number in (checked if isinstance(checked, tuple) else (checked,)):
+                if isinstance(number, float) and not math.isfinite(number):
+                    raise ValueError(f"NFQSettings.{name} = {value!r}: expected finite numbers")
+            object.__setattr__(self, name, checked)  # frozen: the checked (normalised) value replaces the given one
         layer_sizes(self.parameters)
         feature_columns(self.features)
         if len(self.input_scale) != len(self.features):
@@ -167,6 +188,31 @@ class NFQSettings:
         return replace_fields(self, changes, "NFQ setting")
 
 
+
+
+@functools.cache
+def _field_types() -> dict[str, Any]:
+    """Each NFQSettings field's annotation, resolved (``Annotated`` bounds kept) for msgspec."""
+    hints = typing.get_type_hints(NFQSettings, include_extras=True)
+    return {f.name: hints[f.name] for f in fields(NFQSettings)}
+
+
+def _plain(value: Any) -> Any:
+    """numpy scalars and arrays as Python numbers and tuples (accepted as ever), anything else as is."""
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return tuple(value.tolist())
+    if isinstance(value, (list, tuple)):
+        return tuple(_plain(item) for item in value)
+    return value
+
+
+def _type_message(name: str, value: Any, error: msgspec.ValidationError) -> str:
+    """msgspec's 'Expected `int`, got `float` - at `$[1]`' as 'NFQSettings.name[1] = value: expected ...'."""
+    text, _, at = str(error).partition(" - at `$")
+    text = text.replace("`array`", "a tuple")
+    return f"NFQSettings.{name}{at.rstrip('`')} = {value!r}: {text[:1].lower()}{text[1:]}"
 
 
 PRESETS = ("paper", "tuned")

@@ -129,22 +129,31 @@ def report(results: dict[str, dict], sweeps: list[str], best: bool, base: NFQSet
 
 
 def main(argv: list[str] | None = None) -> int:
-    from protocol.golfcart import DEFAULT_DATA_DIR
+    from protocol.cli_input import InputError, Parser, output_dir, whole
+    from protocol.golfcart import DEFAULT_DATA_DIR, DataError, load_transitions, session_files
 
-    parser = argparse.ArgumentParser(prog="dcmotor reproduce", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = Parser(prog="dcmotor reproduce", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sweeps", nargs="*", default=list(SWEEPS), choices=list(SWEEPS), help="which sweeps")
     parser.add_argument("--no-best", action="store_true", help="skip the 300-episode best-settings run")
-    parser.add_argument("--seeds", type=int, default=5, help="seeds per configuration (default 5)")
-    parser.add_argument("--episodes", type=int, default=None, help="override episodes (for a quick look)")
-    parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="parallel processes")
+    parser.add_argument("--seeds", type=whole(1), default=5, help="seeds per configuration (default 5)")
+    parser.add_argument("--episodes", type=whole(1), default=None, help="override episodes (for a quick look)")
+    parser.add_argument("--workers", type=whole(1), default=min(2, os.cpu_count() or 1), help="parallel processes")
     parser.add_argument("--data", nargs="+", default=[str(DEFAULT_DATA_DIR)], help="golf-cart sessions for the 1-NN simulator")
-    parser.add_argument("--out", default="runs/reproduce")
+    parser.add_argument("--out", default="runs/reproduce", help="folder for reproduce.json and the figures (checked first)")
     args = parser.parse_args(argv)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    if not args.sweeps and args.no_best:
+        parser.error("nothing to run: --sweeps is empty and --no-best skips the best-settings run")
+    try:
+        data = [str(path) for path in session_files(args.data)]
+        load_transitions(data)  # refused here, by name, rather than in every worker
+    except DataError as error:
+        parser.error(f"--data: {error}")
+    try:
+        out = output_dir(args.out)
+    except InputError as error:
+        parser.error(str(error))
     base = NFQSettings()
-    jobs = build_jobs(list(range(args.seeds)), args.data, args.sweeps, not args.no_best, args.episodes, base)
+    jobs = build_jobs(list(range(args.seeds)), data, args.sweeps, not args.no_best, args.episodes, base)
     print(f"{len(jobs)} configurations x {args.seeds} seeds on {args.workers} worker(s)")
     started = time.perf_counter()
     results = {}

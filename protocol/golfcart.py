@@ -104,6 +104,9 @@ def load_session(path: str | os.PathLike) -> dict[str, np.ndarray]:
     path = Path(path)
     if not path.exists():
         raise DataError(f"{path}: no such golf-cart session file")
+    if path.is_dir():
+        raise DataError(f"{path}: is a directory, not a golf-cart session file")
+    _check_is_npz(path)
     try:
         archive = np.load(path, allow_pickle=False)
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as error:
@@ -116,8 +119,12 @@ def load_session(path: str | os.PathLike) -> dict[str, np.ndarray]:
         for name, kind in TRANSITION_FIELDS.items():
             try:
                 value = archive[name]
-            except ValueError as error:  # an object array needs pickle: refuse it
-                raise DataError(f"{path}: field '{name}' cannot be read without pickle ({error})") from error
+            except ValueError as error:
+                if "pickle" in str(error):  # an object array needs pickle: refuse it
+                    raise DataError(f"{path}: field '{name}' holds Python objects, which are never unpickled") from error
+                raise DataError(f"{path}: field '{name}' is not a readable .npy array ({error})") from error
+            except (OSError, zipfile.BadZipFile, EOFError) as error:
+                raise DataError(f"{path}: field '{name}' cannot be read: the archive is damaged ({error})") from error
             if value.ndim != 1:
                 raise DataError(f"{path}: field '{name}' must be one-dimensional, has shape {value.shape}")
             if value.dtype.kind not in _ACCEPTED_KINDS[kind]:
@@ -136,6 +143,24 @@ def load_session(path: str | os.PathLike) -> dict[str, np.ndarray]:
         raise DataError(f"{path}: field 'action' must be 0 or 1, row {int(np.argmax(bad_action))} "
                         f"holds {arrays['action'][bad_action][0]}")
     return arrays
+
+
+def _check_is_npz(path: Path) -> None:
+    """Refuse, by what it is, a file that is not a zip of .npy arrays; numpy would report a text
+    file as "pickled data" and hand back a lone .npy array as if it were an archive."""
+    try:
+        with path.open("rb") as handle:
+            head = handle.read(8)
+        is_zip = zipfile.is_zipfile(path)
+    except OSError as error:
+        raise DataError(f"{path}: cannot be read ({error.strerror or error})") from error
+    if is_zip:
+        return
+    if not head:
+        raise DataError(f"{path}: is empty, not an .npz archive")
+    if head.startswith(b"\x93NUMPY"):
+        raise DataError(f"{path}: is a single .npy array, not an .npz archive of a session's arrays")
+    raise DataError(f"{path}: not an .npz archive (a zip of .npy arrays); it begins {head!r}")
 
 
 _ACCEPTED_KINDS = {"i": "iu", "f": "f", "b": "b"}

@@ -220,6 +220,33 @@ def test_unplug_closes_the_port(device) -> None:
         client.read(1) or client.read(1)
 
 
+def test_unplug_fires_while_the_device_waits_silently_for_a_pc(params_file: str) -> None:
+    # No PC: the first status times out and the firmware waits, sending nothing, for a byte that never comes.
+    cart = VirtualCart(params_path=params_file, seed=8, faults=FaultPlan(unplug_at_s=0.3))
+    try:
+        cart.start()
+        assert cart.wait(2.0), "the unplug must end the silent wait"
+    finally:
+        cart.stop()
+    records = cart.records
+    start, timeout = records[0]["t_ns"], of_kind(records, "timeout")
+    unplug = [f for f in of_kind(records, "fault") if f["kind"] == "unplug"]
+    assert cart.end_reason == "unplugged" and records[-1]["reason"] == "unplugged"
+    assert len(timeout) == 1 and len(of_kind(records, "status")) == 1, "one status, then silence"
+    assert len(unplug) == 1 and unplug[0]["waiting"] is True and unplug[0]["loop"] == 0
+    assert 0.3 <= (unplug[0]["t_ns"] - start) / 1e9 < 0.4, "at its time, not at a loop top that never comes"
+
+
+def test_cli_unplug_ends_the_process_with_no_pc(params_file: str) -> None:
+    process = run_cli("--params", params_file, "--unplug-at", "0.5")
+    try:
+        out, err = process.communicate(timeout=20)
+    finally:
+        process.kill()
+    assert process.returncode == 0, err
+    assert out.startswith("/dev/pts/") and "ended (unplugged)" in err
+
+
 def test_duration_ends_the_loop_and_the_record_file_is_json_lines(params_file: str, tmp_path: Path) -> None:
     record = tmp_path / "device.jsonl"
     cart = VirtualCart(params_path=params_file, seed=9, duration_s=0.3, record_path=record, keep_records=False)
@@ -270,14 +297,23 @@ def test_cli_prints_the_port_first_and_serves_it(params_file: str, tmp_path: Pat
     (["--effects-off", "no_such_effect"], "no_such_effect"),
     (["--params", "/nonexistent/plant.json"], "/nonexistent/plant.json"),
     (["--duration", "0"], "--duration"),
+    (["--seed", "-1"], "--seed"),
+    (["--stall-ms", "nan", "--stall-at", "1"], "--stall-ms"),
+    (["--realtime", "100"], "--realtime"),
+    (["--record", "/proc/nope/cart.jsonl"], "--record /proc/nope/cart.jsonl"),
+    (["--params", "{binary}"], "not UTF-8"),
 ])
-def test_cli_rejects_bad_options_naming_them(params_file: str, args: list[str], names: str) -> None:
+def test_cli_rejects_bad_options_naming_them(params_file: str, args: list[str], names: str, tmp_path: Path) -> None:
+    binary = tmp_path / "plant.json"
+    binary.write_bytes(bytes(range(256)))
+    args = [str(binary) if a == "{binary}" else a for a in args]
     process = run_cli(*args, *([] if "--params" in args else ["--params", params_file]))
     try:
         out, err = process.communicate(timeout=20)
     finally:
         process.kill()
     assert process.returncode == 2 and names in err and out == ""
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
 
 
 def test_serves_the_package_default_plant(device) -> None:

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from protocol.cli_input import InputError, Parser, number, output_file, whole
 from protocol.golfcart import DataError, Transitions, load_transitions
 from simulator.plant.effects import EFFECTS, ParamsError, PlantParams
 from simulator.plant.fidelity import DEFAULT_OBSERVER_GAIN, Episodes, build_episodes
@@ -173,18 +174,19 @@ def _split(episodes: Episodes, mask: np.ndarray) -> Episodes:
 
 
 def _parse(argv: list[str]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="dcmotor identify", description=__doc__.split("\n")[0])
+    parser = Parser(prog="dcmotor identify", description=__doc__.split("\n")[0])
     parser.add_argument("files", nargs="+", help="golf-cart session .npz files or directories of them")
-    parser.add_argument("--out", default="params.json", help="parameter file to write (default params.json)")
+    parser.add_argument("--out", default="params.json",
+                        help="parameter file to write (default params.json; its folder is checked before the fit)")
     parser.add_argument("--effects", default=",".join(CANDIDATES),
                         help=f"comma-separated candidate effects to try, in order (default {','.join(CANDIDATES)})")
     parser.add_argument("--latencies", default="0,1,2", help="whole-step latencies to try (default 0,1,2)")
-    parser.add_argument("--min-gain", type=float, default=0.01,
+    parser.add_argument("--min-gain", type=number(0.0), default=0.01,
                         help="relative validation loss without an effect for it to be kept (default 0.01)")
-    parser.add_argument("--max-evaluations", type=int, default=40,
+    parser.add_argument("--max-evaluations", type=whole(1), default=40,
                         help="least-squares evaluations per fit, not counting the finite-difference Jacobian "
                              "(default 40)")
-    parser.add_argument("--starts", type=int, default=2000, help="recorded starts per objective (default 2000)")
+    parser.add_argument("--starts", type=whole(50), default=2000, help="recorded starts per objective (default 2000, at least 50)")
     args = parser.parse_args(argv)
     names = [name.strip() for name in args.effects.split(",") if name.strip()]
     fittable = set(EFFECTS) - {"latency", "quantization", "sensor_noise"}
@@ -199,8 +201,6 @@ def _parse(argv: list[str]) -> argparse.Namespace:
         parser.error(f"--latencies: expected comma-separated whole numbers, got {args.latencies!r}")
     if not args.latencies or min(args.latencies) < 0 or max(args.latencies) > 3:
         parser.error("--latencies: give one or more whole numbers in 0..3")
-    if args.max_evaluations < 1 or args.starts < 50:
-        parser.error("--max-evaluations must be >= 1 and --starts >= 50")
     return args
 
 
@@ -208,7 +208,12 @@ def main(argv: list[str] | None = None) -> int:
     args = _parse(list(sys.argv[1:] if argv is None else argv))
     try:
         transitions = load_transitions(args.files)
-    except DataError as error:
+        episodes = len(transitions.episode_starts())
+        if episodes < 4:
+            raise InputError(f"{', '.join(transitions.sources)}: {episodes} episode(s); identification needs at least 4 "
+                             f"(some to fit on, some to validate on)")
+        output_file(args.out)  # before the fit: minutes of work must not end in a folder that cannot be written
+    except (DataError, InputError) as error:
         print(f"dcmotor identify: {error}", file=sys.stderr)
         return 2
     began = time.time()

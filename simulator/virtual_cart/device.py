@@ -36,6 +36,10 @@ class _Stopped(Exception):
     """The loop was asked to stop (stop(), duration reached) while waiting."""
 
 
+class _Unplugged(Exception):
+    """The unplug fault's time came while the device was waiting (for a byte, or for a loop top)."""
+
+
 class VirtualCart:
     """One virtual Arduino. ``start()`` runs it in a thread; ``run()`` in the calling thread.
 
@@ -89,6 +93,8 @@ class VirtualCart:
         self._stop = threading.Event()
         self._stop_lock = threading.Lock()
         self._thread: threading.Thread | None = None
+        self._unplug_ns: int | None = None
+        """When the unplug fault fires (perf_counter_ns), set when the loop starts."""
         self.port: str | None = None
         """The pty's slave path (open it with pyserial); set by open()."""
         self.end_reason: str | None = None
@@ -175,6 +181,10 @@ class VirtualCart:
             except (PermissionError, OSError) as error:
                 self._recorder.add("warning", text=f"real-time priority not permitted: {error}")
         self._start_ns = time.perf_counter_ns()
+        # A pulled cable does not wait for a loop top: the waits end at this instant too, the
+        # silent wait for a PC after a timeout included (which may otherwise last for ever).
+        self._unplug_ns = (None if self.faults.unplug_at_s is None
+                           else self._start_ns + int(self.faults.unplug_at_s * 1e9))
         self._recorder.add("start", self._start_ns, port=self.port, seed=self.seed, params=self.params_path,
                            effects_off=self.effects_off, faults=vars(self.faults),
                            clock="perf_counter_ns (CLOCK_MONOTONIC)")
@@ -193,21 +203,34 @@ class VirtualCart:
         return self.end_reason
 
     def _loop(self) -> str:
+        self._loop_index = 0
+        try:
+            return self._loop_body()
+        except _Unplugged:
+            self._injector.unplugged = True
+            return self._unplug(self._loop_index, waiting=True)
+
+    def _unplug(self, loop: int, waiting: bool) -> str:
+        """The unplug fault: record it, close the port (the PC's reads fail as on a pulled cable)."""
+        self._recorder.add("fault", kind="unplug", loop=loop, waiting=waiting)
+        self._close_port()
+        return "unplugged"
+
+    def _loop_body(self) -> str:
         logic, plant = self.logic, self.plant
         top = self._start_ns
         plant_ns = top  # the real time the plant's state stands for
         counts = plant.encoder_counts()
         loop = 0
         while True:
+            self._loop_index = loop
             since_start_s = (top - self._start_ns) / 1e9
             if self._stop.is_set():
                 return "stopped"
             if self.duration_s is not None and since_start_s >= self.duration_s:
                 return "duration"
             if self._injector.unplug_due(since_start_s):
-                self._recorder.add("fault", kind="unplug", loop=loop)
-                self._close_port()
-                return "unplugged"
+                return self._unplug(loop, waiting=False)
             if self._injector.stall_due(since_start_s):
                 # Frozen: no I/O, but the motor driver keeps the PWM it was given.
                 resume = top + int(self.faults.stall_ms * MS)
@@ -274,7 +297,11 @@ class VirtualCart:
         return self._start_ns + ((t_ns - self._start_ns) // MS + 1) * MS
 
     def _sleep_until(self, deadline_ns: int) -> None:
-        """Sleep (waking early on stop) until just before the deadline, then spin to it."""
+        """Sleep (waking early on stop) until just before the deadline, then spin to it; an unplug
+        due before the deadline ends the sleep at its time."""
+        if self._unplug_ns is not None and self._unplug_ns < deadline_ns and not self._injector.unplugged:
+            self._sleep_until(self._unplug_ns)
+            raise _Unplugged()
         while True:
             remaining = deadline_ns - time.perf_counter_ns()
             if remaining <= self.spin_ns:
@@ -299,12 +326,12 @@ class VirtualCart:
     def _receive(self, deadline_ns: int | None) -> tuple[int, int] | None:
         """The next command byte and its arrival time, or None at the deadline.
 
-        With no deadline, waits until a byte comes, the duration ends or stop() is called."""
-        if self.duration_s is not None:
-            end_ns = self._start_ns + int(self.duration_s * 1e9)
-            limit = end_ns if deadline_ns is None else min(deadline_ns, end_ns)
-        else:
-            limit = deadline_ns
+        With no deadline, waits until a byte comes, the duration ends, the unplug fault's time
+        comes (``_Unplugged``) or stop() is called."""
+        end_ns = None if self.duration_s is None else self._start_ns + int(self.duration_s * 1e9)
+        unplug_ns = None if self._injector.unplugged else self._unplug_ns
+        ends = [t for t in (deadline_ns, end_ns, unplug_ns) if t is not None]
+        limit = min(ends) if ends else None
         while True:
             timeout = None if limit is None else max(limit - time.perf_counter_ns(), 0) / 1e9
             ready, _, _ = select.select([self._master, self._wake_read], [], [], timeout)
@@ -326,4 +353,6 @@ class VirtualCart:
             if limit is not None and now >= limit:
                 if deadline_ns is not None and deadline_ns <= limit:
                     return None
+                if unplug_ns is not None and unplug_ns <= limit:
+                    raise _Unplugged()
                 raise _Stopped("duration")

@@ -1,7 +1,8 @@
 """Faults the virtual cart can inject, so the driver's error paths run against a real pty.
 
 Byte faults (drop, corrupt) hit status bytes at random with a seeded generator, so a run is
-reproducible; timed faults (stall, unplug) fire at the first loop top at or after their time.
+reproducible; a stall fires at the first loop top at or after its time; an unplug at its time,
+whatever the device is doing (the device ends its waits then, the silent wait for a PC included).
 Every injected fault is returned as a record for the device's log.
 """
 
@@ -24,7 +25,7 @@ class FaultPlan:
     """The device freezes (no I/O) this long at ``stall_at_s``; the motor keeps its command."""
     stall_at_s: float | None = None
     unplug_at_s: float | None = None
-    """The device closes its end of the port (as a pulled USB cable)."""
+    """The device closes its end of the port (as a pulled USB cable), at this time even mid-wait."""
 
     def __post_init__(self) -> None:
         for name in ("drop_rate", "corrupt_rate"):

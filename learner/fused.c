@@ -303,6 +303,9 @@ static int choose(int layers, const int *widths, LossGrad *loss_grad, Forward *f
  * (lanes, parameters) with the given lane stride; x is (lanes, fan_in, rows) with the given lane
  * and feature strides (in floats) and unit row stride; target and row_weight are (lanes, rows).
  * Returns 0, or a negative code for an unsupported shape. */
+/* Rows per block on this build (it follows the CPU's vector width): tests straddle it. */
+int fused_block_rows(void) { return BLOCK; }
+
 int fused_loss_grad(int lanes, long rows, int layers, const int *widths,
                     const float *x, long x_lane_stride, long x_feature_stride,
                     const float *target, long target_lane_stride,

@@ -137,6 +137,8 @@ class Kernel:
         f = ctypes.c_float
         self._rprop.argtypes = [i, i, p, p, p, p, p, f, f, f, f]
         self._rprop.restype = None
+        self.block_rows = int(lib.fused_block_rows())
+        """Rows per block of this build (LANE x VECTORS in fused.c: the vector width follows the CPU)."""
         self._library = lib  # keeps the handle alive
 
     def loss_and_gradients(self, shape: Shape, flat: torch.Tensor, x: torch.Tensor, target: torch.Tensor,

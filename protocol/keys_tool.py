@@ -28,6 +28,7 @@ import secrets
 import sys
 from pathlib import Path
 
+from protocol.cli_input import output_dir
 from protocol.keys import check_actor, check_run
 
 VALID_DAYS = 825
@@ -216,8 +217,7 @@ def main(argv: list[str]) -> int:
             raise ValueError("--actors: an id is named twice")
         if out.exists() and any(out.glob("*.key")):
             raise ValueError(f"--out {out}: already holds keys; refusing to overwrite them")
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "zenoh").mkdir(exist_ok=True)
+        output_dir(out / "zenoh", "--out")  # the folder and its zenoh/ (proved writable)
     except (ValueError, OSError) as error:
         print(f"{prog}: {error}", file=sys.stderr)
         return 2

@@ -16,7 +16,6 @@ from tests.autograd_reference import autograd_reference
 
 torch.set_num_threads(1)
 SIZES = sorted(ARCHITECTURES)
-BLOCK = 64  # rows per block in fused.c: shapes below straddle it
 
 
 @pytest.fixture(autouse=True)
@@ -69,7 +68,7 @@ def assert_matches(loss, grad, expected_loss, expected_grad, rtol=2e-5):
 @pytest.mark.parametrize("parameters", SIZES)
 def test_loss_and_gradient_match_autograd(kernel, parameters):
     # lanes with padding, a row count off the block size, and one lane shorter than a block
-    layers, x, target, weight = problem(parameters, [3 * BLOCK + 17, 2 * BLOCK, 9], seed=parameters)
+    layers, x, target, weight = problem(parameters, [3 * kernel.block_rows + 17, 2 * kernel.block_rows, 9], seed=parameters)
     net = StackedMLP(layers)
     loss, grad = net.loss_and_gradients(x, target, weight)
     _, expected_loss, expected_grad = reference(layers, x, target, weight)
@@ -79,7 +78,7 @@ def test_loss_and_gradient_match_autograd(kernel, parameters):
 
 @pytest.mark.parametrize("sizes", [(4, 6, 1), (4, 3, 7, 5, 1), (3, 16, 2, 1)])
 def test_other_layer_sizes_take_the_generic_code(kernel, sizes):
-    layers, x, target, weight = problem(sizes, [BLOCK + 7, 20], seed=len(sizes))
+    layers, x, target, weight = problem(sizes, [kernel.block_rows + 7, 20], seed=len(sizes))
     x = x[:, :sizes[0]]
     net = StackedMLP(layers)
     loss, grad = net.loss_and_gradients(x, target, weight)
@@ -96,8 +95,9 @@ def test_sizes_beyond_the_kernel_stay_on_the_torch_path(kernel):
     assert_matches(*net.loss_and_gradients(x, target, weight), expected_loss, expected_grad, rtol=1e-4)
 
 
-@pytest.mark.parametrize("rows", [1, 5, BLOCK - 1, BLOCK, BLOCK + 1])
-def test_fewer_rows_than_a_block(kernel, rows):
+@pytest.mark.parametrize("blocks, extra", [(0, 1), (0, 5), (1, -1), (1, 0), (1, 1)])
+def test_fewer_rows_than_a_block(kernel, blocks, extra):
+    rows = blocks * kernel.block_rows + extra
     layers, x, target, weight = problem(91, [rows, max(rows - 3, 1)], seed=rows)
     loss, grad = StackedMLP(layers).loss_and_gradients(x, target, weight)
     _, expected_loss, expected_grad = reference(layers, x, target, weight)
@@ -114,7 +114,7 @@ def test_long_sums_keep_float64_accuracy(kernel):
 
 
 def test_padding_rows_are_ignored_whatever_they_hold(kernel):
-    layers, x, target, weight = problem(61, [100, 100], seed=4, width=3 * BLOCK + 5)
+    layers, x, target, weight = problem(61, [100, 100], seed=4, width=3 * kernel.block_rows + 5)
     junk_x, junk_target = x.clone(), target.clone()
     junk_x[:, :, 100:] = 1e3
     junk_target[:, 100:] = -7.0
@@ -137,7 +137,7 @@ def test_views_of_a_larger_buffer_give_the_same_answer(kernel):
 
 @pytest.mark.parametrize("parameters", SIZES)
 def test_forward_matches_float64(kernel, parameters):
-    layers, x, target, weight = problem(parameters, [2 * BLOCK + 3, 40], seed=parameters + 1)
+    layers, x, target, weight = problem(parameters, [2 * kernel.block_rows + 3, 40], seed=parameters + 1)
     x[0, :, :10] *= 200  # saturated sigmoids at both ends
     out = StackedMLP(layers).forward(x)
     expected, _, _ = reference(layers, x, target, weight)
@@ -146,7 +146,7 @@ def test_forward_matches_float64(kernel, parameters):
 
 
 def test_switching_the_kernel_off_uses_the_torch_path(kernel, monkeypatch):
-    layers, x, target, weight = problem(91, [BLOCK + 30, 50], seed=6)
+    layers, x, target, weight = problem(91, [kernel.block_rows + 30, 50], seed=6)
     net = StackedMLP(layers)
     fused_loss, fused_grad = net.loss_and_gradients(x, target, weight)
     fused_out = net.forward(x)
@@ -184,7 +184,7 @@ def test_rprop_step_is_bitwise_the_torch_one(kernel):
 
 
 def test_torch_path_block_switches_the_kernel_off_inside_only(kernel):
-    layers, x, target, weight = problem(171, [BLOCK * 2 + 9], seed=9)
+    layers, x, target, weight = problem(171, [kernel.block_rows * 2 + 9], seed=9)
     net = StackedMLP(layers)
     with fused.torch_path():
         assert fused.kernel() is None
@@ -255,3 +255,13 @@ def test_training_never_compiles_the_kernel(monkeypatch, tmp_path):
     assert fused.main() == 0  # the set-up step
     fused.reset()
     assert fused.kernel() is not None and len(list(tmp_path.glob("cache/*.so"))) == 1
+
+
+def test_the_block_follows_the_cpus_vector_width(kernel):
+    """-march=native picks the vector width: 16 floats with AVX-512, 8 with AVX, else 4; 4 vectors a block."""
+    try:
+        flags = set(next(line for line in open("/proc/cpuinfo") if line.startswith("flags")).split())
+    except (OSError, StopIteration):
+        pytest.skip("no /proc/cpuinfo flags on this system")
+    lane = 16 if "avx512f" in flags else 8 if "avx" in flags else 4
+    assert kernel.block_rows == 4 * lane

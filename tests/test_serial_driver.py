@@ -158,6 +158,10 @@ def test_dropped_bytes_are_resynchronised_or_named(virtual_cart, caplog: pytest.
     handshake = next(c["loop"] for c in of_kind(device.records, "command") if c["byte"] == ACKNOWLEDGE)
     late = [t for t in of_kind(device.records, "timeout") if t["loop"] > handshake]
     assert not late, "bad frames must still be answered in time"
+    dropped = {f["loop"] for f in of_kind(device.records, "fault") if f["kind"] == "drop" and f["loop"] > handshake}
+    # each frame that lost a byte was either skipped and counted (resynchronised) or raised, by name
+    assert dropped and driver.bad_frames + len(named) >= len(dropped)
+    assert all(type(e) is CartFrameError and str(e).startswith(str(device.port)) for e in named)
 
 
 def test_corrupted_bytes_are_caught_unless_they_look_like_motion(virtual_cart, caplog: pytest.LogCaptureFixture) -> None:
@@ -182,7 +186,11 @@ def test_corrupted_bytes_are_caught_unless_they_look_like_motion(virtual_cart, c
     # every larger flip, and every flip of the quadrature count, is caught.
     assert max(errors) <= 256
     assert all(r.quadrature_errors == 0 for r in readings)
-    assert sum(e > 0 for e in errors) <= sum(f["index"] in (0, 1) for f in of_kind(device.records, "fault"))
+    faults = of_kind(device.records, "fault")
+    assert sum(e > 0 for e in errors) <= sum(f["index"] in (0, 1) for f in faults)
+    # caught, and only what was corrupted: no clean frame is refused, and every error raised is a named one
+    assert driver.bad_frames + len(named) <= len({f["loop"] for f in faults})
+    assert all(str(e).startswith(str(device.port)) for e in named)
 
 
 def test_stalled_device_raises_timeout_then_the_link_gets_back_in_step(virtual_cart) -> None:

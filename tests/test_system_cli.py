@@ -41,6 +41,12 @@ def bad_config(tmp_path) -> Path:
     (("router", "--listen", "nonsense"), "router"),
     (("learner", "--zenoh-config", "deploy/zenoh/insecure/client.json5", "--connect", "tcp/127.0.0.1:9", "--state-dir", "{tmp}"),
      "Unable to connect to any of [Single(tcp/127.0.0.1:9)]"),
+    (("learner", "--signing-key", "/nonexistent.key"), "/nonexistent.key: no such snapshot-signing key file"),
+    (("learner", "--signing-key", "{bad}", "--state-dir", "{tmp}"), "not a PEM private key"),
+    (("sim-actor", "--verify-key", "{bad}", "--state-dir", "{tmp}"), "not a PEM public key"),
+    (("router", "--zenoh-config", "{bad}"), "not a valid Zenoh configuration"),
+    (("keys", "--run", "r", "--actors", "robot", "--out", "{tmp}"), "actor id 'robot'"),
+    (("keys", "--run", "r", "--actors", "cart-0", "--out", "/proc/nope"), "--out /proc/nope"),
     (("up", "--minutes", "0"), "--minutes must be > 0"),
     (("up", "--port", "/dev/nonexistent-cart"), "--port /dev/nonexistent-cart: no such serial device"),
 ])

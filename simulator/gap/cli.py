@@ -4,7 +4,8 @@
     dcmotor gap --selftest [--out DIR]
 
 Bad input (missing arrays, mixed formats, one episode only, a --sim naming no usable model, an
-unknown effect name) gets one line naming the file or option, and exit status 2.
+unknown effect name, an --out folder that cannot be written) gets one line naming the file or
+option, and exit status 2, before any fit runs.
 """
 
 from __future__ import annotations
@@ -15,34 +16,35 @@ import sys
 import time
 from pathlib import Path
 
+from protocol.cli_input import InputError, Parser, output_dir, whole
 from simulator.gap.data import GapError, load_real
 from simulator.gap.diagnose import DiagnosisSettings, check_effect_names, diagnose
 from simulator.gap.models import BASE_EFFECTS, FitSettings
 
 
 def parse(argv: list[str]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="dcmotor gap", description=__doc__.split("\n")[0])
+    parser = Parser(prog="dcmotor gap", description=__doc__.split("\n")[0])
     parser.add_argument("--real", nargs="+", help="golf-cart .npz recordings (or directories of them)")
     parser.add_argument("--sim", nargs="+", default=["physics"],
                         help="the simulator under test: knn:FILES (files after the first may follow as separate "
                              "words), physics (base effects identified on the fitting part) or physics:PARAMS")
     parser.add_argument("--base", default=",".join(BASE_EFFECTS),
                         help=f"comma-separated effects of --sim physics (default {','.join(BASE_EFFECTS)})")
-    parser.add_argument("--out", default="runs/gap", help="folder for report.json, report.md, figures, report.rrd")
-    parser.add_argument("--seed", type=int, default=0, help="seeds the fits' starts, bootstraps and the policy")
+    parser.add_argument("--out", default="runs/gap", help="folder for report.json, report.md, figures, report.rrd (checked before any fit)")
+    parser.add_argument("--seed", type=whole(0), default=0, help="seeds the fits' starts, bootstraps and the policy")
     parser.add_argument("--real-system", default=None, metavar="PARAMS",
                         help="a plant parameter file the policy is also run on, standing in for the real system "
                              "(e.g. the shipped identified plant when the simulator under test is 1-NN)")
     parser.add_argument("--no-policy", action="store_true", help="skip the policy gap (NFQ training)")
-    parser.add_argument("--policy-episodes", type=int, default=150, help="NFQ episodes for the policy gap")
-    parser.add_argument("--fit-starts", type=int, default=FitSettings.short_starts,
+    parser.add_argument("--policy-episodes", type=whole(1), default=150, help="NFQ episodes for the policy gap")
+    parser.add_argument("--fit-starts", type=whole(50), default=FitSettings.short_starts,
                         help=f"recorded starts each fit scores at 1-10 steps (half as many at 15-50; default "
                              f"{FitSettings.short_starts})")
-    parser.add_argument("--fit-evaluations", type=int, default=FitSettings.max_evaluations,
+    parser.add_argument("--fit-evaluations", type=whole(1), default=FitSettings.max_evaluations,
                         help=f"least-squares evaluations per fit (default {FitSettings.max_evaluations})")
     parser.add_argument("--selftest", action="store_true",
                         help="diagnose plants whose effect is withheld (tests/bench/gap_selftest.py runs the full one)")
-    parser.add_argument("--cases", type=int, default=None, help="--selftest: run only the first N cases")
+    parser.add_argument("--cases", type=whole(1), default=None, help="--selftest: run only the first N cases")
     return parser.parse_args(argv)
 
 
@@ -60,13 +62,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.selftest:
             from simulator.gap.selftest import SelftestSettings, run_selftest
+            output_dir(args.out)
             summary = run_selftest(SelftestSettings(seed=args.seed, max_cases=args.cases), out=Path(args.out))
             print(f"dcmotor gap --selftest: top-1 {summary['top1_accuracy']:.2f}, pairs {summary['pair_accuracy']}, "
                   f"median 50-step shrink {summary['median_shrink_rollout_50']:.2f} over {summary['cases']} cases; "
                   f"wrote {args.out}")
             return 0
-        if args.fit_starts < 50 or args.fit_evaluations < 1 or args.policy_episodes < 1:
-            raise GapError("--fit-starts must be >= 50, --fit-evaluations and --policy-episodes >= 1")
         if not args.real:
             raise GapError("--real: give the recordings to diagnose against (or --selftest)")
         base = check_effect_names([n.strip() for n in args.base.split(",") if n.strip()], "--base")
@@ -85,8 +86,9 @@ def main(argv: list[str] | None = None) -> int:
                 real_system = load_params(args.real_system)
             except ParamsError as error:
                 raise GapError(f"--real-system: {error}") from error
+        output_dir(args.out)  # the report is written after minutes of fitting: refuse a bad folder now
         diagnosis = diagnose(real, spec, list(args.real), settings, real_system=real_system)
-    except GapError as error:
+    except (GapError, InputError) as error:
         print(f"dcmotor gap: {error}", file=sys.stderr)
         return 2
     from simulator.gap.report import write

@@ -10,6 +10,7 @@ from typing import Protocol, Sequence
 
 import numpy as np
 
+from protocol.cli_input import read_json
 from protocol.policy import DEFAULT_FEATURES, GreedyPolicy, Weights, feature_columns
 from learner.rollout import Episodes, run_episodes
 from protocol.task import TaskSettings
@@ -190,18 +191,7 @@ class SavedPolicy:
 def read_policy(path: str | os.PathLike) -> SavedPolicy:
     """Read a policy written by save_policy; errors (PolicyError) name the file and what is wrong."""
     path = Path(path)
-    try:
-        document = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError as error:
-        raise PolicyError(f"{path}: no such policy file") from error
-    except IsADirectoryError as error:
-        raise PolicyError(f"{path}: is a directory, not a policy file") from error
-    except OSError as error:
-        raise PolicyError(f"{path}: cannot read policy file ({error.strerror or error})") from error
-    except UnicodeDecodeError as error:
-        raise PolicyError(f"{path}: not a JSON policy file (not UTF-8 text: byte {error.start})") from error
-    except (json.JSONDecodeError, RecursionError) as error:
-        raise PolicyError(f"{path}: not a JSON policy file ({error})") from error
+    document = read_json(path, "policy file", PolicyError)
     if not isinstance(document, dict) or document.get("format") != POLICY_FORMAT:
         raise PolicyError(f"{path}: not a {POLICY_FORMAT} file (field 'format')")
     if document.get("version") != POLICY_VERSION:

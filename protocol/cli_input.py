@@ -8,11 +8,13 @@ imported: a refusal costs no torch import.
 - ``Parser``: an ``argparse.ArgumentParser`` whose errors are one line (no usage block) and exit 2.
 - ``whole``, ``number``: argparse ``type=`` functions that refuse out-of-range values by name.
 - ``input_file``, ``output_dir``, ``output_file``: a file to read, a folder or file to write, checked.
+- ``read_json``: a JSON file's document, or an error naming the file and what it should have been.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import sys
@@ -140,3 +142,22 @@ def _folder_problem(path: Path) -> str | None:
     except OSError as error:
         return f"cannot create or write this folder ({error.strerror or error})"
     return None
+
+
+def read_json(path: Path, what: str, error: type[Exception] = InputError):
+    """The JSON document in ``path``; else ``error`` naming the file and ``what`` it should be
+    (e.g. "policy file"): missing, a folder, unreadable, not UTF-8 text or not JSON."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise error(f"{path}: no such {what}") from None
+    except IsADirectoryError:
+        raise error(f"{path}: is a directory, not a {what}") from None
+    except OSError as problem:
+        raise error(f"{path}: cannot read {what} ({problem.strerror or problem})") from None
+    except UnicodeDecodeError as problem:
+        raise error(f"{path}: not a JSON {what} (not UTF-8 text: byte {problem.start})") from None
+    try:
+        return json.loads(text)
+    except (json.JSONDecodeError, RecursionError) as problem:
+        raise error(f"{path}: not a JSON {what} ({problem})") from None

@@ -25,6 +25,22 @@ from protocol.keys import RunKeys
 from protocol.recordlog import RecordLog
 
 
+def veth_namespace(namespace: str, host_if: str, guest_if: str, host_ip: str, guest_ip: str, prefix: int = 24) -> None:
+    """A network namespace joined to this one by a veth pair (root only; ``ip netns del`` undoes it,
+    the pair with it). Raises CalledProcessError or OSError where it cannot be made."""
+    def ip(*args: str) -> None:
+        subprocess.run(["ip", *args], check=True, capture_output=True, text=True, timeout=10)
+
+    ip("netns", "add", namespace)
+    ip("link", "add", host_if, "type", "veth", "peer", "name", guest_if)
+    ip("link", "set", guest_if, "netns", namespace)
+    ip("addr", "add", f"{host_ip}/{prefix}", "dev", host_if)
+    ip("link", "set", host_if, "up")
+    ip("-n", namespace, "addr", "add", f"{guest_ip}/{prefix}", "dev", guest_if)
+    ip("-n", namespace, "link", "set", guest_if, "up")
+    ip("-n", namespace, "link", "set", "lo", "up")
+
+
 def free_endpoint() -> str:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -131,6 +147,17 @@ class Watcher:
 
     def get(self, role: str, name: str, default: float = 0.0) -> float:
         return self.status.get(role, {}).get(name, default)
+
+    def wait_all_stored(self, actors: list[str], timeout_s: float) -> bool:
+        """Wait until the learner holds every row each actor says it sent; False (and why, on
+        stderr) if that does not happen within ``timeout_s``: for benchmarks, which report it."""
+        try:
+            self.wait(lambda w: all(w.get("learner", f"upto/{a}") == w.get(a, "next_seq") > 0 for a in actors),
+                      timeout_s, "every actor's transitions stored")
+            return True
+        except AssertionError as error:
+            print(error, file=sys.stderr)
+            return False
 
     def close(self) -> None:
         self.session.close()

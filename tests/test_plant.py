@@ -401,9 +401,9 @@ def test_bad_parameter_files_name_file_and_key(tmp_path, mutate, expected):
 def test_malformed_and_missing_files(tmp_path):
     path = tmp_path / "broken.json"
     path.write_text("{not json")
-    with pytest.raises(ParamsError, match="not valid JSON"):
+    with pytest.raises(ParamsError, match="not a JSON plant parameter file"):
         load_params(path)
-    with pytest.raises(ParamsError, match="cannot read"):
+    with pytest.raises(ParamsError, match="no such plant parameter file"):
         load_params(tmp_path / "absent.json")
 
 

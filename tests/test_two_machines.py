@@ -16,13 +16,9 @@ import uuid
 import numpy as np
 import pytest
 
-from tests.system import Processes, Watcher, stored_sequences
+from tests.system import Processes, Watcher, stored_sequences, veth_namespace
 
 pytestmark = pytest.mark.slow
-
-
-def _ip(*args: str) -> None:
-    subprocess.run(["ip", *args], check=True, capture_output=True, text=True, timeout=10)
 
 
 @pytest.fixture
@@ -34,16 +30,9 @@ def namespaces():
     made: list[str] = []
     try:
         for index, role in ((1, "a"), (2, "l")):
-            ns, host, guest = f"dcm{role}{tag}", f"vh{role}{tag}", f"vg{role}{tag}"
-            _ip("netns", "add", ns)
-            made.append(ns)
-            _ip("link", "add", host, "type", "veth", "peer", "name", guest)
-            _ip("link", "set", guest, "netns", ns)
-            _ip("addr", "add", f"10.231.{index}.1/24", "dev", host)
-            _ip("link", "set", host, "up")
-            _ip("-n", ns, "addr", "add", f"10.231.{index}.2/24", "dev", guest)
-            _ip("-n", ns, "link", "set", guest, "up")
-            _ip("-n", ns, "link", "set", "lo", "up")
+            ns = f"dcm{role}{tag}"
+            made.append(ns)  # deleted below even if only half made
+            veth_namespace(ns, f"vh{role}{tag}", f"vg{role}{tag}", f"10.231.{index}.1", f"10.231.{index}.2")
     except (subprocess.CalledProcessError, OSError) as error:
         for ns in made:
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)

@@ -29,6 +29,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
+from protocol.cli_input import read_json
+
 FORMAT = "dcmotor-plant/2"
 OLD_FORMAT = "dcmotor-plant/1"
 DEFAULT_PARAMS_FILE = Path(__file__).resolve().parent / "golfcart_params.json"
@@ -197,20 +199,7 @@ def default_effects() -> dict[str, dict[str, Any]]:
 def load_params(path: str | os.PathLike | None = None) -> PlantParams:
     """Read a parameter file; ``None`` reads the package default identified from the real sessions."""
     path = Path(DEFAULT_PARAMS_FILE if path is None else path)
-    if path.is_dir():
-        raise ParamsError(f"{path}: is a directory, not a plant parameter file")
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError as error:
-        raise ParamsError(f"{path}: no such plant parameter file") from error
-    except OSError as error:
-        raise ParamsError(f"{path}: cannot read plant parameter file ({error.strerror or error})") from error
-    except UnicodeDecodeError as error:
-        raise ParamsError(f"{path}: not a plant parameter file: not UTF-8 text, so not JSON (byte {error.start})") from error
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as error:
-        raise ParamsError(f"{path}: not valid JSON ({error})") from error
+    data = read_json(path, "plant parameter file", ParamsError)
     if isinstance(data, dict) and data.get("format") == OLD_FORMAT:
         data = upgrade_v1(data)
     _validate(data, str(path))

@@ -17,7 +17,10 @@ and unplugs it for 3 s. At the end the actors are stopped and drained, and:
 - ``crashes``: processes that ended without being killed by the schedule;
 - ``motor_zero_after_device_faults``: after each device fault, the device's next command is 0;
 - ``learning_after_faults``: after each fault the learner published a snapshot newer than any before it;
-- ``hostile_messages`` sent, ``hostile_rejected`` refused (counted by the receivers).
+- ``hostile_messages`` sent, ``hostile_rejected`` refused (counted by the receivers, summed over
+  their restarts: a message on the snapshot key reaches every actor; one on a key nobody
+  subscribes to, or that a latest-wins receiver overwrote unread, is counted by none);
+  ``hostile_acted_on``: hostile snapshots an actor used plus rows stored beyond those sent (0).
 
 Needs root (the network namespace); the last line is one JSON object.
 """
@@ -40,7 +43,7 @@ import numpy as np  # noqa: E402
 from protocol import wire  # noqa: E402
 from protocol.keys import RunKeys  # noqa: E402
 from simulator.virtual_cart import read_records  # noqa: E402
-from tests.system import Processes, Watcher, free_endpoint, stored_sequences  # noqa: E402
+from tests.system import Processes, Watcher, free_endpoint, stored_sequences, veth_namespace  # noqa: E402
 from tests.test_wire import snapshot, transitions  # noqa: E402
 
 NS, HOST_IF, NS_IF, HOST_IP, NS_IP = "dcmchaos", "vhchaos", "vgchaos", "10.233.1.1", "10.233.1.2"
@@ -52,14 +55,7 @@ def ip(*args: str) -> None:
 
 def make_namespace() -> None:
     subprocess.run(["ip", "netns", "del", NS], capture_output=True)
-    ip("netns", "add", NS)
-    ip("link", "add", HOST_IF, "type", "veth", "peer", "name", NS_IF)
-    ip("link", "set", NS_IF, "netns", NS)
-    ip("addr", "add", f"{HOST_IP}/24", "dev", HOST_IF)
-    ip("link", "set", HOST_IF, "up")
-    ip("-n", NS, "addr", "add", f"{NS_IP}/24", "dev", NS_IF)
-    ip("-n", NS, "link", "set", NS_IF, "up")
-    ip("-n", NS, "link", "set", "lo", "up")
+    veth_namespace(NS, HOST_IF, NS_IF, HOST_IP, NS_IP)
 
 
 def hostile_payloads(run: str, rng: np.random.Generator, old_signed: bytes, huge: bool) -> list[bytes]:
@@ -85,20 +81,25 @@ def hostile_payloads(run: str, rng: np.random.Generator, old_signed: bytes, huge
 
 def device_figures(paths: list[Path]) -> dict:
     """Timeouts outside the injected faults (the device's records say when it stalled or was
-    unplugged), and whether the motor got 0 after each such device fault."""
+    unplugged), and whether the motor got 0 after each such device fault: the next command the
+    device took, or after an unplug the first the re-plugged device took."""
     late, zero_after, faults = 0, 0, 0
+    devices = []
     for path in paths:
         records = read_records(path)
         try:
             start = next(i for i, r in enumerate(records) if r["event"] == "command" and r["byte"] == 0x80)
-            end = max(i for i, r in enumerate(records) if r["event"] == "command" and not r["discarded"])
-        except (StopIteration, ValueError):
+        except StopIteration:
             continue
-        window = records[start + 1:end + 1]
+        devices.append(records[start + 1:])
+    for index, window in enumerate(devices):
         fault_times = [r["t_ns"] / 1e9 for r in window if r["event"] == "fault" and r.get("kind") in ("stall", "unplug")]
-        for when in fault_times:  # the first command the device takes after the fault
+        for when in fault_times:
             faults += 1
-            after = next((r for r in window if r["event"] == "command" and r["t_ns"] / 1e9 > when and not r["discarded"]), None)
+            after = next((r for r in window if r["event"] == "command" and r["t_ns"] / 1e9 > when and not r["discarded"]),
+                         None)
+            if after is None and index + 1 < len(devices):  # unplugged: the next device's first command
+                after = next((r for r in devices[index + 1] if r["event"] == "command" and not r["discarded"]), None)
             zero_after += after is not None and after["byte"] in (0x00, 0x80)
         for r in window:
             if r["event"] != "timeout":
@@ -253,10 +254,13 @@ def main() -> int:
                     start_cart(1, None, None)
             if time.monotonic() >= next_hostile:
                 huge_key = hostile_keys[hostile_round % len(hostile_keys)]
-                for key in hostile_keys:
-                    for payload in hostile_payloads(run, rng, old_signed, huge=key == huge_key):
-                        watcher.session.put(key, payload)
-                        hostile_sent += 1
+                rounds = {key: hostile_payloads(run, rng, old_signed, huge=key == huge_key) for key in hostile_keys}
+                for kind in range(max(len(p) for p in rounds.values())):
+                    for key, payloads in rounds.items():
+                        if kind < len(payloads):
+                            watcher.session.put(key, payloads[kind])
+                            hostile_sent += 1
+                    time.sleep(0.03)  # receivers keep the latest message per key: give them time to see each
                 hostile_round += 1
                 next_hostile = time.monotonic() + 10
             for name, process in list(processes.running.items()):
@@ -273,16 +277,11 @@ def main() -> int:
         names = {actor: "actor" if actor == "cart-0" else actor for actor in actors}
         for actor in actors:                      # stop acting; each courier stays until what it sent is stored
             processes.running[names[actor]].send_signal(15)
-        drained = True
-        try:
-            watcher.wait(lambda w: all(w.get("learner", f"upto/{a}") == w.get(a, "next_seq") > 0 for a in actors), 200,
-                         "every actor's transitions stored")
-        except AssertionError as error:
-            drained = False
-            print(error, file=sys.stderr)
+        drained = watcher.wait_all_stored(actors, 200)
         sent = {a: int(watcher.get(a, "next_seq")) for a in actors}
         for actor in actors:
             processes.stop(names[actor], timeout_s=200)
+        hostile_in_use = sum(v == 2**62 for seen in watcher.in_use.values() for v in seen)  # a hostile snapshot acted on
         regressions = 0
         for actor, seen in watcher.in_use.items():
             regressions += sum(1 for a, b in zip(seen, seen[1:]) if b < a and b != 0)  # 0: a restarted actor, not yet given one
@@ -309,6 +308,7 @@ def main() -> int:
         "crashes": len(crashes), "crashed": crashes, "snapshot_version_regressions": regressions,
         "learning_after_faults": {f"{kind}@{i}": grew for i, (kind, grew) in enumerate(learning)},
         "hostile_messages": hostile_sent, "hostile_rejected": int(sum(refused.values())),
+        "hostile_acted_on": int(hostile_in_use) + max(int(sum(len(np.unique(s)) for s in stored.values())) - sum(sent.values()), 0),
         "hostile_rejected_by": refused, "forged_snapshots_refused": int(forged),
         "minutes": args.minutes, "sims": args.sims, "sent_by_actor": sent,
     }

@@ -73,13 +73,7 @@ def main() -> int:
         everyone = actors + ["sim-rt-0"]
         for actor in everyone:
             processes.stop(actor)
-        drained = True
-        try:
-            watcher.wait(lambda w: all(w.get("learner", f"upto/{a}") == w.get(a, "next_seq") > 0 for a in everyone), 120,
-                         "every actor's transitions stored")
-        except AssertionError as error:
-            drained = False
-            print(error, file=sys.stderr)
+        drained = watcher.wait_all_stored(everyone, 120)
         sent = {a: int(watcher.get(a, "next_seq")) for a in everyone}
         processes.stop("learner")
     finally:

@@ -248,6 +248,7 @@ def _run_actor(args: argparse.Namespace, actor: str, simulator: str, env, settin
     state_dir = Path(args.state_dir) if args.state_dir else default_state_dir(args.run, actor)
     courier_settings = {"run": args.run, "actor": actor, "simulator": simulator, "state_dir": str(state_dir),
                         "verify_key": args.verify_key, "drain_seconds": args.drain_seconds,
+                        "gather": settings.pace != "realtime" and simulator != "cart",
                         "zenoh_config": args.zenoh_config, "connect": args.connect, "listen": args.listen,
                         "rerun_save": args.rerun_save, "rerun_connect": args.rerun_connect}
     stop = _stop_flag(args.seconds)

@@ -44,10 +44,10 @@ CART_SIGNALS = {"position": ("next_state", 0), "velocity": ("next_state", 1), "v
 """Rerun entity under actor/<id>/ -> ring column (and index) for the hardware actor."""
 
 
-HARDWARE_BATCHING = {"min_batch_rows": 2048, "max_batch_wait_s": 0.1}
-"""How the hardware actor sends (CourierSettings): what 0.1 s gathered (5 rows at 50 Hz)."""
-SIMULATOR_BATCHING = {"min_batch_rows": 1024, "max_batch_wait_s": 0.25, "max_unacked_rows": 200_000}
-"""How simulators send: large batches, and no further ahead of the learner than 200k rows."""
+SIMULATOR_FLOW = {"max_unacked_rows": 200_000}
+"""Simulators run no further ahead of the learner than 200k unacknowledged rows (CourierSettings)."""
+GATHERED_BATCHES = {"min_batch_rows": 1024, "max_batch_wait_s": 0.25}
+"""How simulators that are not paced at 50 Hz send: large batches (a paced one, like the cart, sends every tick)."""
 
 
 @dataclass(frozen=True)
@@ -64,8 +64,8 @@ class CourierSettings:
     """Transitions per message at most."""
     min_batch_rows: int = 1
     """Rows gathered before a batch goes out, unless ``max_batch_wait_s`` has passed since the last
-    one. The hardware actor sends every tick (1, 0 s: latency matters); simulators gather (a
-    message costs the learner about as much as a thousand rows in it)."""
+    one. The hardware actor sends every tick (1, 0 s: latency matters); free-running simulators
+    gather (a message costs the learner about as much as a thousand rows in it)."""
     max_batch_wait_s: float = 0.0
     max_unacked_rows: int = 0
     """Take no more rows from the loop while this many are unacknowledged (0: no bound, the
@@ -484,7 +484,7 @@ def run_courier(block: SharedBlock, options: dict, should_stop: Callable[[], boo
     settings = CourierSettings(run=options["run"], actor=options["actor"], simulator=options["simulator"],
                                state_dir=Path(options["state_dir"]), verify_key=options.get("verify_key"),
                                drain_timeout_s=float(options.get("drain_seconds", 3.0)),
-                               **(SIMULATOR_BATCHING if simulated else HARDWARE_BATCHING))
+                               **(SIMULATOR_FLOW if simulated else {}), **(GATHERED_BATCHES if options.get("gather") else {}))
     telemetry = Telemetry(options["run"], options.get("rerun_save"), options.get("rerun_connect"))
     with transport.open_session(transport.config_from_options(args), f"session of {options['actor']}") as session:
         Courier(settings, block, session, telemetry).run(should_stop)

@@ -15,6 +15,7 @@ import json
 import logging
 import os
 import re
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -59,6 +60,7 @@ class Journal:
         self._acked_path = self.directory / "acked.json"
         self.acked_upto = self._read_acked()
         self._acked_written = self.acked_upto
+        self._sync_lock = threading.Lock()
         self.highest_stored = self.acked_upto
         """The learner holds something up to here: an unacknowledged batch below it was lost on the way."""
         numbers = sorted(int(m.group(1)) for p in self.directory.iterdir() if (m := _SEGMENT.fullmatch(p.name)))
@@ -115,12 +117,14 @@ class Journal:
 
     def sync(self) -> None:
         """Make appended batches durable, and what is acknowledged (so a restart does not resend it)."""
+        with self._sync_lock:  # the courier's sync thread and its drain both call this
+            self._sync()
+
+    def _sync(self) -> None:
         self._logs[self._active].sync()
         if self.acked_upto != self._acked_written:
             atomic_write(self._acked_path, json.dumps({"upto": self.acked_upto}).encode())
             self._acked_written = self.acked_upto
-        self.highest_stored = self.acked_upto
-        """The learner holds something up to here: an unacknowledged batch below it was lost on the way."""
 
     @property
     def unacked_rows(self) -> int:

@@ -13,6 +13,7 @@ import fcntl
 import logging
 import os
 import struct
+import threading
 import zlib
 from pathlib import Path
 from typing import Iterator
@@ -161,7 +162,7 @@ def atomic_write(path: str | os.PathLike, data: bytes) -> None:
     write a temporary file beside it, fsync it, rename it over, fsync the directory."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")  # unique per writer
     with open(temporary, "wb") as f:
         f.write(data)
         f.flush()

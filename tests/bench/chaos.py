@@ -91,17 +91,18 @@ def device_figures(paths: list[Path]) -> dict:
             start = next(i for i, r in enumerate(records) if r["event"] == "command" and r["byte"] == 0x80)
         except StopIteration:
             continue
-        devices.append(records[start + 1:])
-    for index, window in enumerate(devices):
+        last = max((i for i, r in enumerate(records) if r["event"] == "command" and not r["discarded"]), default=start)
+        devices.append((records[start + 1:], records[start + 1:last + 1]))  # all of it; while an actor drove it
+    for index, (window, driven) in enumerate(devices):
         fault_times = [r["t_ns"] / 1e9 for r in window if r["event"] == "fault" and r.get("kind") in ("stall", "unplug")]
         for when in fault_times:
             faults += 1
             after = next((r for r in window if r["event"] == "command" and r["t_ns"] / 1e9 > when and not r["discarded"]),
                          None)
             if after is None and index + 1 < len(devices):  # unplugged: the next device's first command
-                after = next((r for r in devices[index + 1] if r["event"] == "command" and not r["discarded"]), None)
+                after = next((r for r in devices[index + 1][0] if r["event"] == "command" and not r["discarded"]), None)
             zero_after += after is not None and after["byte"] in (0x00, 0x80)
-        for r in window:
+        for r in driven:  # the device times out once the actor has stopped: not a late reply
             if r["event"] != "timeout":
                 continue
             t = r["t_ns"] / 1e9
@@ -279,13 +280,15 @@ def main() -> int:
             processes.running[names[actor]].send_signal(15)
         drained = watcher.wait_all_stored(actors, 200)
         sent = {a: int(watcher.get(a, "next_seq")) for a in actors}
-        for actor in actors:
-            processes.stop(names[actor], timeout_s=200)
+        for actor in actors:  # an orderly stop exits 0: anything else is a crash too
+            if (status := processes.stop(names[actor], timeout_s=200)) != 0:
+                crashes.append(f"{names[actor]} (status {status} at the stop)")
         hostile_in_use = sum(v == 2**62 for seen in watcher.in_use.values() for v in seen)  # a hostile snapshot acted on
         regressions = 0
         for actor, seen in watcher.in_use.items():
             regressions += sum(1 for a, b in zip(seen, seen[1:]) if b < a and b != 0)  # 0: a restarted actor, not yet given one
-        processes.stop("learner", timeout_s=60)
+        if (status := processes.stop("learner", timeout_s=60)) != 0:
+            crashes.append(f"learner (status {status} at the stop)")
     finally:
         if watcher is not None:
             watcher.close()

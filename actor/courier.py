@@ -46,7 +46,7 @@ CART_SIGNALS = {"position": ("next_state", 0), "velocity": ("next_state", 1), "v
 
 SIMULATOR_FLOW = {"max_unacked_rows": 200_000}
 """Simulators run no further ahead of the learner than 200k unacknowledged rows (CourierSettings)."""
-GATHERED_BATCHES = {"min_batch_rows": 1024, "max_batch_wait_s": 0.25}
+GATHERED_BATCHES = {"min_batch_rows": 1024, "max_batch_wait_s": 0.25, "urgent": False}
 """How simulators that are not paced at 50 Hz send: large batches (a paced one, like the cart, sends every tick)."""
 
 
@@ -67,6 +67,9 @@ class CourierSettings:
     one. The hardware actor sends every tick (1, 0 s: latency matters); free-running simulators
     gather (a message costs the learner about as much as a thousand rows in it)."""
     max_batch_wait_s: float = 0.0
+    urgent: bool = True
+    """Send transitions at Zenoh priority INTERACTIVE_HIGH, which the learner takes before the rest
+    (the cart, and actors paced at 50 Hz); gathering simulators send at DATA_LOW."""
     max_unacked_rows: int = 0
     """Take no more rows from the loop while this many are unacknowledged (0: no bound, the
     hardware actor: its loop never waits). A simulator then waits on its full ring, so that it
@@ -156,7 +159,9 @@ class Courier:
         self._last_sync = self._last_status = self._last_telemetry = self._last_resend = now
         key = settings.actor
         drop = zenoh.CongestionControl.DROP
-        self._pub_transitions = session.declare_publisher(self.keys.transitions(key), congestion_control=drop)
+        priority = zenoh.Priority.INTERACTIVE_HIGH if settings.urgent else zenoh.Priority.DATA_LOW
+        self._pub_transitions = session.declare_publisher(self.keys.transitions(key), congestion_control=drop,
+                                                          priority=priority)
         self._pub_episodes = session.declare_publisher(self.keys.episodes(key), congestion_control=drop)
         self._pub_status = session.declare_publisher(self.keys.actor_status(key), congestion_control=drop)
         self._sub_snapshot = session.declare_subscriber(self.keys.snapshot, zenoh.handlers.RingChannel(1))

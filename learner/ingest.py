@@ -25,6 +25,11 @@ from protocol.keys import RunKeys
 
 log = logging.getLogger("dcmotor.learner")
 
+URGENT = (zenoh.Priority.REAL_TIME, zenoh.Priority.INTERACTIVE_HIGH, zenoh.Priority.INTERACTIVE_LOW, zenoh.Priority.DATA_HIGH)
+"""Zenoh priorities whose batches the receiver takes first (actor.courier: the cart and paced actors)."""
+QUEUE_LIMIT = 8192
+"""Batches waiting per queue at most; more are dropped unacknowledged, and their actors send them again."""
+
 
 class Latencies:
     """Latencies in ms per actor over the last ``window_s``, for percentiles in the status."""
@@ -72,7 +77,12 @@ class Ingest:
         self.durable_latency = Latencies(latency_window_s)
         """A row's step at its actor -> durable in the dataset, and so acknowledged."""
         self.commit_time = Latencies(latency_window_s)
-        self._sub_transitions = session.declare_subscriber(keys.transitions(), zenoh.handlers.FifoChannel(8192))
+        # Two queues: batches sent at a high priority (the cart's, anything paced at 50 Hz) are
+        # taken before the bulk of free-running simulators', however much of that is waiting.
+        self._urgent: deque[zenoh.Sample] = deque()
+        self._bulk: deque[zenoh.Sample] = deque()
+        self.overflowed = 0
+        self._sub_transitions = session.declare_subscriber(keys.transitions(), self._on_sample)
         self._lock = threading.Lock()       # store.add and the committer's view of it
         self._appended: list[wire.Transitions] = []
         self._dirty: set[str] = set()
@@ -97,13 +107,21 @@ class Ingest:
 
     # -- the receiver ----------------------------------------------------------------------
 
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        """On a Zenoh thread: only sort the sample into its queue (the receiver does the work)."""
+        queue = self._urgent if sample.priority in URGENT else self._bulk
+        if len(queue) >= QUEUE_LIMIT:  # a flood beyond flow control: dropped unacknowledged, so sent again
+            self.overflowed += 1
+            return
+        queue.append(sample)
+
     def _receive_loop(self) -> None:
         while not self._stop.is_set():
-            sample = self._sub_transitions.try_recv()
-            if sample is None:
+            queue = self._urgent or self._bulk
+            if not queue:
                 time.sleep(0.001)
                 continue
-            self._accept(sample)
+            self._accept(queue.popleft())
 
     def _accept(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -153,12 +171,14 @@ class Ingest:
 
     def _publish_ack(self, ack: wire.Ack) -> None:
         try:
-            self.session.put(self.keys.ack(ack.actor), wire.encode(ack), congestion_control=zenoh.CongestionControl.DROP)
+            self.session.put(self.keys.ack(ack.actor), wire.encode(ack), congestion_control=zenoh.CongestionControl.DROP,
+                             priority=zenoh.Priority.DATA_HIGH)
         except zenoh.ZError as error:
             log.warning("ack to %s failed (it will be repeated): %s", ack.actor, error)
 
     def figures(self) -> dict[str, float]:
-        values = {"duplicates": self.store.duplicates, "refused_messages": self.rejections.total}
+        values = {"duplicates": self.store.duplicates, "refused_messages": self.rejections.total,
+                  "queued_urgent": len(self._urgent), "queued_bulk": len(self._bulk), "overflowed": self.overflowed}
         values.update(self.transition_latency.summary("transition_latency"))
         values.update(self.durable_latency.summary("durable_latency"))
         values.update(self.commit_time.summary("commit", per_actor=False))

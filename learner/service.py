@@ -105,7 +105,8 @@ class LearnerService:
         self.ingest = Ingest(session, self.keys, self.store, self.id, settings.commit_interval_s, settings.ack_every_s,
                              settings.latency_window_s)
         drop = zenoh.CongestionControl.DROP
-        self._pub_snapshot = session.declare_publisher(self.keys.snapshot, congestion_control=drop)
+        self._pub_snapshot = session.declare_publisher(self.keys.snapshot, congestion_control=drop,
+                                                       priority=zenoh.Priority.INTERACTIVE_HIGH)  # ahead of bulk data
         self._pub_status = session.declare_publisher(self.keys.learner_status, congestion_control=drop)
         self._queryable = session.declare_queryable(self.keys.snapshot, self._answer_query)
         self._token = session.liveliness().declare_token(self.keys.alive_learner)

@@ -101,7 +101,8 @@ class LearnerService:
         self._latest_payload: bytes | None = None
         self._trainer_starts = 0
         self._trainer_deaths: list[float] = []
-        self._start_trainer()
+        self._pipe = self._trainer = None
+        # intake first: actors' rows are stored and acknowledged while the fit process replays the dataset
         self.ingest = Ingest(session, self.keys, self.store, self.id, settings.commit_interval_s, settings.ack_every_s,
                              settings.latency_window_s)
         drop = zenoh.CongestionControl.DROP
@@ -110,6 +111,12 @@ class LearnerService:
         self._pub_status = session.declare_publisher(self.keys.learner_status, congestion_control=drop)
         self._queryable = session.declare_queryable(self.keys.snapshot, self._answer_query)
         self._token = session.liveliness().declare_token(self.keys.alive_learner)
+        self.ingest.start()
+        try:
+            self._start_trainer()
+        except BaseException:
+            self._close_intake()
+            raise
 
     def _start_trainer(self) -> None:
         """Spawn the fit process and wait for it to say it is ready (or why it is not)."""
@@ -162,7 +169,6 @@ class LearnerService:
             log.warning("status not published: %s", error)
 
     def run(self, should_stop) -> None:
-        self.ingest.start()
         last_status = time.monotonic()
         try:
             while not should_stop():
@@ -190,6 +196,9 @@ class LearnerService:
             self._take_from_trainer(0.1)
         if self._trainer.is_alive():
             self._trainer.kill()
+        self._close_intake()
+
+    def _close_intake(self) -> None:
         self.ingest.stop()
         self.store.close()
         self._publish_status()

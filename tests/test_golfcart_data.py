@@ -116,7 +116,7 @@ def test_empty_directory_is_refused(tmp_path):
 def test_non_zip_file_is_refused(tmp_path):
     path = tmp_path / "garbage.npz"
     path.write_bytes(b"this is not a zip archive\n" * 10)
-    with pytest.raises(DataError, match="garbage.npz.*not a readable"):
+    with pytest.raises(DataError, match="garbage.npz.*not an .npz archive"):
         load_transitions(path)
 
 

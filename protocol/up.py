@@ -290,8 +290,8 @@ def summarize(args, run: str, out: Path, watch: Watch, sim: str, why: str, child
                  f"{int(cart.get('successes', 0))} of them ending on target; the sim actors ran "
                  f"{int(sum(s.get('episodes', 0) for s in sims))} episodes in {sim}.")
     lines.append(f"The learner ran {int(watch.learner.get('iteration', 0))} NFQ iterations on "
-                 f"{int(watch.learner.get('stored_rows', 0))} stored transitions and published "
-                 f"{int(watch.learner.get('version', 0))} snapshots.")
+                 f"{int(watch.learner.get('stored_rows', 0)):,} stored transitions and published a snapshot "
+                 f"after each (the last is version {int(watch.learner.get('version', 0))}; versions only grow).")
     if watch.snapshot is not None:
         evaluation, policy = _evaluate(watch.snapshot, out)
         lines.append(f"Greedy test: the final policy, run without exploration from the 100 fixed starts on the physics "

@@ -78,6 +78,16 @@ class Processes:
             process.wait()
             raise AssertionError(f"{name} did not stop within {timeout_s} s of SIGTERM:\n{self.log(name)[-2000:]}")
 
+    def port_of(self, name: str, timeout_s: float = 20.0) -> str:
+        """The pty path a ``dcmotor virtual-cart`` process prints first; AssertionError if it does not."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            first = self.log(name).splitlines()[:1]
+            if first and first[0].startswith("/dev/"):
+                return first[0].strip()
+            time.sleep(0.05)
+        raise AssertionError(f"the virtual cart printed no port: {self.log(name)}")
+
     def kill(self, name: str) -> None:
         process = self.running.pop(name)
         process.kill()

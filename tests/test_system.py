@@ -140,13 +140,7 @@ def test_hostile_messages_are_refused_and_nothing_stops(system):
 
 def start_virtual_cart(processes, tmp, *faults) -> str:
     processes.start("cart", "virtual-cart", "--seed", "2", "--realtime", "--record", str(tmp / "cart.jsonl"), *faults)
-    deadline = time.monotonic() + 20
-    while time.monotonic() < deadline:
-        first = processes.log("cart").splitlines()[:1]
-        if first and first[0].startswith("/dev/"):
-            return first[0].strip()
-        time.sleep(0.05)
-    raise AssertionError(f"the virtual cart printed no port: {processes.log('cart')}")
+    return processes.port_of("cart")
 
 
 def test_the_hardware_actor_drives_a_virtual_cart_and_leaves_the_motor_at_zero(system):

@@ -73,7 +73,7 @@ def main() -> int:
     try:
         cart = ["virtual-cart", "--seed", "1", "--record", str(out / "cart.jsonl")]
         processes.start("cart", *cart, *([] if args.no_realtime_cart else ["--realtime"]))
-        port = _port(processes)
+        port = processes.port_of("cart")
         processes.start("learner", "learner", "--run", run, "--listen", endpoint, "--state-dir", str(out / "learner"))
         for index in range(args.sims):
             processes.start(f"sim-{index}", "sim-actor", "--run", run, "--connect", endpoint, "--id", f"sim-t-{index}",
@@ -112,16 +112,6 @@ def main() -> int:
               "realtime_cart": not args.no_realtime_cart, "actor_log_warnings": processes.log("actor").count("WARNING")}
     print(json.dumps(report))
     return 0
-
-
-def _port(processes: Processes) -> str:
-    deadline = time.monotonic() + 20
-    while time.monotonic() < deadline:
-        lines = processes.log("cart").splitlines()
-        if lines and lines[0].startswith("/dev/"):
-            return lines[0].strip()
-        time.sleep(0.05)
-    raise RuntimeError(f"the virtual cart printed no port: {processes.log('cart')}")
 
 
 if __name__ == "__main__":

@@ -164,17 +164,12 @@ def main() -> int:
                 (["--unplug-at", str(unplug_at)] if unplug_at else [])
         start(f"cart{index}", "virtual-cart", "--seed", str(index), "--realtime", "--record", str(record),
               "--drop-rate", "0.001", "--corrupt-rate", "0.001", *extra)
-        deadline = time.monotonic() + 20
-        while time.monotonic() < deadline:
-            lines = processes.log(f"cart{index}").splitlines()
-            if lines and lines[0].startswith("/dev/"):
-                tmp = link.with_suffix(".new")
-                tmp.unlink(missing_ok=True)
-                tmp.symlink_to(lines[0].strip())
-                os.replace(tmp, link)
-                return time.monotonic()
-            time.sleep(0.05)
-        raise RuntimeError("the virtual cart printed no port")
+        port = processes.port_of(f"cart{index}")
+        tmp = link.with_suffix(".new")
+        tmp.unlink(missing_ok=True)
+        tmp.symlink_to(port)
+        os.replace(tmp, link)
+        return time.monotonic()
 
     def start_sim(index: int):
         name = f"sim-chaos-{index}"

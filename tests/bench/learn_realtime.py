@@ -42,7 +42,7 @@ def one_run(args, out: Path, sims: int) -> dict:
     latest: wire.Snapshot | None = None
     try:
         processes.start("cart", "virtual-cart", "--seed", str(args.seed), "--realtime")
-        port = _port(processes)
+        port = processes.port_of("cart")
         processes.start("learner", "learner", "--run", run, "--listen", endpoint, "--state-dir", str(out / "learner"),
                         *(["--set", *args.learner_set] if args.learner_set else []))
         for index in range(sims):
@@ -91,16 +91,6 @@ def _greedy(snapshot: wire.Snapshot) -> dict:
 
     return evaluate([snapshot.layers], PlantDynamics(load_params()), scales=[snapshot.input_scale],
                     features=snapshot.features)[0].as_dict()
-
-
-def _port(processes: Processes) -> str:
-    deadline = time.monotonic() + 20
-    while time.monotonic() < deadline:
-        lines = processes.log("cart").splitlines()
-        if lines and lines[0].startswith("/dev/"):
-            return lines[0].strip()
-        time.sleep(0.05)
-    raise RuntimeError(f"the virtual cart printed no port: {processes.log('cart')}")
 
 
 def main() -> int:

@@ -276,6 +276,10 @@ def main() -> int:
         drained = watcher.wait_all_stored(actors, 200)
         sent = {a: int(watcher.get(a, "next_seq")) for a in actors}
         for actor in actors:  # an orderly stop exits 0: anything else is a crash too
+            try:  # they were told to stop already: let them finish (a second SIGTERM during exit kills)
+                processes.running[names[actor]].wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                pass
             if (status := processes.stop(names[actor], timeout_s=200)) != 0:
                 crashes.append(f"{names[actor]} (status {status} at the stop)")
         hostile_in_use = sum(v == 2**62 for seen in watcher.in_use.values() for v in seen)  # a hostile snapshot acted on

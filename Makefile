@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	$(PIP) install -q -e '.[test]'
 	# the fit's C kernel, built here once (training never compiles); without a C compiler this
 	# says so and training uses the torch path
-	-$(PY) -m learner.fused
+	-$(PY) -m learner.core.fused
 	touch $(STAMP)
 
 setup: $(STAMP)

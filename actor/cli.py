@@ -184,7 +184,7 @@ def _supervise_children(argv: list[str], ids: list[str], seed: int) -> int:
     """Start one single sim actor process per id; stop them all on a signal."""
     children = []
     for index, actor in enumerate(ids):  # later options win: each child gets its own id and seed
-        command = [sys.executable, "-m", "protocol.cli", "sim-actor", *argv, "--count", "1", "--id", actor,
+        command = [sys.executable, "-m", "deploy.cli", "sim-actor", *argv, "--count", "1", "--id", actor,
                    "--seed", str(seed + index)]
         children.append(subprocess.Popen(command))
     stop = _stop_flag(None)

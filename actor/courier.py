@@ -26,8 +26,20 @@ import numpy as np
 import zenoh
 
 from actor.journal import Journal
-from actor.ring import (ABORTED, EPISODE_BASE, IN_USE, LOOP_PID, OVERRUNS, REFUSED, STOPPED, SWITCH_LATENCY_US,
-                        SWITCHES, PolicySlot, RingReader, SharedBlock)
+from actor.ring import (
+    ABORTED,
+    EPISODE_BASE,
+    IN_USE,
+    LOOP_PID,
+    OVERRUNS,
+    REFUSED,
+    STOPPED,
+    SWITCH_LATENCY_US,
+    SWITCHES,
+    PolicySlot,
+    RingReader,
+    SharedBlock,
+)
 from protocol import wire
 from protocol.keys import RunKeys, actor_source
 from protocol.recordlog import atomic_write

@@ -57,7 +57,9 @@ class SimEnvironment:
     kind = "sim"
 
     def __init__(self, dynamics, n: int, task: TaskSettings, simulator: str, seed: int | None = None):
-        from simulator.env import GolfCartVecEnv  # the actor's only simulator import, for sim actors
+        from simulator.env import (
+            GolfCartVecEnv,  # the actor's only simulator import, for sim actors
+        )
 
         self.env = GolfCartVecEnv(dynamics, n, task, seed=seed)
         self.n, self.task, self.simulator = n, task, simulator

@@ -29,8 +29,18 @@ from typing import Callable
 import numpy as np
 
 from actor.environments import DeviceLost, StepOutcome
-from actor.ring import (HEARTBEAT_NS, IN_USE, REFUSED, ROW, STOPPED, SWITCH_LATENCY_US, SWITCHES, PolicySlot,
-                        RingWriter, SharedBlock)
+from actor.ring import (
+    HEARTBEAT_NS,
+    IN_USE,
+    REFUSED,
+    ROW,
+    STOPPED,
+    SWITCH_LATENCY_US,
+    SWITCHES,
+    PolicySlot,
+    RingWriter,
+    SharedBlock,
+)
 from protocol import wire
 from protocol.policy import GreedyPolicy
 from protocol.task import TaskSettings

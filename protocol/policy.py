@@ -18,6 +18,7 @@ delay: ``protocol.task``); ``voltage`` is the command being applied now.
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
@@ -32,6 +33,23 @@ monotonic, so the greedy action is read off the outputs directly."""
 
 Weights = list[tuple[np.ndarray, np.ndarray]]
 """One network: per layer (W of shape (fan_in, fan_out), b of shape (fan_out,))."""
+
+
+@dataclass(frozen=True)
+class QNetwork:
+    """One learned Q network and how it reads states: what a policy file holds and a policy
+    learner hands over (``simulator.evaluation.PolicyLearner``)."""
+
+    weights: Weights
+    input_scale: tuple[float, ...]
+    features: tuple[str, ...] = DEFAULT_FEATURES
+    meta: dict = field(default_factory=dict)
+    """Free figures of how it was learned (e.g. ``training_successes``)."""
+
+    def policy(self) -> "GreedyPolicy":
+        """Its greedy policy (one lane)."""
+        stacked = [(np.asarray(w)[None], np.asarray(b)[None, None, :]) for w, b in self.weights]
+        return GreedyPolicy(stacked, np.asarray(self.input_scale, np.float32)[None], self.features)
 
 
 def feature_columns(features: Sequence[str]) -> np.ndarray:

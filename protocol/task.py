@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+
 def replace_fields(settings, changes: dict, what: str):
     """``dataclasses.replace`` that names unknown fields and lists the known ones."""
     known = {f.name for f in dataclasses.fields(settings)}

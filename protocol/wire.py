@@ -23,7 +23,14 @@ import msgspec
 import numpy as np
 
 from protocol.keys import actor_source, check_actor
-from protocol.policy import FEATURES, VALUE_TRANSFORMS, GreedyPolicy, Weights, check_chain, feature_columns
+from protocol.policy import (
+    FEATURES,
+    VALUE_TRANSFORMS,
+    GreedyPolicy,
+    Weights,
+    check_chain,
+    feature_columns,
+)
 
 log = logging.getLogger(__name__)
 

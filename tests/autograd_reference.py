@@ -1,5 +1,5 @@
 """The loss and gradient of stacked sigmoid MLPs through float64 torch autograd: the reference
-that the hand-written backward pass (learner.fit) and the fused kernel (learner.fused) are checked against."""
+that the hand-written backward pass (learner.core.fit) and the fused kernel (learner.core.fused) are checked against."""
 
 from __future__ import annotations
 

@@ -57,7 +57,7 @@ class Processes:
     def start(self, name: str, *args: str, prefix: tuple[str, ...] = ()) -> subprocess.Popen:
         self.logs.mkdir(parents=True, exist_ok=True)
         handle = open(self.logs / f"{name}.log", "a")
-        command = [*prefix, sys.executable, "-m", "protocol.cli", *args]
+        command = [*prefix, sys.executable, "-m", "deploy.cli", *args]
         process = subprocess.Popen(command, stdout=handle, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                    cwd=Path(__file__).resolve().parents[1], start_new_session=True)
         self.running[name] = process

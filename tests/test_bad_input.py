@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from protocol.cli import main as dcmotor
+from deploy.cli import main as dcmotor
 from protocol.golfcart import TRANSITION_FIELDS
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -1,21 +1,38 @@
-"""Acme's rule: the actor and the learner meet only on the wire.
+"""The layers import only downward, with no exemptions (function-level imports count too).
 
-Checked on the source: no module of actor/ imports learner/, no module of learner/ imports
-actor/, and protocol/ (the contract) imports neither, except the launcher and the command
-table, which start processes and so name both."""
+| layer       | may import                  | what it is                                              |
+|-------------|-----------------------------|---------------------------------------------------------|
+| `protocol`  | nothing of the project      | the contract and the shared base every process needs    |
+| `simulator` | protocol                    | the 1-NN model, the plant, evaluation, the gap, the virtual cart |
+| `learner`   | protocol, simulator         | NFQ, the learner process, references, learning commands |
+| `actor`     | protocol, simulator         | the control loop, its courier, the serial driver (sim actors step a simulator) |
+| `deploy`    | everything                  | how the system is run: the `dcmotor` dispatcher, `up`, `router`, `keys`, `gap` |
+
+Acme's rule follows from it: the actor and the learner meet only on the wire (`protocol`).
+"""
 
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-LAUNCHERS = {"protocol/cli.py", "protocol/up.py"}
+PROJECT = ("protocol", "simulator", "learner", "actor", "deploy")
+ALLOWED = {
+    "protocol": set(),
+    "simulator": {"protocol"},
+    "learner": {"protocol", "simulator"},
+    "actor": {"protocol", "simulator"},
+    "deploy": {"protocol", "simulator", "learner", "actor"},
+}
 
 
 def imported_packages(path: Path) -> set[str]:
+    """Top-level project packages a module imports anywhere (module level or inside functions)."""
     tree = ast.parse(path.read_text())
     names = set()
     for node in ast.walk(tree):
@@ -23,27 +40,31 @@ def imported_packages(path: Path) -> set[str]:
             names.update(alias.name.split(".")[0] for alias in node.names)
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             names.add(node.module.split(".")[0])
-    return names
+        elif isinstance(node, ast.ImportFrom) and node.level:
+            raise AssertionError(f"{path}: relative import; the boundary check reads absolute ones")
+        elif isinstance(node, ast.Call) and getattr(node.func, "attr", None) == "import_module" and node.args \
+                and isinstance(node.args[0], ast.Constant) and isinstance(node.args[0].value, str):
+            names.add(node.args[0].value.split(".")[0])
+    return names & set(PROJECT)
 
 
-@pytest.mark.parametrize("package, forbidden", [("actor", {"learner"}), ("learner", {"actor"}),
-                                                ("protocol", {"actor", "learner"})])
-def test_actor_and_learner_never_import_each_other(package, forbidden):
+@pytest.mark.parametrize("package", PROJECT)
+def test_each_layer_imports_only_the_layers_below_it(package):
     offenders = {}
     for path in sorted((ROOT / package).rglob("*.py")):
-        relative = str(path.relative_to(ROOT))
-        if relative in LAUNCHERS:
-            continue
-        bad = imported_packages(path) & forbidden
+        bad = imported_packages(path) - ALLOWED[package] - {package}
         if bad:
-            offenders[relative] = sorted(bad)
+            offenders[str(path.relative_to(ROOT))] = sorted(bad)
     assert not offenders, offenders
 
 
-def test_the_actor_process_needs_no_torch():
-    import subprocess
-    import sys
+def test_the_boundary_check_sees_an_import_inside_a_function(tmp_path):
+    module = tmp_path / "m.py"
+    module.write_text("def f():\n    from learner.core.nfq import NFQ\n    return NFQ\n")
+    assert imported_packages(module) == {"learner"}
 
+
+def test_the_actor_process_needs_no_torch():
     code = ("import sys; import actor.cli, actor.courier, actor.loop, actor.environments, protocol.wire; "
             "print('torch' in sys.modules)")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)

@@ -12,9 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from learner.evaluate import evaluate, fixed_starts, load_policy, save_policy
-from learner.network import ARCHITECTURES, init_weights, lane_weights
-from protocol import cli
+from simulator.evaluation import evaluate, fixed_starts
+from protocol.policy_file import load_policy, save_policy
+from learner.core.network import ARCHITECTURES, init_weights, lane_weights
+from deploy import cli
 
 REPO = Path(__file__).resolve().parent.parent
 DCMOTOR = REPO / ".venv" / "bin" / "dcmotor"
@@ -24,7 +25,7 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 def dcmotor(*args: str, cwd: Path, timeout: float = 120) -> subprocess.CompletedProcess:
     """Run the installed console script (or the module where the script is absent) as a real process."""
-    command = [str(DCMOTOR)] if DCMOTOR.exists() else [sys.executable, "-m", "protocol.cli"]
+    command = [str(DCMOTOR)] if DCMOTOR.exists() else [sys.executable, "-m", "deploy.cli"]
     return subprocess.run(command + list(args), cwd=cwd, capture_output=True, text=True, timeout=timeout)
 
 
@@ -78,7 +79,7 @@ def test_train_writes_policy_log_summary_and_figures(trained_run):
     # the summary is also printed as one JSON line
     assert summary in json_lines(stdout)
     weights, scale, meta = load_policy(out / "policy.json")
-    from learner.nfq import NFQSettings
+    from learner.core.nfq import NFQSettings
     assert sum(w.size + b.size for w, b in weights) == NFQSettings(**meta["settings"]).parameter_count
     assert meta["settings"]["episodes"] == 3 and meta["summary"] == summary
     np.testing.assert_array_equal(scale, meta["settings"]["input_scale"])
@@ -108,8 +109,8 @@ def test_unknown_setting_exits_non_zero_with_a_clear_message(tmp_path):
 
 
 def test_set_values_reach_the_settings():
-    from learner.commands import parse_overrides
-    from learner.nfq import NFQSettings
+    from learner.commands.train import parse_overrides
+    from learner.core.nfq import NFQSettings
     settings = parse_overrides(["gamma=0.98", "exploration=constant_2", "input_scale=(1.0, 25.0, 1.0)"], NFQSettings())
     assert (settings.gamma, settings.exploration, settings.input_scale) == (0.98, "constant_2", (1.0, 25.0, 1.0))
     with pytest.raises(ValueError, match="key=value"):

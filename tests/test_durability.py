@@ -9,8 +9,8 @@ import pytest
 
 from actor.journal import Journal
 from actor.ring import OVERRUNS, ROW, SLOT_SEQ, PolicySlot, RingReader, RingWriter, SharedBlock
-from learner.checkpoint import VERSION_BLOCK, Checkpoint, CheckpointError, VersionCounter
-from learner.store import DatasetStore, SeqSet
+from learner.service.checkpoint import VERSION_BLOCK, Checkpoint, CheckpointError, VersionCounter
+from learner.service.store import DatasetStore, SeqSet
 from protocol import wire
 from protocol.recordlog import LogCorruptError, LogLockedError, RecordLog
 from tests.test_wire import transitions

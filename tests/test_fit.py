@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from learner.fit import RpropSettings, StackedMLP, StackedRprop, fit
-from learner.network import ARCHITECTURES, init_weights
+from learner.core.fit import RpropSettings, StackedMLP, StackedRprop, fit
+from learner.core.network import ARCHITECTURES, init_weights
 from tests.autograd_reference import autograd_reference
 
 torch.set_num_threads(1)

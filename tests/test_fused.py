@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from learner import fused
-from learner.fit import RpropSettings, StackedMLP, StackedRprop
-from learner.network import ARCHITECTURES, init_weights
+from learner.core import fused
+from learner.core.fit import RpropSettings, StackedMLP, StackedRprop
+from learner.core.network import ARCHITECTURES, init_weights
 from tests.autograd_reference import autograd_reference
 
 torch.set_num_threads(1)
@@ -249,7 +249,7 @@ def test_training_never_compiles_the_kernel(monkeypatch, tmp_path):
     if shutil.which("gcc") is None:
         pytest.skip("no gcc on this machine")
     monkeypatch.setenv("DCMOTOR_CACHE_DIR", str(tmp_path / "cache"))
-    with pytest.warns(RuntimeWarning, match="not built.*python -m learner.fused"):
+    with pytest.warns(RuntimeWarning, match="not built.*python -m learner.core.fused"):
         assert fused.kernel() is None
     assert not any(tmp_path.glob("cache/*.so"))
     assert fused.main() == 0  # the set-up step

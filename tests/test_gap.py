@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from simulator.gap.cli import main
+from deploy.gap import main
 from simulator.gap.collect import CollectSettings, collect
 from simulator.gap.data import GapError, load_real, split
 from simulator.gap.diagnose import DiagnosisSettings, diagnose

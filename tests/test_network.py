@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from learner.fit import StackedMLP
-from learner.network import ARCHITECTURES, INIT_RANGE, count_parameters, init_weights, lane_weights, layer_sizes
+from learner.core.fit import StackedMLP
+from learner.core.network import ARCHITECTURES, INIT_RANGE, count_parameters, init_weights, lane_weights, layer_sizes
 from protocol.policy import GreedyPolicy, forward_numpy, greedy_actions_numpy, q_values_numpy
 
 torch.set_num_threads(1)

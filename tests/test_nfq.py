@@ -8,15 +8,15 @@ import numpy as np
 import pytest
 import torch
 
-from learner.evaluate import evaluate, fixed_starts
-from learner.fit import StackedMLP
-from learner.network import ARCHITECTURES, init_weights
+from simulator.evaluation import evaluate, fixed_starts
+from learner.core.fit import StackedMLP
+from learner.core.network import ARCHITECTURES, init_weights
 from protocol.policy import q_values_numpy
-from learner.nfq import (NFQ, VALUE_TRANSFORMS, NFQSettings, compute_targets, from_network, to_network,
+from learner.core.nfq import (NFQ, VALUE_TRANSFORMS, NFQSettings, compute_targets, from_network, to_network,
                          train, train_lanes)
-from learner.patterns import PatternSet
-from learner.rollout import run_episodes
-from learner.schedules import epsilon
+from learner.core.patterns import PatternSet
+from simulator.rollout import run_episodes
+from learner.core.schedules import epsilon
 from protocol.task import TaskSettings
 from simulator.env import GolfCartVecEnv
 
@@ -341,7 +341,7 @@ def test_a_short_run_improves_on_a_random_policy(knn):
 
 def test_the_learner_draws_its_q_function_for_any_features():
     """The Rerun images of the Q function and greedy policy, for the paper's state and the tuned one."""
-    from learner.trainer import q_maps
+    from learner.service.trainer import q_maps
 
     for settings in (NFQSettings.paper(episodes=3), NFQSettings.tuned(episodes=3)):
         q, greedy = q_maps(NFQ([settings]), size=8)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import integrate, stats
 
-from learner.schedules import EXPLORATIONS, FINAL_EPSILON, STARTS, epsilon, start_limit, start_position
+from learner.core.schedules import EXPLORATIONS, FINAL_EPSILON, STARTS, epsilon, start_limit, start_position
 
 EPISODES = 101  # an odd count has a true middle episode (50)
 

@@ -148,7 +148,7 @@ def test_only_the_learner_can_publish_snapshots_and_forgeries_never_move_the_mot
         genuine_signer = SnapshotSigner(keys / "snapshot-signing.key", "open")
         old = genuine_signer.sign(snapshot(version=3))                     # genuine, but long superseded: a replay
         other_key = tmp_path / "other.key"
-        from protocol.keys_tool import make_signing_key
+        from deploy.credentials import make_signing_key
 
         other_key.write_bytes(make_signing_key()[0])
         forged = SnapshotSigner(other_key, "open").sign(snapshot(version=2**62))          # the wrong key

@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def dcmotor(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "protocol.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "deploy.cli", *args], capture_output=True, text=True,
                           timeout=timeout, cwd=ROOT)
 
 

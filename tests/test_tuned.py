@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from learner.evaluate import evaluate, fixed_starts, read_policy, save_policy
-from learner.nfq import NFQ, NFQSettings, train
-from learner.schedules import exploration_draws
-from protocol import cli
+from simulator.evaluation import evaluate, fixed_starts
+from protocol.policy_file import read_policy, save_policy
+from learner.core.nfq import NFQ, NFQSettings, train
+from learner.core.schedules import exploration_draws
+from deploy import cli
 from protocol.policy import FEATURES
 from protocol.task import TaskSettings, ramp
 
@@ -116,7 +117,7 @@ def test_bad_options_name_the_option_and_exit_2(argv, message, capsys):
 
 
 def test_recorded_rows_get_the_pending_command_the_recording_implies(real_transitions):
-    from learner.rollout import recorded_rows
+    from simulator.rollout import recorded_rows
     states, next_states = recorded_rows(real_transitions)
     assert states.shape == next_states.shape == (len(real_transitions), 4)
     same_episode = np.flatnonzero((real_transitions.episode[1:] == real_transitions.episode[:-1])

@@ -51,7 +51,7 @@ def test_actor_and_learner_reach_each_other_only_through_the_router(namespaces, 
     processes = Processes(tmp_path / "logs")
     run = "two-machines"
     keys = tmp_path / "keys"
-    made = subprocess.run([sys.executable, "-m", "protocol.cli", "keys", "--out", str(keys), "--run", run, "--actors",
+    made = subprocess.run([sys.executable, "-m", "deploy.cli", "keys", "--out", str(keys), "--run", run, "--actors",
                            "sim-ns-0", "--hosts", "10.231.1.1", "10.231.2.1"], capture_output=True, text=True, timeout=60)
     assert made.returncode == 0, made.stderr
     zenoh_configs = keys / "zenoh"

@@ -262,7 +262,7 @@ def test_duration_ends_the_loop_and_the_record_file_is_json_lines(params_file: s
 
 
 def run_cli(*args: str, **kwargs) -> subprocess.Popen:
-    return subprocess.Popen([PYTHON, "-m", "protocol.cli", "virtual-cart", *args], cwd=REPO, text=True,
+    return subprocess.Popen([PYTHON, "-m", "deploy.cli", "virtual-cart", *args], cwd=REPO, text=True,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, **kwargs)
 
 

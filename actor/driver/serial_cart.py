@@ -28,13 +28,25 @@ from types import TracebackType
 from typing import NoReturn
 
 from actor.driver.errors import (
-    CartAlreadyConnectedError, CartDisconnectedError, CartError, CartFrameError, CartNotConnectedError,
-    CartTimeoutError, firmware_error,
+    CartAlreadyConnectedError,
+    CartDisconnectedError,
+    CartError,
+    CartFrameError,
+    CartNotConnectedError,
+    CartTimeoutError,
+    firmware_error,
 )
 from actor.driver.frames import REPLY_SLACK_MS, CartReading, FrameTracker, split_burst
 from actor.driver.link import SerialLink
 from protocol.firmware import (
-    ACKNOWLEDGE, BAUD_RATE, ERROR_NAMES, ERROR_POWER_UP, ERROR_TIMEOUT, TIMEOUT_MS, Status, voltage_to_command,
+    ACKNOWLEDGE,
+    BAUD_RATE,
+    ERROR_NAMES,
+    ERROR_POWER_UP,
+    ERROR_TIMEOUT,
+    TIMEOUT_MS,
+    Status,
+    voltage_to_command,
 )
 
 log = logging.getLogger(__name__)

@@ -3,7 +3,12 @@
 from __future__ import annotations
 
 from simulator.plant import PlantParams
-from simulator.plant.fidelity import DEFAULT_OBSERVER_GAIN, Episodes, evaluate, physics_rollout
+from simulator.plant.fidelity import (
+    DEFAULT_OBSERVER_GAIN,
+    Episodes,
+    evaluate,
+    physics_rollout,
+)
 
 READING_ONLY = ("quantization", "sensor_noise")
 """Encoder effects: rollouts predict the true position, so switching them off changes no figure."""

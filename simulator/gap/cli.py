@@ -16,7 +16,8 @@ import sys
 import time
 from pathlib import Path
 
-from protocol.cli_input import InputError, Parser, output_dir, whole
+from protocol.commandline import InputError, Parser, output_dir, whole
+from simulator.evaluation import PolicyLearner
 from simulator.gap.data import GapError, load_real
 from simulator.gap.diagnose import DiagnosisSettings, check_effect_names, diagnose
 from simulator.gap.models import BASE_EFFECTS, FitSettings
@@ -56,14 +57,17 @@ def sim_spec(words: list[str]) -> str:
     return ",".join([first, *rest]) if rest else first
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, learn_policy: PolicyLearner | None = None) -> int:
+    """``dcmotor gap``; ``learn_policy`` learns the policy gap's policy and the self-test's nfq
+    collection policy (``deploy.gap`` hands it the learner's), without it those parts are refused."""
     args = parse(list(sys.argv[1:] if argv is None else argv))
     began = time.time()
     try:
         if args.selftest:
             from simulator.gap.selftest import SelftestSettings, run_selftest
             output_dir(args.out)
-            summary = run_selftest(SelftestSettings(seed=args.seed, max_cases=args.cases), out=Path(args.out))
+            summary = run_selftest(SelftestSettings(seed=args.seed, max_cases=args.cases), out=Path(args.out),
+                                   learn_policy=learn_policy)
             print(f"dcmotor gap --selftest: top-1 {summary['top1_accuracy']:.2f}, pairs {summary['pair_accuracy']}, "
                   f"median 50-step shrink {summary['median_shrink_rollout_50']:.2f} over {summary['cases']} cases; "
                   f"wrote {args.out}")
@@ -87,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
             except ParamsError as error:
                 raise GapError(f"--real-system: {error}") from error
         output_dir(args.out)  # the report is written after minutes of fitting: refuse a bad folder now
-        diagnosis = diagnose(real, spec, list(args.real), settings, real_system=real_system)
+        diagnosis = diagnose(real, spec, list(args.real), settings, real_system=real_system, learn_policy=learn_policy)
     except (GapError, InputError) as error:
         print(f"dcmotor gap: {error}", file=sys.stderr)
         return 2

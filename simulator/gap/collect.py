@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from protocol.golfcart import Transitions
+from protocol.policy import QNetwork
 from protocol.task import TaskSettings
 from simulator.env import GolfCartVecEnv
 from simulator.plant import PlantDynamics, PlantParams
@@ -35,23 +36,23 @@ class CollectSettings:
     seed: int = 0
 
 
-def collect(params: PlantParams, policy: str, settings: CollectSettings, nfq_layers=None, source: str = "plant"
-            ) -> Transitions:
-    """``settings.episodes`` episodes of ``params`` under ``policy`` (``nfq_layers``: a Q network for nfq)."""
+def collect(params: PlantParams, policy: str, settings: CollectSettings, network: QNetwork | None = None,
+            source: str = "plant") -> Transitions:
+    """``settings.episodes`` episodes of ``params`` under ``policy`` (``network``: the Q network for nfq)."""
     if policy not in POLICIES:
         raise ValueError(f"unknown collection policy '{policy}'; known: {', '.join(POLICIES)}")
     rng = np.random.default_rng(settings.seed)
     n, task = settings.episodes, TaskSettings()
     env = GolfCartVecEnv(PlantDynamics(params, n=n, seed=settings.seed), n=n, task=task, seed=settings.seed)
     state = env.reset()
-    choose = _policy(policy, n, rng, settings, nfq_layers)
+    choose = _policy(policy, n, rng, settings, network)
     rows: dict[str, list] = {k: [] for k in ("pos", "vel", "voltage", "action", "cost", "next_pos", "next_vel",
                                              "next_voltage", "failed", "episode", "step")}
     for step in range(task.episode_steps):
         live = ~env.done
         if not live.any():
             break
-        action = choose(state, step)
+        action = choose(np.column_stack([state, env.pending]), step)  # FEATURES order
         nxt, cost, terminated, _, _ = env.step(action)
         for name, value in (("pos", state[:, 0]), ("vel", state[:, 1]), ("voltage", state[:, 2]), ("action", action),
                             ("cost", cost), ("next_pos", nxt[:, 0]), ("next_vel", nxt[:, 1]),
@@ -71,7 +72,8 @@ def collect(params: PlantParams, policy: str, settings: CollectSettings, nfq_lay
 _DTYPES = {"action": np.int8, "failed": bool, "episode": np.int32, "step": np.int32}
 
 
-def _policy(policy: str, n: int, rng: np.random.Generator, settings: CollectSettings, nfq_layers):
+def _policy(policy: str, n: int, rng: np.random.Generator, settings: CollectSettings, network: QNetwork | None):
+    """``choose(rows, step)``: actions for (n, 4) rows in ``protocol.policy.FEATURES`` order."""
     if policy == "random":
         action = rng.integers(0, 2, n)
         hold = rng.integers(1, 4, n)
@@ -94,20 +96,12 @@ def _policy(policy: str, n: int, rng: np.random.Generator, settings: CollectSett
             desired = np.clip(kp * (target - state[:, 0]) - kd * state[:, 1], -1.0, 1.0)
             return (desired > state[:, 2]).astype(int)
         return choose
+    if network is None:
+        raise ValueError("the nfq collection policy needs a Q network")
+    greedy = network.policy()
+
     def choose(state, step):
-        action = greedy_actions(nfq_layers, state)
+        action = greedy(state[None, :, greedy.columns])[0]
         explore = rng.random(n) < settings.epsilon
         return np.where(explore, rng.integers(0, 2, n), action)
     return choose
-
-
-def greedy_actions(layers, states: np.ndarray) -> np.ndarray:
-    """The action of lower Q (cost-to-go) for each state, from the network's layers ((fan_in, fan_out)
-    weights, a sigmoid after each; the output transform is monotonic, so outputs compare as Q does)."""
-    values = []
-    for action in (0, 1):
-        x = np.concatenate([states, np.full((len(states), 1), float(action))], axis=1)
-        for weight, bias in layers:
-            x = 1.0 / (1.0 + np.exp(-(x @ np.asarray(weight, np.float64) + np.asarray(bias, np.float64))))
-        values.append(x[:, 0])
-    return (values[1] < values[0]).astype(int)

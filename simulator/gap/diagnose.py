@@ -15,10 +15,19 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from protocol.golfcart import Transitions
+from simulator.evaluation import PolicyLearner
 from simulator.gap.data import GapError, SplitSettings, episodes_of, split
-from simulator.gap.models import (BASE_EFFECTS, FitSettings, Model, Starts, base_params, fit_model, simulator_under_test,
-                                  squared_errors)
-from simulator.gap.select import SelectSettings, Selection, penalised, select
+from simulator.gap.models import (
+    BASE_EFFECTS,
+    FitSettings,
+    Model,
+    Starts,
+    base_params,
+    fit_model,
+    simulator_under_test,
+    squared_errors,
+)
+from simulator.gap.select import Selection, SelectSettings, penalised, select
 from simulator.gap.shrink import PolicySettings, policy_gap, rmse_pair, shrink_intervals
 from simulator.gap.where import WhereSettings, session_label, where
 from simulator.plant import EFFECTS, ParamsError, PlantParams, load_params
@@ -55,9 +64,12 @@ class Diagnosis:
 
 
 def diagnose(real: Transitions, sim_spec: str, real_files: list[str], settings: DiagnosisSettings = DiagnosisSettings(),
-             real_system=None, log=print) -> Diagnosis:
+             real_system=None, log=print, learn_policy: PolicyLearner | None = None) -> Diagnosis:
     """The whole diagnosis of ``sim_spec`` against ``real``; ``real_system`` (a PlantParams or Dynamics)
-    is what the policy is also run on, where the real system can be run."""
+    is what the policy is also run on, where the real system can be run; ``learn_policy`` learns the
+    policy of the policy gap (needed unless ``settings.policy`` is None)."""
+    if settings.policy is not None and learn_policy is None:
+        raise GapError("the policy gap needs a policy learner (learn_policy), or settings.policy = None")
     keep = []
     if sim_spec.startswith("physics:"):  # sessions a given file was identified on are never held out
         try:
@@ -86,7 +98,7 @@ def diagnose(real: Transitions, sim_spec: str, real_files: list[str], settings: 
     shrink_ci = shrink_intervals(before, after, held, seed=settings.select.seed)
     if settings.policy is not None:
         log("gap: policy gap (NFQ in the simulator before, greedy in before / after / real)")
-        shrink["policy"] = policy_gap(sim, final, real_system, settings.policy,
+        shrink["policy"] = policy_gap(sim, final, real_system, learn_policy, settings.policy,
                                       real_note="the recorded system cannot be run from here" if real_system is None
                                       else "")
     else:

@@ -17,7 +17,13 @@ from protocol.golfcart import Transitions
 from simulator.gap.data import GapError, load_real
 from simulator.knn import KnnDynamics
 from simulator.plant import EFFECTS, ParamsError, PlantParams, load_params
-from simulator.plant.fidelity import DEFAULT_OBSERVER_GAIN, Episodes, build_episodes, knn_rollout, physics_rollout
+from simulator.plant.fidelity import (
+    DEFAULT_OBSERVER_GAIN,
+    Episodes,
+    build_episodes,
+    knn_rollout,
+    physics_rollout,
+)
 from simulator.plant.fitting import PRIOR_FIXED, FitResult, Objective, fit
 from simulator.plant.identify import STARTING_VALUES, encoder_effects
 

@@ -22,7 +22,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from simulator.gap.models import FitSettings, Model, Starts, combined, fit_model, squared_errors
+from simulator.gap.models import (
+    FitSettings,
+    Model,
+    Starts,
+    combined,
+    fit_model,
+    squared_errors,
+)
 from simulator.plant import EFFECTS, PlantParams
 from simulator.plant.fidelity import Episodes
 from simulator.plant.fitting import EFFECT_FIT_PARAMS, Objective

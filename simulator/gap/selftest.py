@@ -23,12 +23,14 @@ from pathlib import Path
 
 import numpy as np
 
+from protocol.policy import QNetwork
+from simulator.evaluation import PolicyLearner
 from simulator.gap.collect import POLICIES, CollectSettings, collect
 from simulator.gap.data import GapError, split
 from simulator.gap.diagnose import DiagnosisSettings, diagnose
 from simulator.gap.models import BASE_EFFECTS, FitSettings, Model, Starts
 from simulator.gap.select import NOT_CANDIDATES
-from simulator.plant import PlantParams
+from simulator.plant import PlantDynamics, PlantParams, load_params
 
 BASE_RANGES = {
     "motor": {"speed_per_volt": (3.0, 6.0), "time_constant_s": (0.04, 0.12)},
@@ -125,10 +127,10 @@ def all_cases(settings: SelftestSettings) -> list[Case]:
     return cases[first::every]
 
 
-def run_case(case: Case, settings: SelftestSettings, nfq_layers, log=print) -> dict:
+def run_case(case: Case, settings: SelftestSettings, network: QNetwork | None, log=print) -> dict:
     rng = np.random.default_rng(case.seed)
     case.truth = draw_plant(case.effects, rng)
-    real = collect(case.truth, case.policy, CollectSettings(settings.episodes, seed=case.seed), nfq_layers,
+    real = collect(case.truth, case.policy, CollectSettings(settings.episodes, seed=case.seed), network,
                    source=f"case{case.seed}")
     base = tuple(e for e in BASE_EFFECTS if e not in case.effects)
     diagnosis_settings = DiagnosisSettings(fit=replace(settings.fit, seed=case.seed), policy=None, base=base,
@@ -144,7 +146,7 @@ def run_case(case: Case, settings: SelftestSettings, nfq_layers, log=print) -> d
                 "transitions": len(real)}
     report = diagnosis.report
     verdict = report["verdict"]
-    named, tied = list(verdict["effects"]), list(verdict["tied_with"])
+    named = list(verdict["effects"])
     right = is_right(case.effects, verdict)
     trace = footprint(case, real, diagnosis_settings)
     shrink = report["shrink"]["rollout_50"]
@@ -235,25 +237,22 @@ def summarise(results: list[dict]) -> dict:
     }
 
 
-def nfq_policy(settings: SelftestSettings):
-    """A greedy NFQ network learned on the shipped plant (not on any case's plant)."""
-    import torch
-
-    from learner.nfq import NFQSettings, train
-    from simulator.plant import PlantDynamics, load_params
-    torch.set_num_threads(1)
-    return train(NFQSettings(episodes=settings.nfq_episodes, seed=settings.seed), PlantDynamics(load_params())).layers
-
-
-def run_selftest(settings: SelftestSettings = SelftestSettings(), out: Path | None = None, log=print) -> dict:
+def run_selftest(settings: SelftestSettings = SelftestSettings(), out: Path | None = None, log=print,
+                 learn_policy: PolicyLearner | None = None) -> dict:
+    """Every case of ``settings``; ``learn_policy`` learns the nfq collection policy on the shipped
+    plant (not on any case's plant), needed when that policy is among ``settings.policies``."""
     cases = all_cases(settings)
-    layers = nfq_policy(settings) if any(c.policy == "nfq" for c in cases) else None
+    network = None
+    if any(c.policy == "nfq" for c in cases):
+        if learn_policy is None:
+            raise GapError("the nfq collection policy needs a policy learner (learn_policy)")
+        network = learn_policy(PlantDynamics(load_params()), settings.nfq_episodes, settings.seed)
     results = []
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "selftest.jsonl").write_text("")
     for case in cases:
-        results.append(run_case(case, settings, layers, log))
+        results.append(run_case(case, settings, network, log))
         if out is not None:  # one line per case as it ends: a run cut short still leaves its cases
             with open(out / "selftest.jsonl", "a") as lines:
                 lines.write(json.dumps(results[-1]) + "\n")

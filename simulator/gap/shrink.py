@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from simulator.dynamics import Dynamics
+from simulator.evaluation import PolicyLearner, evaluate
 from simulator.gap.models import METRICS, Model, Starts
 from simulator.knn import KnnDynamics
 from simulator.plant import PlantDynamics, PlantParams
@@ -59,25 +60,20 @@ def dynamics_of(model: Model | PlantParams, seed: int = 0) -> Dynamics:
     return PlantDynamics(model.params, seed=seed)
 
 
-def policy_gap(before: Model, after: Model, real: PlantParams | KnnDynamics | None,
+def policy_gap(before: Model, after: Model, real: PlantParams | KnnDynamics | None, learn_policy: PolicyLearner,
                settings: PolicySettings = PolicySettings(), real_note: str = "") -> dict:
-    """Train in ``before``, run greedily in before / after / real; each: success rate and steps to goal."""
-    import torch  # the learner's torch, only when a policy is asked for
-
-    from learner.evaluate import evaluate
-    from learner.nfq import NFQSettings, train
-    torch.set_num_threads(1)
-    nfq = NFQSettings(episodes=settings.episodes, seed=settings.seed)
-    result = train(nfq, dynamics_of(before, settings.seed))
+    """Learn in ``before`` with ``learn_policy``, run greedily in before / after / real; each: success
+    rate and steps to goal."""
+    network = learn_policy(dynamics_of(before, settings.seed), settings.episodes, settings.seed)
     systems = {"simulator_before": dynamics_of(before), "simulator_after": dynamics_of(after)}
     if isinstance(real, PlantParams):
         systems["real"] = PlantDynamics(real, seed=settings.seed)
     elif real is not None:
         systems["real"] = real
     out: dict = {"trained_in": before.name, "training_episodes": settings.episodes,
-                 "training_successes": result.train_successes}
+                 "training_successes": network.meta.get("training_successes")}
     for name, dynamics in systems.items():
-        evaluation = evaluate([result.layers], dynamics, scales=[nfq.input_scale])[0]
+        evaluation = evaluate([network.weights], dynamics, scales=[network.input_scale], features=network.features)[0]
         steps = evaluation.mean_steps_to_goal
         out[name] = {"success_rate": evaluation.success_rate,
                      "mean_steps_to_goal": None if math.isnan(steps) else steps,

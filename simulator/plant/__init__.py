@@ -5,7 +5,14 @@
 parameter file; ``load_params()`` reads the one identified from the real golf-cart sessions).
 """
 
-from simulator.plant.effects import DEFAULT_PARAMS_FILE, EFFECTS, MOTOR_PARAMS, ParamsError, PlantParams, load_params
+from simulator.plant.effects import (
+           DEFAULT_PARAMS_FILE,
+           EFFECTS,
+           MOTOR_PARAMS,
+           ParamsError,
+           PlantParams,
+           load_params,
+)
 from simulator.plant.plant import Plant, PlantDynamics
 
 __all__ = ["DEFAULT_PARAMS_FILE", "EFFECTS", "MOTOR_PARAMS", "ParamsError", "Plant", "PlantDynamics",

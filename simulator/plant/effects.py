@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
-from protocol.cli_input import read_json
+from protocol.commandline import read_json
 
 FORMAT = "dcmotor-plant/2"
 OLD_FORMAT = "dcmotor-plant/1"

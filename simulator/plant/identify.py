@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from protocol.cli_input import InputError, Parser, number, output_file, whole
+from protocol.commandline import InputError, Parser, number, output_file, whole
 from protocol.golfcart import DataError, Transitions, load_transitions
 from simulator.plant.effects import EFFECTS, ParamsError, PlantParams
 from simulator.plant.fidelity import DEFAULT_OBSERVER_GAIN, Episodes, build_episodes

@@ -12,10 +12,16 @@ from collections import deque
 import numpy as np
 
 from simulator.dynamics import Dynamics, StepResult
-from simulator.plant.effects import PlantParams
 from simulator.plant import kernel
+from simulator.plant.effects import PlantParams
 from simulator.plant.kernel import GRIP, MOTOR_POS, WHEEL_POS
-from simulator.plant.model import Coefficients, WheelState, integrate, integrate_step, read_encoder
+from simulator.plant.model import (
+    Coefficients,
+    WheelState,
+    integrate,
+    integrate_step,
+    read_encoder,
+)
 
 
 class Plant:

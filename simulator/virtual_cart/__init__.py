@@ -6,6 +6,11 @@
 from simulator.virtual_cart.cli import main
 from simulator.virtual_cart.device import VirtualCart
 from simulator.virtual_cart.faults import FaultPlan
-from simulator.virtual_cart.record import read_records, reply_times_ms, status_periods_ms, summary_ms
+from simulator.virtual_cart.record import (
+    read_records,
+    reply_times_ms,
+    status_periods_ms,
+    summary_ms,
+)
 
 __all__ = ["FaultPlan", "VirtualCart", "main", "read_records", "reply_times_ms", "status_periods_ms", "summary_ms"]

@@ -6,7 +6,7 @@ import signal
 import sys
 import threading
 
-from protocol.cli_input import Parser, number, whole
+from protocol.commandline import Parser, number, whole
 from simulator.virtual_cart.faults import FaultPlan
 
 

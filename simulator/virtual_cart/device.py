@@ -68,7 +68,10 @@ class VirtualCart:
         if not -10.0 <= start_position <= 10.0:
             raise ValueError(f"--start-position must be a wheel position in revolutions, got {start_position}")
         # Build the plant now, so a bad parameter file or effect name fails in the caller.
-        from simulator.plant import Plant, load_params  # imported here: the plant is a heavier dependency
+        from simulator.plant import (  # imported here: the plant is a heavier dependency
+            Plant,
+            load_params,
+        )
 
         params = load_params(params_path)
         self.effects_off = list(effects_off)

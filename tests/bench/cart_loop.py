@@ -12,7 +12,7 @@ runs 250 steps at the firmware's 50 Hz. The actuation delay is the task's: the r
 is the command decided at status k-1 (the pending one), so the state at status k is (pos, vel,
 the command sent at k-1 (applied now), the command sent at k (pending)). Entering the forbidden set
 commands 0 and ends the episode. The outcome goes through the simulators' success measures
-(``learner.rollout.Episodes``), so the figures mean the same.
+(``simulator.rollout.Episodes``), so the figures mean the same.
 """
 
 from __future__ import annotations
@@ -31,9 +31,10 @@ sys.path.insert(0, str(REPO))
 import numpy as np  # noqa: E402
 
 from actor.driver import CartError, SerialCart  # noqa: E402
-from learner.evaluate import (EVAL_SEED, Controller, Evaluation, GreedyController, fixed_starts,  # noqa: E402
-                              read_policy, summarise)
-from learner.rollout import Episodes  # noqa: E402
+from protocol.policy_file import read_policy  # noqa: E402
+from simulator.evaluation import (EVAL_SEED, Controller, Evaluation, GreedyController, fixed_starts,  # noqa: E402
+                                  summarise)
+from simulator.rollout import Episodes  # noqa: E402
 from protocol.task import TaskSettings, classify_one, ramp_one  # noqa: E402
 
 
@@ -41,7 +42,7 @@ def cart_episode(controller: Controller, start: float, task: TaskSettings, seed:
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
     """(states (T, 3), actions, costs, next states, steps run) of one real-time episode."""
     controller.reset(1)
-    command = [sys.executable, "-m", "protocol.cli", "virtual-cart", "--seed", str(seed),
+    command = [sys.executable, "-m", "deploy.cli", "virtual-cart", "--seed", str(seed),
                "--start-position", repr(start + task.target), "--duration", str(task.episode_steps * 0.02 + 30)]
     if params:
         command += ["--params", params]
@@ -139,8 +140,8 @@ def main() -> int:
     parser.add_argument("--seeds", type=int, nargs="*", default=None, help="only the networks of these training seeds")
     args = parser.parse_args()
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from learner.nfq import NFQSettings
-    from learner.references import tuned_classical
+    from learner.core.nfq import NFQSettings
+    from learner.references.command import tuned_classical
     task = TaskSettings()
     classical = {name: tuned_classical(name, task) for name in ("pid", "bang_bang")}
     networks: dict[str, list] = {}

@@ -128,7 +128,7 @@ def main() -> int:
     total = args.minutes * 60
     run = "chaos"
     keys = out / "keys"
-    subprocess.run([sys.executable, "-m", "protocol.cli", "keys", "--out", str(keys), "--run", run, "--actors", "cart-0"],
+    subprocess.run([sys.executable, "-m", "deploy.cli", "keys", "--out", str(keys), "--run", run, "--actors", "cart-0"],
                    check=True, capture_output=True, timeout=60)
     make_namespace()
     script = Path(__file__).resolve().parents[2] / "deploy" / "realtime" / "kworker-priority.sh"

@@ -4,7 +4,7 @@
                                       [--sb3-seeds 0 1] [--cart-starts 20] [--cart-seeds 0 1] [--episodes N] [--data DIR]
 
 Per simulator and controller: success rate, mean steps to the goal, failures (entered the
-forbidden set), mean cost, through ``learner.evaluate`` (success = in the goal set at step 250).
+forbidden set), mean cost, through ``simulator.evaluation`` (success = in the goal set at step 250).
 ``oracle`` knows the simulator (exact DP on the 1-NN model, beam search on the plant); ``pid`` and
 ``bang_bang`` are tuned by search on the physics plant (on starts of their own seed); ``authors_nets``
 are the authors' final hardware networks (mean, min and max over the 8 sessions); ``sb3_dqn`` is
@@ -34,11 +34,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from learner.evaluate import (EVAL_SEED, controller_episodes, fixed_starts,  # noqa: E402
-                              greedy_episodes, save_policy, summarise)
-from learner.nfq import NFQSettings, train_lanes  # noqa: E402
-from learner.references import authors_networks, oracle_for, tuned_classical  # noqa: E402
-from learner.sb3_baseline import available as sb3_available  # noqa: E402
+from protocol.policy_file import save_policy  # noqa: E402
+from simulator.evaluation import (EVAL_SEED, controller_episodes, fixed_starts,  # noqa: E402
+                                  greedy_episodes, summarise)
+from learner.core.nfq import NFQSettings, train_lanes  # noqa: E402
+from learner.references.command import authors_networks, oracle_for, tuned_classical  # noqa: E402
+from learner.references.sb3_baseline import available as sb3_available  # noqa: E402
 from protocol.golfcart import DEFAULT_DATA_DIR  # noqa: E402
 from protocol.task import TaskSettings  # noqa: E402
 
@@ -112,7 +113,7 @@ def simulator(name: str, dynamics, args: argparse.Namespace, classical: dict, st
     report["authors_nets"] = {**mean_over(rows), "success_min": min(r["success_rate"] for r in rows),
                               "success_max": max(r["success_rate"] for r in rows)}
     if sb3_available() and args.sb3_seeds:
-        from learner.sb3_baseline import train_dqn
+        from learner.references.sb3_baseline import train_dqn
         started = time.perf_counter()
         runs = [figures(controller_episodes(train_dqn(dynamics, seed, TASK), dynamics, TASK, starts), 1)[0][0]
                 for seed in args.sb3_seeds]

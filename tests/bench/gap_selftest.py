@@ -22,6 +22,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
+from deploy.gap import learn_policy  # noqa: E402
 from simulator.gap.selftest import SelftestSettings, run_selftest, summarise  # noqa: E402
 
 
@@ -59,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
         summary = run_selftest(SelftestSettings(seeds=args.seeds, pairs=not args.no_pairs, max_cases=args.cases,
                                                 seed=args.seed, shard=shard, singles=not args.pairs_only,
                                                 skip=frozenset(done)), out=Path(args.out),
-                               log=lambda line: print(line, flush=True))
+                               log=lambda line: print(line, flush=True), learn_policy=learn_policy)
         summary["seconds"] = round(time.time() - began, 1)
     targets = {"top1_accuracy": 0.9, "median_shrink_rollout_50": 0.5, "pair_accuracy": 0.7}
     summary["targets_met"] = {k: (summary[k] is not None and summary[k] >= v) for k, v in targets.items()}

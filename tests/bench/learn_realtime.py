@@ -86,7 +86,7 @@ def one_run(args, out: Path, sims: int) -> dict:
 
 
 def _greedy(snapshot: wire.Snapshot) -> dict:
-    from learner.evaluate import evaluate
+    from simulator.evaluation import evaluate
     from simulator.plant import PlantDynamics, load_params
 
     return evaluate([snapshot.layers], PlantDynamics(load_params()), scales=[snapshot.input_scale],

@@ -5,7 +5,7 @@
 
 For each pattern-set size it times, on random rows, side by side in one process: the targets for
 both actions in one network pass and one full-batch Rprop epoch, each with the fused C kernel
-(learner/fused.py; the default where it builds) and with the torch code of the stacked network
+(learner/core/fused.py; the default where it builds) and with the torch code of the stacked network
 (the fallback); the same epoch with torch autograd and torch.optim.Rprop (the authors' way); and
 one fused epoch of 5 lanes batched into one pass (per lane); and, where numba is installed (the
 ``bench`` extra), the loss-and-gradient pass of the numba version of the kernel
@@ -27,10 +27,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from learner import fused  # noqa: E402
-from learner.fit import RpropSettings, StackedMLP, StackedRprop  # noqa: E402
-from learner.network import init_weights, layer_sizes  # noqa: E402
-from learner.nfq import compute_targets  # noqa: E402
+from learner.core import fused  # noqa: E402
+from learner.core.fit import RpropSettings, StackedMLP, StackedRprop  # noqa: E402
+from learner.core.network import init_weights, layer_sizes  # noqa: E402
+from learner.core.nfq import compute_targets  # noqa: E402
 
 try:
     sys.path.insert(0, str(Path(__file__).resolve().parent))

@@ -1,4 +1,4 @@
-"""A numba version of the fused fit kernel (learner/fused.c), for the side-by-side measurement only.
+"""A numba version of the fused fit kernel (learner/core/fused.c), for the side-by-side measurement only.
 
 Same computation as ``fused_loss_grad``: per lane, the weighted squared error of a sigmoid MLP
 (a sigmoid after every layer) over all rows, and its gradient laid out like
@@ -101,7 +101,7 @@ vectorise the exponential, so sums depend on the CPU's vector width, as the C ke
 
 def loss_and_gradients(sizes: tuple[int, ...], flat: np.ndarray, x: np.ndarray, target: np.ndarray,
                        row_weight: np.ndarray, variant: str = "numba") -> tuple[np.ndarray, np.ndarray]:
-    """(lanes,) loss and (lanes, parameters) gradient, like ``learner.fused.Kernel.loss_and_gradients``."""
+    """(lanes,) loss and (lanes, parameters) gradient, like ``learner.core.fused.Kernel.loss_and_gradients``."""
     lanes = flat.shape[0]
     loss = np.empty(lanes, dtype=np.float32)
     grad = np.empty_like(flat)

@@ -26,9 +26,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from learner import fused  # noqa: E402
-from learner.commands import summarize  # noqa: E402
-from learner.nfq import NFQSettings, train  # noqa: E402
+from learner.core import fused  # noqa: E402
+from learner.commands.train import summarize  # noqa: E402
+from learner.core.nfq import NFQSettings, train  # noqa: E402
 from protocol.golfcart import DEFAULT_DATA_DIR  # noqa: E402
 from protocol.task import TaskSettings  # noqa: E402
 from simulator.knn import KnnDynamics  # noqa: E402

@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
 
     with tempfile.TemporaryDirectory() as folder:
         record = Path(folder) / "device.jsonl"
-        command = [sys.executable, "-m", "protocol.cli", "virtual-cart", "--record", str(record),
+        command = [sys.executable, "-m", "deploy.cli", "virtual-cart", "--record", str(record),
                    "--seed", str(args.seed), "--duration", str(args.seconds + 30)]
         if args.params:
             command += ["--params", args.params]

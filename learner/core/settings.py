@@ -24,8 +24,8 @@ import numpy as np
 import torch
 from msgspec import Meta
 
-from learner.network import layer_sizes
-from learner.schedules import EXPLORATIONS, STARTS
+from learner.core.network import layer_sizes
+from learner.core.schedules import EXPLORATIONS, STARTS
 from protocol.policy import DEFAULT_FEATURES, VALUE_TRANSFORMS, feature_columns
 from protocol.task import replace_fields
 

@@ -1,8 +1,8 @@
-"""The fused C kernel (learner/fused.c) for StackedMLP: built by the set-up step, loaded with ctypes.
+"""The fused C kernel (learner/core/fused.c) for StackedMLP: built by the set-up step, loaded with ctypes.
 
 The kernel runs a full-batch loss-and-gradient pass (and a forward pass) block by block with
 everything in L1, several times faster than the torch element-wise ops on one thread, and the
-Rprop step in one call instead of a dozen small torch ops. ``python -m learner.fused`` (run by
+Rprop step in one call instead of a dozen small torch ops. ``python -m learner.core.fused`` (run by
 ``make setup``) compiles it with the system C compiler into a cache directory, keyed by a hash of
 the source, the compiler, its flags and the CPU (``-march=native``), renamed into place atomically
 so parallel processes never load a half-written library. Training never compiles: it loads the
@@ -218,7 +218,7 @@ def _load() -> Kernel | None:
     try:
         library = library_path(compiler, cache_dir())
         if not library.exists():
-            raise FusedUnavailable(f"not built for {compiler!r} on this CPU (run 'python -m learner.fused'; "
+            raise FusedUnavailable(f"not built for {compiler!r} on this CPU (run 'python -m learner.core.fused'; "
                                    "'make setup' does)")
         return Kernel(library)
     except (FusedUnavailable, OSError) as error:

@@ -24,14 +24,14 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from learner.evaluate import EVAL_SEED, fixed_starts
-from learner.rollout import run_episodes
 from protocol.task import TaskSettings
 from simulator.dynamics import Dynamics
 from simulator.env import GolfCartVecEnv
+from simulator.evaluation import EVAL_SEED, fixed_starts
+from simulator.rollout import run_episodes
 
 TUNING_SEED = 1
-"""Seed of the starts gains are tuned on (the evaluation uses ``learner.evaluate.EVAL_SEED``)."""
+"""Seed of the starts gains are tuned on (the evaluation uses ``simulator.evaluation.EVAL_SEED``)."""
 
 
 def ramp_toward(wish: np.ndarray, pending: np.ndarray) -> np.ndarray:

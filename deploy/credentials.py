@@ -28,7 +28,7 @@ import secrets
 import sys
 from pathlib import Path
 
-from protocol.cli_input import output_dir
+from protocol.commandline import output_dir
 from protocol.keys import check_actor, check_run
 
 VALID_DAYS = 825

@@ -35,7 +35,7 @@ def copy_slots(plant: PlantDynamics, source: np.ndarray, target: np.ndarray) -> 
 
 
 class PlantPlanner:
-    """Beam-search planner on a noise-free copy of the plant (a ``learner.evaluate.Controller``).
+    """Beam-search planner on a noise-free copy of the plant (a ``simulator.evaluation.Controller``).
 
     ``act`` plans from the starts at step 0 (the states' positions, at rest) and then plays the
     plans open loop, one step per call.

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from learner.nfq import NFQSettings
+from learner.core.nfq import NFQSettings
 
 SWEEPS: dict[str, tuple[str, list]] = {
     "a_parameters": ("parameters", [39, 61, 91, 121, 171]),
@@ -42,13 +42,13 @@ def _train_group(job: dict) -> dict:
     import torch
 
     torch.set_num_threads(1)
-    from learner.evaluate import evaluate
+    from simulator.evaluation import evaluate
     from simulator.knn import KnnDynamics
 
     dynamics = KnnDynamics.from_files(job["data"])
     lanes = [NFQSettings(**settings) for settings in job["lanes"]]
     started = time.perf_counter()
-    from learner.nfq import train_lanes
+    from learner.core.nfq import train_lanes
 
     results = train_lanes(lanes, dynamics)
     wall = time.perf_counter() - started
@@ -97,7 +97,7 @@ def _row(result: dict) -> dict:
 def report(results: dict[str, dict], sweeps: list[str], best: bool, base: NFQSettings, episodes: int | None,
            out: Path) -> dict:
     """Print the table beside the paper's numbers, draw the figures, return everything as a dict."""
-    from learner.figures import plot_run
+    from learner.commands.figures import plot_run
 
     table: dict[str, dict] = {}
     for name in sweeps:
@@ -129,8 +129,13 @@ def report(results: dict[str, dict], sweeps: list[str], best: bool, base: NFQSet
 
 
 def main(argv: list[str] | None = None) -> int:
-    from protocol.cli_input import InputError, Parser, output_dir, whole
-    from protocol.golfcart import DEFAULT_DATA_DIR, DataError, load_transitions, session_files
+    from protocol.commandline import InputError, Parser, output_dir, whole
+    from protocol.golfcart import (
+        DEFAULT_DATA_DIR,
+        DataError,
+        load_transitions,
+        session_files,
+    )
 
     parser = Parser(prog="dcmotor reproduce", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sweeps", nargs="*", default=list(SWEEPS), choices=list(SWEEPS), help="which sweeps")

@@ -2,7 +2,7 @@
 
 Every input (options, settings, the simulator's files, the policy file, the output folder) is
 checked before any work, and a refusal is one line naming what is wrong, exit status 2
-(``protocol.cli_input``). Which simulator runs: ``learner.simulators``.
+(``protocol.commandline``). Which simulator runs: ``simulator.choice``.
 """
 
 from __future__ import annotations
@@ -17,14 +17,20 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from learner.evaluate import PolicyError, evaluate, greedy_episodes, read_policy, save_policy
-from learner.figures import plot_run, plot_trajectories
-from learner.nfq import LaneResult, NFQSettings, train
-from learner.settings import PRESETS
-from learner.simulators import SimulatorChoice, add_simulator_options, build_simulator, choose_simulator
-from protocol.cli_input import InputError, Parser, fail, output_dir, whole
+from learner.commands.figures import plot_run, plot_trajectories
+from learner.core.nfq import LaneResult, NFQSettings, train
+from learner.core.settings import PRESETS
+from protocol.commandline import InputError, Parser, fail, output_dir, whole
+from protocol.policy_file import PolicyError, read_policy, save_policy
 from protocol.task import TaskSettings
+from simulator.choice import (
+    SimulatorChoice,
+    add_simulator_options,
+    build_simulator,
+    choose_simulator,
+)
 from simulator.dynamics import Dynamics
+from simulator.evaluation import evaluate, greedy_episodes
 
 __all__ = ["add_simulator_options", "make_dynamics", "parse_overrides", "train_main", "evaluate_main"]
 
@@ -50,7 +56,7 @@ def parse_overrides(pairs: list[str], settings: NFQSettings) -> NFQSettings:
 
 
 def make_dynamics(args: argparse.Namespace, **uses: bool) -> tuple[Dynamics, str]:
-    """The simulator the options ask for, loaded, and a one-line description (``learner.simulators``)."""
+    """The simulator the options ask for, loaded, and a one-line description (``simulator.choice``)."""
     return build_simulator(choose_simulator(args, **uses))
 
 

@@ -10,7 +10,7 @@ The rule, the same for ``dcmotor train``, ``evaluate`` and ``reference``:
   once are refused (say which with ``--sim``); with neither, 1-NN where the shared recordings are
   present, else physics.
 - ``dcmotor evaluate`` without ``--sim``, ``--data`` or ``--params`` uses the simulator recorded in
-  the policy file (``learner.evaluate.simulator_record``); files older than the record get ``auto``.
+  the policy file (``simulator.evaluation.simulator_record``); files older than the record get ``auto``.
 
 A command for which an option means something besides the simulator (``reference pid`` tunes its
 gains on ``--params``; ``reference authors_nets`` reads its networks from ``--data``) says so, and
@@ -23,7 +23,7 @@ import argparse
 from dataclasses import dataclass
 from pathlib import Path
 
-from protocol.cli_input import InputError
+from protocol.commandline import InputError
 from protocol.golfcart import DEFAULT_DATA_DIR, DataError, session_files
 from simulator.dynamics import Dynamics
 
@@ -57,7 +57,7 @@ class SimulatorChoice:
 
     def record(self) -> dict:
         """The policy file's ``simulator`` field for this choice."""
-        from learner.evaluate import simulator_record
+        from protocol.policy_file import simulator_record
         return simulator_record(self.kind, self.data, self.params)
 
 

@@ -2,7 +2,7 @@
 
 Two threads, so that a slow disk never holds up receiving. The *receiver* takes batches from
 every actor of the run as they come, refuses what fails validation or arrives on another
-actor's key, and appends the rows the store does not hold yet (``learner.store``). The
+actor's key, and appends the rows the store does not hold yet (``learner.service.store``). The
 *committer*, every ``commit_interval_s``, takes what was appended so far and the
 acknowledgements it allows, makes it durable (one fdatasync for all of it: a group commit),
 and only then publishes the acknowledgements. So what an actor sees acknowledged is on disk.
@@ -19,7 +19,7 @@ from collections import deque
 import numpy as np
 import zenoh
 
-from learner.store import DatasetStore
+from learner.service.store import DatasetStore
 from protocol import wire
 from protocol.keys import RunKeys
 

@@ -2,26 +2,25 @@
 
     dcmotor reference oracle|pid|bang_bang|authors_nets|sb3_dqn [--sim auto|knn|physics] [--starts-seed S]
 
-Which simulator runs follows ``learner.simulators`` (``--params`` alone: physics; ``--data``:
+Which simulator runs follows ``simulator.choice`` (``--params`` alone: physics; ``--data``:
 1-NN); ``pid`` and ``bang_bang`` are tuned on the ``--params`` plant whatever ``--sim`` is, and
 ``authors_nets`` reads its networks from ``--data`` whatever ``--sim`` is.
 
 | controller     | what it is                                                                      |
 |----------------|----------------------------------------------------------------------------------|
-| oracle         | knows the simulator: exact DP on the 1-NN model (``learner.oracle``), beam search on copies of the plant (``learner.plant_planner``) |
+| oracle         | knows the simulator: exact DP on the 1-NN model (``learner.references.oracle``), beam search on copies of the plant (``learner.references.plant_planner``) |
 | pid            | position PID quantised to the +-0.1 ramp, gains tuned by search on the physics plant |
 | bang_bang      | full command with a braking curve, tuned by search on the physics plant          |
 | authors_nets   | the Q networks the authors' hardware runs ended with (``final_net_layers_*`` of each session) |
 | sb3_dqn        | Stable-Baselines3 DQN, default settings, 75,000 steps (optional extra)          |
 
-Each policy's ``learner.evaluate.Evaluation`` fields go to stderr as a JSON line, and one JSON
+Each policy's ``simulator.evaluation.Evaluation`` fields go to stderr as a JSON line, and one JSON
 object with all of them is the last line on stdout. Gains are tuned on starts of their own seed
-(``learner.controllers.TUNING_SEED``), never on the evaluation's.
+(``learner.references.controllers.TUNING_SEED``), never on the evaluation's.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -29,14 +28,20 @@ from pathlib import Path
 
 import numpy as np
 
-from learner.controllers import CONTROLLERS, tune
-from learner.evaluate import EVAL_SEED, Controller, evaluate, evaluate_controller, fixed_starts
-from learner.simulators import add_simulator_options, build_simulator, choose_simulator
-from protocol.cli_input import InputError, Parser, whole
+from learner.references.controllers import CONTROLLERS, tune
+from protocol.commandline import InputError, Parser, whole
 from protocol.golfcart import DEFAULT_DATA_DIR, DataError, load_session, session_files
 from protocol.policy import Weights, check_chain
 from protocol.task import TaskSettings
+from simulator.choice import add_simulator_options, build_simulator, choose_simulator
 from simulator.dynamics import Dynamics
+from simulator.evaluation import (
+    EVAL_SEED,
+    Controller,
+    evaluate,
+    evaluate_controller,
+    fixed_starts,
+)
 
 REFERENCES = ("oracle", "pid", "bang_bang", "authors_nets", "sb3_dqn")
 
@@ -81,10 +86,10 @@ def oracle_for(dynamics: Dynamics, task: TaskSettings = TaskSettings(), beam: in
     from simulator.plant import PlantDynamics
 
     if isinstance(dynamics, KnnDynamics):
-        from learner.oracle import KnnOracle
+        from learner.references.oracle import KnnOracle
         return KnnOracle(dynamics, task)
     if isinstance(dynamics, PlantDynamics):
-        from learner.plant_planner import PlantPlanner
+        from learner.references.plant_planner import PlantPlanner
         return PlantPlanner(dynamics.params, task, beam=beam)
     raise ValueError(f"no oracle for {type(dynamics).__name__}")
 
@@ -109,7 +114,7 @@ def main(argv: list[str]) -> int:
     if args.controller not in REFERENCES:
         parser.error(f"argument controller: unknown '{args.controller}'; choose one of {', '.join(REFERENCES)}")
     if args.controller == "sb3_dqn":
-        from learner.sb3_baseline import available
+        from learner.references.sb3_baseline import available
         if not available():
             parser.error("sb3_dqn needs stable-baselines3, an optional extra: pip install -e '.[bench]'")
     task = TaskSettings()
@@ -140,7 +145,7 @@ def main(argv: list[str]) -> int:
         for name, result in zip(networks, evaluate(list(networks.values()), dynamics, task, starts)):
             report["results"][name] = result.as_dict()
     else:
-        from learner.sb3_baseline import train_dqn
+        from learner.references.sb3_baseline import train_dqn
         for seed in args.seeds:
             report["results"][f"seed_{seed}"] = evaluate_controller(train_dqn(dynamics, seed, task), dynamics, task, starts).as_dict()
     for name, result in report["results"].items():

@@ -10,19 +10,19 @@ import importlib
 import sys
 
 SUBCOMMANDS = {
-    "train": ("learner.commands:train_main", "learn in simulation (the main job): NFQ on the 1-NN or physics simulator"),
-    "evaluate": ("learner.commands:evaluate_main", "run a saved policy greedily from the 100 fixed starts"),
-    "reference": ("learner.references:main", "the controllers NFQ is measured against (oracle, PID, bang-bang, the authors' nets, SB3 DQN)"),
-    "reproduce": ("learner.sweeps:main", "the paper's Fig. 3 sweeps and best-settings run, next to the paper's numbers"),
+    "train": ("learner.commands.train:train_main", "learn in simulation (the main job): NFQ on the 1-NN or physics simulator"),
+    "evaluate": ("learner.commands.train:evaluate_main", "run a saved policy greedily from the 100 fixed starts"),
+    "reference": ("learner.references.command:main", "the controllers NFQ is measured against (oracle, PID, bang-bang, the authors' nets, SB3 DQN)"),
+    "reproduce": ("learner.commands.reproduce:main", "the paper's Fig. 3 sweeps and best-settings run, next to the paper's numbers"),
     "identify": ("simulator.plant.identify:main", "fit the physics plant's effects to golf-cart sessions"),
     "virtual-cart": ("simulator.virtual_cart:main", "serve the physics plant on a pseudo-terminal, speaking the firmware's protocol"),
-    "learner": ("learner.service:main", "the learner process: refit NFQ on every actor's transitions, publish snapshots"),
+    "learner": ("learner.service.process:main", "the learner process: refit NFQ on every actor's transitions, publish snapshots"),
     "actor": ("actor.cli:actor_main", "the hardware actor: drive the cart at 50 Hz over its serial port"),
     "sim-actor": ("actor.cli:sim_actor_main", "simulator actors (1-NN or physics), one process each"),
-    "router": ("protocol.router:main", "a Zenoh router for actors and learners on other machines"),
-    "keys": ("protocol.keys_tool:main", "certificates, passwords, the snapshot-signing key and Zenoh configs for a deployment"),
-    "up": ("protocol.up:main", "the whole system on this machine: learner, virtual cart, hardware actor, sim actors"),
-    "gap": ("simulator.gap:main", "diagnose the sim-to-real gap: where it lies, which unmodelled effect, how far it shrinks"),
+    "router": ("deploy.router:main", "a Zenoh router for actors and learners on other machines"),
+    "keys": ("deploy.credentials:main", "certificates, passwords, the snapshot-signing key and Zenoh configs for a deployment"),
+    "up": ("deploy.up:main", "the whole system on this machine: learner, virtual cart, hardware actor, sim actors"),
+    "gap": ("deploy.gap:main", "diagnose the sim-to-real gap: where it lies, which unmodelled effect, how far it shrinks"),
 }
 
 

@@ -1,13 +1,13 @@
 """``dcmotor learner``: refit NFQ continuously on every actor's transitions, publish a snapshot
 after every iteration.
 
-Two processes. This one holds the Zenoh session: its intake (``learner.ingest``) takes
+Two processes. This one holds the Zenoh session: its intake (``learner.service.ingest``) takes
 transition batches from every actor of the run, validates them, drops what it holds already (by
 actor and sequence number), appends the rest to the dataset on disk, makes it durable in group
 commits and only then acknowledges it; it publishes the snapshots, answers queries for the
-newest, and sends the heartbeat. The fit (``learner.trainer``, a process of its own, so that its
+newest, and sends the heartbeat. The fit (``learner.service.trainer``, a process of its own, so that its
 Python work never holds up the intake) follows the dataset on disk, adds new rows to the NFQ
-learner (``learner.nfq.NFQ``, the same object ``dcmotor train`` drives), runs iteration after
+learner (``learner.core.nfq.NFQ``, the same object ``dcmotor train`` drives), runs iteration after
 iteration on everything so far, as fast as the machine allows, and hands over a snapshot after
 each; it checkpoints every ``checkpoint_every_s``.
 
@@ -36,12 +36,12 @@ from pathlib import Path
 
 import zenoh
 
-from learner.checkpoint import CheckpointError
-from learner.ingest import Ingest
-from learner.nfq import NFQSettings
-from learner.settings import PRESETS
-from learner.store import DatasetStore
-from learner.trainer import TrainerConfig, run_trainer
+from learner.core.nfq import NFQSettings
+from learner.core.settings import PRESETS
+from learner.service.checkpoint import CheckpointError
+from learner.service.ingest import Ingest
+from learner.service.store import DatasetStore
+from learner.service.trainer import TrainerConfig, run_trainer
 from protocol import telemetry, transport, wire
 from protocol.keys import RunKeys
 from protocol.signing import SnapshotSigner
@@ -238,7 +238,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str]) -> int:
     import signal
 
-    from learner.commands import parse_overrides
+    from learner.commands.train import parse_overrides
     from protocol.golfcart import DataError, load_transitions, session_files
 
     parser = build_parser()

@@ -1,6 +1,6 @@
 """The learner's fit, a process of its own: it follows the dataset on disk and refits NFQ.
 
-It never touches the network: the learner process (``learner.service``) receives, stores and
+It never touches the network: the learner process (``learner.service.process``) receives, stores and
 acknowledges transitions and publishes what this process hands it over a pipe (a snapshot
 after every iteration, and figures). Kept apart because the fit is CPU-bound Python glue around
 the fit kernel: in one process with the intake it held the GIL, and batches waited in the
@@ -8,7 +8,7 @@ receive queue for hundreds of milliseconds on a loaded machine.
 
 Every row it reads keeps its source (the actor, real or simulated); the fit keeps every real
 row and the ``sim_window`` most recently seen distinct simulated rows, weighted by
-``sim_weight`` (see ``learner.service``). It checkpoints the network every
+``sim_weight`` (see ``learner.service.process``). It checkpoints the network every
 ``checkpoint_every_s`` and reserves snapshot versions on disk before using them, so after a
 kill it resumes where it was with versions that keep increasing.
 """
@@ -25,14 +25,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from learner.checkpoint import Checkpoint, CheckpointError, VersionCounter
-from learner.nfq import NFQ, from_network
-from learner.rollout import recorded_rows
+from learner.core.nfq import NFQ, from_network
+from learner.service.checkpoint import Checkpoint, CheckpointError, VersionCounter
 from protocol import telemetry, wire
 from protocol.keys import actor_source
 from protocol.recordlog import RecordLog
 from protocol.signing import KeyFileError, SnapshotSigner
 from protocol.task import TaskSettings
+from simulator.rollout import recorded_rows
 
 log = logging.getLogger("dcmotor.learner")
 

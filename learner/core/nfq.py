@@ -5,7 +5,7 @@ One episode per lane, then one NFQ iteration per lane:
 1. act for an episode: greedy on the current Q network, epsilon-random by the schedule;
 2. add its transitions to the lane's pattern set (growing batch), and hint-to-goal rows
    (random goal states, any action, target 0) up to ``hint_percent`` of the transitions;
-   a row that repeats an earlier one exactly is kept once with a count (``learner.patterns``:
+   a row that repeats an earlier one exactly is kept once with a count (``learner.core.patterns``:
    the same loss over fewer rows);
 3. targets ``c + gamma * min_b Q(s', b)`` for both actions in one pass, just ``c`` where s'
    is forbidden (terminal), 0 for hint rows;
@@ -32,11 +32,11 @@ Off by default, for experiments (measured in the README; none raised greedy succ
 ``iterations`` NFQ iterations per episode, ``action_gap`` (advantage learning), ``reset_until``.
 
 A lane is one seed of one configuration; lanes that share the network size train together in
-one batched network pass (see ``learner.fit``).
+one batched network pass (see ``learner.core.fit``).
 
 ``NFQ`` is the learner itself, with no episode loop of its own (rows in, iterations, snapshots
 out, every schedule counted over episodes received); ``train_lanes`` is the synchronous driver
-above, and the learner process (``learner.service``) drives the same object from the wire.
+above, and the learner process (``learner.service.process``) drives the same object from the wire.
 """
 
 from __future__ import annotations
@@ -48,17 +48,29 @@ from typing import Callable
 import numpy as np
 import torch
 
-from learner.fit import FitReport, RpropSettings, StackedMLP, StackedRprop, fit
-from learner.network import init_weights
-from learner.patterns import PatternSet
-from learner.rollout import Episodes, run_episodes
-from learner.schedules import epsilon, exploration_draws, start_limit, start_position
-# NFQSettings and the value transforms live in learner.settings; imported from here as before
-from learner.settings import LOG_SPREAD, VALUE_TRANSFORMS, NFQSettings, from_network, to_network  # noqa: F401
-from protocol.policy import DEFAULT_FEATURES, GreedyPolicy, feature_columns
+from learner.core.fit import FitReport, RpropSettings, StackedMLP, StackedRprop, fit
+from learner.core.network import init_weights
+from learner.core.patterns import PatternSet
+from learner.core.schedules import (
+    epsilon,
+    exploration_draws,
+    start_limit,
+    start_position,
+)
+
+# NFQSettings and the value transforms live in learner.core.settings; imported from here as before
+from learner.core.settings import (  # noqa: F401
+    LOG_SPREAD,
+    VALUE_TRANSFORMS,
+    NFQSettings,
+    from_network,
+    to_network,
+)
+from protocol.policy import GreedyPolicy, QNetwork, feature_columns
 from protocol.task import TaskSettings
 from simulator.dynamics import Dynamics
 from simulator.env import GolfCartVecEnv
+from simulator.rollout import Episodes, run_episodes
 
 
 @dataclass
@@ -144,7 +156,7 @@ class NFQ:
     """The NFQ learner, without an episode loop: rows come in from any source, iterations go out.
 
     Two drivers use it: ``train_lanes`` below (act for an episode, add it, iterate: the paper's
-    synchronous loop) and the learner process (``learner.service``: rows arrive from actors over
+    synchronous loop) and the learner process (``learner.service.process``: rows arrive from actors over
     the wire, iterations run back to back). Everything that depends on the run's progress
     (exploration, start positions, resets) is counted over *episodes received*, so both
     drivers follow the same schedule whatever the order in which data arrive.
@@ -195,7 +207,7 @@ class NFQ:
         return epsilon(s.exploration, int(self.episodes[lane]), s.episodes)
 
     def explore_run(self, lane: int = 0) -> int:
-        """Longest run of one repeated random action when exploring (``learner.schedules.exploration_draws``)."""
+        """Longest run of one repeated random action when exploring (``learner.core.schedules.exploration_draws``)."""
         return int(self.settings[lane].explore_run)
 
     def start_limit(self, lane: int = 0) -> float:
@@ -401,3 +413,13 @@ def train(settings: NFQSettings, dynamics: Dynamics, task: TaskSettings = TaskSe
           progress: ProgressCallback | None = None) -> LaneResult:
     """One learning run (a single lane)."""
     return train_lanes([settings], dynamics, task, progress)[0]
+
+
+def learn_policy(dynamics: Dynamics, episodes: int, seed: int) -> QNetwork:
+    """A ``simulator.evaluation.PolicyLearner``: the paper preset for ``episodes`` in ``dynamics``,
+    one torch thread; its network, with the run's training successes in ``meta``."""
+    torch.set_num_threads(1)
+    settings = NFQSettings(episodes=episodes, seed=seed)
+    result = train(settings, dynamics)
+    return QNetwork(result.layers, tuple(settings.input_scale), tuple(settings.features),
+                    {"training_successes": result.train_successes})

@@ -3,7 +3,7 @@
 The networks are tiny (at most 171 parameters) and the pattern sets large (up to ~10^5
 rows), so an epoch is a handful of batched matrix products and element-wise sigmoids; the
 autograd graph would only add overhead. Where the C compiler is available, the fused kernel
-(learner/fused.py) does the same pass block by block in L1, several times faster; the torch
+(learner/core/fused.py) does the same pass block by block in L1, several times faster; the torch
 code here is the fallback and the reference. Each lane (one network) has its own rows (padded
 with zero-weight rows to a common length), its own loss and its own Rprop state, and stops
 on its own when its loss has converged.
@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from learner import fused
+from learner.core import fused
 
 
 @dataclass(frozen=True)

@@ -26,7 +26,7 @@ def available() -> bool:
 
 
 class DQNController:
-    """A trained SB3 DQN acting greedily (a ``learner.evaluate.Controller``)."""
+    """A trained SB3 DQN acting greedily (a ``simulator.evaluation.Controller``)."""
 
     def __init__(self, model):
         self.model = model

@@ -10,7 +10,7 @@ from then on to the episode's end, the evaluation's success), or that no action 
 Run forwards as a controller it reaches that optimum; from the evaluation's starts it answers
 which starts can be solved at all and in how few steps.
 
-``PlantPlanner`` (``learner.plant_planner``) does the same job on the physics plant by search.
+``PlantPlanner`` (``learner.references.plant_planner``) does the same job on the physics plant by search.
 """
 
 from __future__ import annotations

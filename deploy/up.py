@@ -158,7 +158,7 @@ def free_port() -> int:
 
 
 def plan_children(args, run: str, out: Path, endpoint: str, sim: str) -> list[Child]:
-    dcmotor = [sys.executable, "-m", "protocol.cli"]
+    dcmotor = [sys.executable, "-m", "deploy.cli"]
     net = ["--run", run]
     parts = out / "rerun"
 
@@ -317,7 +317,8 @@ def summarize(args, run: str, out: Path, watch: Watch, sim: str, why: str, child
 
 
 def _evaluate(snapshot: wire.Snapshot, out: Path):
-    from learner.evaluate import evaluate, save_policy
+    from protocol.policy_file import save_policy
+    from simulator.evaluation import evaluate
     from simulator.plant import PlantDynamics, load_params
 
     evaluation = evaluate([snapshot.layers], PlantDynamics(load_params()), scales=[snapshot.input_scale],

@@ -9,18 +9,29 @@ imported: a refusal costs no torch import.
 - ``whole``, ``number``: argparse ``type=`` functions that refuse out-of-range values by name.
 - ``input_file``, ``output_dir``, ``output_file``: a file to read, a folder or file to write, checked.
 - ``read_json``: a JSON file's document, or an error naming the file and what it should have been.
+- ``settings_options``, ``settings_from``: one flag per field of a settings dataclass (its type, its
+  docstring as help, its default written once, in the dataclass), and the settings the flags give.
+- ``stop_event``: how a process stops: SIGINT or SIGTERM (or ``seconds`` passing) set one event.
 """
 
 from __future__ import annotations
 
 import argparse
+import ast
+import dataclasses
+import functools
+import inspect
 import json
 import math
 import os
+import signal
 import sys
 import tempfile
+import textwrap
+import threading
+import typing
 from pathlib import Path
-from typing import Callable, NoReturn
+from typing import Any, Callable, Iterable, NoReturn
 
 USAGE_ERROR = 2
 """The exit status of every refused input (as argparse's own)."""
@@ -161,3 +172,93 @@ def read_json(path: Path, what: str, error: type[Exception] = InputError):
         return json.loads(text)
     except (json.JSONDecodeError, RecursionError) as problem:
         raise error(f"{path}: not a JSON {what} ({problem})") from None
+
+
+# --- flags from a settings dataclass ---------------------------------------------------------------
+
+def settings_options(parser: argparse.ArgumentParser, cls: type, fields: Iterable[str], title: str | None = None) -> None:
+    """Add ``--a-field`` for each named field of dataclass ``cls``: bool fields as ``--x/--no-x``, int
+    and float fields checked as ``whole``/``number`` (bounds from a ``msgspec.Meta`` in the annotation),
+    str fields with the choices of a ``Literal``; help is the field's docstring, the default shown is
+    the dataclass's own (the flag's own default is None: ``settings_from`` keeps the dataclass's)."""
+    group = parser.add_argument_group(title) if title else parser
+    docs = field_docs(cls)
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    hints = typing.get_type_hints(cls, include_extras=True)
+    for name in fields:
+        if name not in known:
+            raise ValueError(f"{cls.__name__} has no field {name!r}")
+        field = known[name]
+        default = field.default if field.default is not dataclasses.MISSING else (
+            field.default_factory() if field.default_factory is not dataclasses.MISSING else None)
+        kind, bounds, choices = _flag_type(hints[name])
+        flag = "--" + name.replace("_", "-")
+        help_text = f"{docs.get(name, name).rstrip('.')} (default {default!r})"
+        if kind is bool:
+            group.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction, default=None, help=help_text)
+        elif kind is int:
+            group.add_argument(flag, dest=name, type=whole(*bounds), default=None, help=help_text)
+        elif kind is float:
+            group.add_argument(flag, dest=name, type=number(*bounds), default=None, help=help_text)
+        elif kind is str:
+            group.add_argument(flag, dest=name, choices=choices, default=None, help=help_text)
+        else:
+            raise ValueError(f"{cls.__name__}.{name}: no flag for a field of type {hints[name]!r}")
+
+
+def settings_from(args: argparse.Namespace, cls: type, base: Any = None, **changes: Any) -> Any:
+    """``base`` (default: ``cls()``) with every field whose flag was given, and ``changes``, replaced."""
+    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(cls) if getattr(args, f.name, None) is not None}
+    return dataclasses.replace(cls() if base is None else base, **{**given, **changes})
+
+
+@functools.cache
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstring under each field of a dataclass (``name: type = value`` then a string), folded to one line."""
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if not dataclasses.is_dataclass(klass):
+            continue
+        try:
+            source = textwrap.dedent(inspect.getsource(klass))
+        except (OSError, TypeError):
+            continue
+        body = ast.parse(source).body[0].body
+        for node, after in zip(body, body[1:]):
+            if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and isinstance(after, ast.Expr) \
+                    and isinstance(after.value, ast.Constant) and isinstance(after.value.value, str):
+                docs[node.target.id] = one_line(after.value.value)
+    return docs
+
+
+def _flag_type(annotation: Any) -> tuple[type | None, tuple, tuple | None]:
+    """(base type, (minimum, maximum), choices) of a field annotation."""
+    bounds: tuple = (None, None)
+    if typing.get_origin(annotation) is typing.Annotated:
+        annotation, *extras = typing.get_args(annotation)
+        for meta in extras:
+            low = getattr(meta, "ge", None) if getattr(meta, "ge", None) is not None else getattr(meta, "gt", None)
+            bounds = (low, getattr(meta, "le", None) if getattr(meta, "le", None) is not None else getattr(meta, "lt", None))
+    if typing.get_origin(annotation) is typing.Literal:
+        choices = typing.get_args(annotation)
+        return type(choices[0]), bounds, tuple(choices)
+    if annotation in (bool, int, float, str):
+        return annotation, bounds, None
+    return None, bounds, None
+
+
+# --- how a process stops ----------------------------------------------------------------------------
+
+def stop_event(seconds: float | None = None) -> threading.Event:
+    """An event set by SIGINT or SIGTERM, or once ``seconds`` have passed (None: never by time).
+
+    Every long-running command stops this way: its loop polls the event, finishes what it is doing
+    and closes in order (an actor commands the motor 0, a learner writes its checkpoint)."""
+    stop = threading.Event()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: stop.set())
+    if seconds is not None:
+        timer = threading.Timer(seconds, stop.set)
+        timer.daemon = True
+        timer.start()
+    return stop

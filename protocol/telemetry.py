@@ -30,6 +30,17 @@ log = logging.getLogger(__name__)
 APPLICATION = "dcmotor-rl"
 
 
+def percentiles(values, quantiles: tuple[int, ...] = (50, 99)) -> dict[str, float]:
+    """``{"p50": .., "p99": .., "max": ..}`` of ``values`` (the figures every latency and timing
+    summary reports); an empty dict when there are none."""
+    values = np.asarray(values, dtype=np.float64)
+    if values.size == 0:
+        return {}
+    figures = {f"p{q}": float(v) for q, v in zip(quantiles, np.percentile(values, quantiles))}
+    figures["max"] = float(values.max())
+    return figures
+
+
 def recording_id(run: str) -> str:
     return f"dcmotor-rl-{run}"
 

@@ -22,6 +22,7 @@ import zenoh
 from learner.service.store import DatasetStore
 from protocol import wire
 from protocol.keys import RunKeys
+from protocol.telemetry import percentiles
 
 log = logging.getLogger("dcmotor.learner")
 
@@ -55,12 +56,11 @@ class Latencies:
             values = np.array([v for t, v in recent if t >= since])
             if values.size:
                 if per_actor:
-                    figures[f"{name}_p99_ms/{actor}"] = float(np.percentile(values, 99))
+                    figures[f"{name}_p99_ms/{actor}"] = percentiles(values, (99,))["p99"]
                 everything.append(values)
         if everything:
             values = np.concatenate(everything)
-            figures.update({f"{name}_p50_ms": float(np.percentile(values, 50)),
-                            f"{name}_p99_ms": float(np.percentile(values, 99)), f"{name}_max_ms": float(values.max())})
+            figures.update({f"{name}_{quantile}_ms": value for quantile, value in percentiles(values).items()})
         return figures
 
 

@@ -24,6 +24,8 @@ from typing import Any, Iterable, TextIO
 
 import numpy as np
 
+from protocol.telemetry import percentiles
+
 
 class Recorder:
     """Keeps records in memory (optional) and writes them as JSON lines (optional).
@@ -103,8 +105,5 @@ def reply_times_ms(records: Iterable[dict[str, Any]]) -> np.ndarray:
 
 def summary_ms(values: np.ndarray) -> dict[str, float | int | None]:
     """p50/p99/max (and the count) of a set of times in ms."""
-    values = np.asarray(values, dtype=float)
-    if values.size == 0:
-        return {"n": 0, "p50": None, "p99": None, "max": None}
-    return {"n": int(values.size), "p50": round(float(np.percentile(values, 50)), 3),
-            "p99": round(float(np.percentile(values, 99)), 3), "max": round(float(values.max()), 3)}
+    figures = percentiles(values)
+    return {"n": int(np.size(values)), **{k: (round(figures[k], 3) if figures else None) for k in ("p50", "p99", "max")}}

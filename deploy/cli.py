@@ -10,13 +10,13 @@ import importlib
 import sys
 
 SUBCOMMANDS = {
-    "train": ("learner.commands.train:train_main", "learn in simulation (the main job): NFQ on the 1-NN or physics simulator"),
-    "evaluate": ("learner.commands.train:evaluate_main", "run a saved policy greedily from the 100 fixed starts"),
+    "train": ("learner.commands.train:main", "learn in simulation (the main job): NFQ on the 1-NN or physics simulator"),
+    "evaluate": ("learner.commands.evaluate:main", "run a saved policy greedily from the 100 fixed starts"),
     "reference": ("learner.references.command:main", "the controllers NFQ is measured against (oracle, PID, bang-bang, the authors' nets, SB3 DQN)"),
     "reproduce": ("learner.commands.reproduce:main", "the paper's Fig. 3 sweeps and best-settings run, next to the paper's numbers"),
     "identify": ("simulator.plant.identify:main", "fit the physics plant's effects to golf-cart sessions"),
     "virtual-cart": ("simulator.virtual_cart:main", "serve the physics plant on a pseudo-terminal, speaking the firmware's protocol"),
-    "learner": ("learner.service.process:main", "the learner process: refit NFQ on every actor's transitions, publish snapshots"),
+    "learner": ("learner.service.command:main", "the learner process: refit NFQ on every actor's transitions, publish snapshots"),
     "actor": ("actor.cli:actor_main", "the hardware actor: drive the cart at 50 Hz over its serial port"),
     "sim-actor": ("actor.cli:sim_actor_main", "simulator actors (1-NN or physics), one process each"),
     "router": ("deploy.router:main", "a Zenoh router for actors and learners on other machines"),

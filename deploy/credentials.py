@@ -28,7 +28,7 @@ import secrets
 import sys
 from pathlib import Path
 
-from protocol.commandline import output_dir
+from protocol.commandline import Parser, output_dir
 from protocol.keys import check_actor, check_run
 
 VALID_DAYS = 825
@@ -189,7 +189,7 @@ def zenoh_config(role: str, directory: Path, mode: str, listen: list[str], conne
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="dcmotor keys", description="certificates, passwords, the snapshot-signing "
+    parser = Parser(prog="dcmotor keys", description="certificates, passwords, the snapshot-signing "
                                      "key and Zenoh configs for a deployment (see the module doc)")
     parser.add_argument("--out", required=True, help="folder to write them to (created; must not hold keys already)")
     parser.add_argument("--run", required=True, help="the run name the access control is written for")

@@ -9,20 +9,18 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
 import sys
-import threading
-import time
 
 from protocol import transport
+from protocol.commandline import Parser, number, stop_event
 
 log = logging.getLogger("dcmotor.router")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="dcmotor router", description="a Zenoh router that actors and learners "
-                                     "connect to (client or peer mode)")
-    parser.add_argument("--seconds", type=float, help="stop after this long (default: until interrupted)")
+    parser = Parser(prog="dcmotor router", description="a Zenoh router that actors and learners connect to (client or "
+                                                       "peer mode)")
+    parser.add_argument("--seconds", type=number(0, above=True), help="stop after this long (default: until interrupted)")
     parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     transport.add_options(parser, listens_by_default=True)
     return parser
@@ -37,18 +35,13 @@ def main(argv: list[str]) -> int:
     except transport.TransportError as error:
         print(f"{parser.prog}: {error}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, lambda *_: stop.set())
+    stop = stop_event(args.seconds)
     try:
         with transport.open_session(config, "router") as session:
             endpoints = json.loads(config.get_json("listen/endpoints"))
             print(f"dcmotor router: listening on {', '.join(endpoints) if isinstance(endpoints, list) else endpoints}",
                   flush=True)
-            began = time.monotonic()
-            while not stop.wait(1.0):
-                if args.seconds is not None and time.monotonic() - began >= args.seconds:
-                    break
+            stop.wait()
             log.info("router %s stopping", session.zid())
     except transport.TransportError as error:
         print(f"{parser.prog}: {error}", file=sys.stderr)

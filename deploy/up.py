@@ -17,7 +17,6 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,9 +24,11 @@ from pathlib import Path
 import zenoh
 
 from protocol import transport, wire
+from protocol.commandline import InputError, Parser, stop_event
 from protocol.golfcart import DEFAULT_DATA_DIR
 from protocol.keys import RunKeys
 from protocol.telemetry import merge_recordings
+from simulator import choice as simulator_choice
 
 PAPER = "the paper's hardware run: 24 successful episodes of 150 in 10 min 35 s"
 
@@ -71,7 +72,7 @@ class Watch:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="dcmotor up", description="learner, hardware actor on a virtual (or real) "
+    parser = Parser(prog="dcmotor up", description="learner, hardware actor on a virtual (or real) "
                                      "cart and sim actors as processes on this machine, with a Rerun recording")
     parser.add_argument("--minutes", type=float, default=None, help="stop after this long (default 3 unless --episodes)")
     parser.add_argument("--episodes", type=int, default=None, help="stop after the cart has run this many episodes")
@@ -126,7 +127,7 @@ def main(argv: list[str]) -> int:
         for child in children:
             if child.name.split(":")[0] == name:
                 child.stop()
-    summary = summarize(args, run, out, watch, sim, why, children)
+    summary = closing_lines(args, run, out, watch, sim, why, children)
     print(summary)
     latest = Path(args.out) / "latest"
     try:
@@ -139,10 +140,12 @@ def main(argv: list[str]) -> int:
 
 
 def choose_simulator(choice: str) -> tuple[str | None, str]:
-    present = DEFAULT_DATA_DIR.is_dir() and any(DEFAULT_DATA_DIR.glob("*.npz"))
-    if choice == "knn" and not present:
+    """The sim actors' simulator (decided by ``simulator.choice``) and the sentence that says why."""
+    try:
+        decided = simulator_choice.choose_simulator(argparse.Namespace(sim=choice, data=None, params=None))
+    except InputError:
         return None, f"--sim knn needs the golf-cart recordings at {DEFAULT_DATA_DIR}, and there are none"
-    if choice == "knn" or (choice == "auto" and present):
+    if decided.kind == "knn":
         return "knn", (f"sim actors use the paper's 1-NN simulator over the recordings in {DEFAULT_DATA_DIR} "
                        "(a model of the real cart, not of the virtual one: the gap is part of the test)")
     if choice == "auto":
@@ -189,9 +192,7 @@ def supervise(args, run: str, endpoint: str, children: list[Child]) -> tuple[Wat
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     watch = Watch()
-    interrupted = threading.Event()
-    previous = signal.signal(signal.SIGINT, lambda *_: interrupted.set())
-    signal.signal(signal.SIGTERM, lambda *_: interrupted.set())
+    interrupted = stop_event()
     config = zenoh.Config()
     for key, value in (("mode", "peer"), ("scouting/multicast/enabled", False), ("connect/endpoints", [endpoint]),
                        ("listen/endpoints", ["tcp/127.0.0.1:0"])):
@@ -234,7 +235,7 @@ def supervise(args, run: str, endpoint: str, children: list[Child]) -> tuple[Wat
                     break
                 time.sleep(0.5)
         _drain(statuses, snapshots, watch)
-    signal.signal(signal.SIGINT, previous)
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # a second Ctrl-C cuts the summary short
     return watch, reason
 
 
@@ -279,7 +280,7 @@ def _figures(watch: Watch) -> str:
             f"snapshot v{int(watch.learner.get('version', 0))}")
 
 
-def summarize(args, run: str, out: Path, watch: Watch, sim: str, why: str, children: list[Child]) -> str:
+def closing_lines(args, run: str, out: Path, watch: Watch, sim: str, why: str, children: list[Child]) -> str:
     """The closing lines: what was learned, in plain words, and what to do next."""
     lines = [""]
     cart = watch.actors.get("cart-0", {})

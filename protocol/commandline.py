@@ -197,9 +197,10 @@ def settings_options(parser: argparse.ArgumentParser, cls: type, fields: Iterabl
         if kind is bool:
             group.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction, default=None, help=help_text)
         elif kind is int:
-            group.add_argument(flag, dest=name, type=whole(*bounds), default=None, help=help_text)
+            low = bounds["minimum"] + 1 if bounds["above"] else bounds["minimum"]
+            group.add_argument(flag, dest=name, type=whole(low, bounds["maximum"]), default=None, help=help_text)
         elif kind is float:
-            group.add_argument(flag, dest=name, type=number(*bounds), default=None, help=help_text)
+            group.add_argument(flag, dest=name, type=number(**bounds), default=None, help=help_text)
         elif kind is str:
             group.add_argument(flag, dest=name, choices=choices, default=None, help=help_text)
         else:
@@ -231,14 +232,18 @@ def field_docs(cls: type) -> dict[str, str]:
     return docs
 
 
-def _flag_type(annotation: Any) -> tuple[type | None, tuple, tuple | None]:
-    """(base type, (minimum, maximum), choices) of a field annotation."""
-    bounds: tuple = (None, None)
+def _flag_type(annotation: Any) -> tuple[type | None, dict, tuple | None]:
+    """(base type, bounds as ``number``'s keywords, choices) of a field annotation."""
+    bounds: dict = {"minimum": None, "maximum": None, "above": False}
     if typing.get_origin(annotation) is typing.Annotated:
         annotation, *extras = typing.get_args(annotation)
         for meta in extras:
-            low = getattr(meta, "ge", None) if getattr(meta, "ge", None) is not None else getattr(meta, "gt", None)
-            bounds = (low, getattr(meta, "le", None) if getattr(meta, "le", None) is not None else getattr(meta, "lt", None))
+            if getattr(meta, "ge", None) is not None:
+                bounds["minimum"] = meta.ge
+            elif getattr(meta, "gt", None) is not None:
+                bounds.update(minimum=meta.gt, above=True)
+            if getattr(meta, "le", None) is not None:
+                bounds["maximum"] = meta.le
     if typing.get_origin(annotation) is typing.Literal:
         choices = typing.get_args(annotation)
         return type(choices[0]), bounds, tuple(choices)
@@ -248,6 +253,13 @@ def _flag_type(annotation: Any) -> tuple[type | None, tuple, tuple | None]:
 
 
 # --- how a process stops ----------------------------------------------------------------------------
+
+def default_state_dir(run: str, role: str) -> Path:
+    """Where a role of a run keeps its state (journal, dataset, checkpoints) unless told:
+    ``$XDG_STATE_HOME/dcmotor-rl/<run>/<role>`` (default ``~/.local/state/...``)."""
+    base = Path(os.environ.get("XDG_STATE_HOME", Path.home() / ".local" / "state"))
+    return base / "dcmotor-rl" / run / role
+
 
 def stop_event(seconds: float | None = None) -> threading.Event:
     """An event set by SIGINT or SIGTERM, or once ``seconds`` have passed (None: never by time).

@@ -31,7 +31,7 @@ class DataError(ValueError):
 
 
 @dataclass(frozen=True)
-class Transitions:
+class Recording:
     """Real transitions from one or more sessions, as flat float64/int arrays."""
 
     pos: np.ndarray
@@ -68,10 +68,10 @@ class Transitions:
         new[1:] = (self.episode[1:] != self.episode[:-1]) | (self.session[1:] != self.session[:-1])
         return np.flatnonzero(new)
 
-    def select(self, mask: np.ndarray) -> "Transitions":
+    def select(self, mask: np.ndarray) -> "Recording":
         """The rows where mask is true (sources kept as they are)."""
         fields = {name: getattr(self, name)[mask] for name in _ROW_FIELDS}
-        return Transitions(**fields, sources=self.sources)
+        return Recording(**fields, sources=self.sources)
 
 
 _ROW_FIELDS = ("pos", "vel", "voltage", "action", "cost", "next_pos", "next_vel", "next_voltage",
@@ -167,7 +167,7 @@ _ACCEPTED_KINDS = {"i": "iu", "f": "f", "b": "b"}
 _KIND_NAMES = {"i": "an integer type", "f": "a float type", "b": "bool"}
 
 
-def load_transitions(data: str | os.PathLike | Iterable[str | os.PathLike] | None = None) -> Transitions:
+def load_transitions(data: str | os.PathLike | Iterable[str | os.PathLike] | None = None) -> Recording:
     """All transitions of the sessions named by ``data`` (see ``session_files``), concatenated."""
     files = session_files(data if data is None or isinstance(data, (str, os.PathLike)) else list(data))
     per_file = [load_session(path) for path in files]
@@ -177,4 +177,4 @@ def load_transitions(data: str | os.PathLike | Iterable[str | os.PathLike] | Non
         columns[name] = np.concatenate([arrays[name].astype(dtype) for arrays in per_file])
     columns["session"] = np.concatenate([np.full(len(arrays["pos"]), index, dtype=np.int16)
                                          for index, arrays in enumerate(per_file)])
-    return Transitions(**columns, sources=tuple(str(path) for path in files))
+    return Recording(**columns, sources=tuple(str(path) for path in files))

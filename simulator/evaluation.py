@@ -87,7 +87,7 @@ def greedy_episodes(policies: list[Weights], dynamics: Dynamics, task: TaskSetti
                         np.tile(starts, lanes), with_pending=True)
 
 
-def summarise(played: Episodes, lanes: int, task: TaskSettings) -> list[Evaluation]:
+def evaluations_of(played: Episodes, lanes: int, task: TaskSettings) -> list[Evaluation]:
     """One Evaluation per lane of ``played``, whose wheels are ``lanes`` blocks of equal size."""
     success = played.success(task.episode_steps, task).reshape(lanes, -1)
     steps = played.steps_to_goal(task.episode_steps, task).reshape(lanes, -1)
@@ -107,7 +107,7 @@ def evaluate(policies: list[Weights], dynamics: Dynamics, task: TaskSettings = T
              starts: np.ndarray | None = None, scales: list | None = None,
              features: Sequence[str] = DEFAULT_FEATURES) -> list[Evaluation]:
     """Run each policy greedily from every start at once; one Evaluation per policy."""
-    return summarise(greedy_episodes(policies, dynamics, task, starts, scales, features), len(policies), task)
+    return evaluations_of(greedy_episodes(policies, dynamics, task, starts, scales, features), len(policies), task)
 
 
 def controller_episodes(controller: Controller, dynamics: Dynamics, task: TaskSettings = TaskSettings(),
@@ -122,4 +122,4 @@ def controller_episodes(controller: Controller, dynamics: Dynamics, task: TaskSe
 def evaluate_controller(controller: Controller, dynamics: Dynamics, task: TaskSettings = TaskSettings(),
                         starts: np.ndarray | None = None) -> Evaluation:
     """The same figures as ``evaluate`` for any controller acting on (pos, vel, voltage, pending) rows."""
-    return summarise(controller_episodes(controller, dynamics, task, starts), 1, task)[0]
+    return evaluations_of(controller_episodes(controller, dynamics, task, starts), 1, task)[0]

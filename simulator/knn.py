@@ -15,7 +15,7 @@ from typing import Iterable
 import numpy as np
 from scipy.spatial import cKDTree
 
-from protocol.golfcart import Transitions, load_transitions
+from protocol.golfcart import Recording, load_transitions
 from protocol.task import N_ACTIONS
 from simulator.dynamics import Dynamics, StepResult
 
@@ -26,7 +26,7 @@ MEMO_LIMIT = 200_000
 class KnnDynamics(Dynamics):
     """1-NN dynamics; stateless, so any number of wheels can share it."""
 
-    def __init__(self, transitions: Transitions):
+    def __init__(self, transitions: Recording):
         if len(transitions) == 0:
             raise ValueError("KnnDynamics needs at least one transition")
         self.transitions = transitions

@@ -96,7 +96,7 @@ def recorded_rows(transitions) -> tuple[np.ndarray, np.ndarray]:
 
     A recording has no pending column, but its next state's voltage *is* the command that was
     pending (the actuation delay: ``protocol.task``), and the action ramps it into the next
-    pending command. ``transitions`` is a ``protocol.golfcart.Transitions``.
+    pending command. ``transitions`` is a ``protocol.golfcart.Recording``.
     """
     pending = transitions.next_voltage
     next_pending = ramp(pending, transitions.action)

@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from simulator.evaluation import evaluate, fixed_starts
-from protocol.policy_file import load_policy, save_policy
-from learner.core.network import ARCHITECTURES, init_weights, lane_weights
 from deploy import cli
+from learner.core.network import ARCHITECTURES, init_weights, lane_weights
+from protocol.policy_file import load_policy, save_policy
+from simulator.evaluation import evaluate, fixed_starts
 
 REPO = Path(__file__).resolve().parent.parent
 DCMOTOR = REPO / ".venv" / "bin" / "dcmotor"
@@ -109,8 +109,8 @@ def test_unknown_setting_exits_non_zero_with_a_clear_message(tmp_path):
 
 
 def test_set_values_reach_the_settings():
-    from learner.commands.train import parse_overrides
     from learner.core.nfq import NFQSettings
+    from learner.core.settings import parse_overrides
     settings = parse_overrides(["gamma=0.98", "exploration=constant_2", "input_scale=(1.0, 25.0, 1.0)"], NFQSettings())
     assert (settings.gamma, settings.exploration, settings.input_scale) == (0.98, "constant_2", (1.0, 25.0, 1.0))
     with pytest.raises(ValueError, match="key=value"):

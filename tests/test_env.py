@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from simulator.rollout import Episodes, run_episodes
 from protocol.task import TaskSettings, cost, is_forbidden, ramp
 from simulator.env import GolfCartEnv, GolfCartVecEnv
+from simulator.rollout import Episodes, run_episodes
 
 TASK = TaskSettings()
 

@@ -8,17 +8,25 @@ import numpy as np
 import pytest
 import torch
 
-from simulator.evaluation import evaluate, fixed_starts
 from learner.core.fit import StackedMLP
 from learner.core.network import ARCHITECTURES, init_weights
-from protocol.policy import q_values_numpy
-from learner.core.nfq import (NFQ, VALUE_TRANSFORMS, NFQSettings, compute_targets, from_network, to_network,
-                         train, train_lanes)
+from learner.core.nfq import (
+    NFQ,
+    VALUE_TRANSFORMS,
+    NFQSettings,
+    compute_targets,
+    from_network,
+    to_network,
+    train,
+    train_lanes,
+)
 from learner.core.patterns import PatternSet
-from simulator.rollout import run_episodes
 from learner.core.schedules import epsilon
+from protocol.policy import q_values_numpy
 from protocol.task import TaskSettings
 from simulator.env import GolfCartVecEnv
+from simulator.evaluation import evaluate, fixed_starts
+from simulator.rollout import run_episodes
 
 torch.set_num_threads(1)
 TASK = TaskSettings()

@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from learner.references.controllers import PID, BangBang, SEARCH_SPACES, ramp_toward, tune
-from simulator.evaluation import controller_episodes, evaluate_controller, fixed_starts
+from learner.references.controllers import PID, SEARCH_SPACES, BangBang, ramp_toward, tune
 from learner.references.oracle import KnnOracle, voltage_grid
 from learner.references.plant_planner import PlantPlanner, copy_slots
 from protocol.task import TaskSettings, ramp
 from simulator.env import GolfCartVecEnv
+from simulator.evaluation import controller_episodes, evaluate_controller, fixed_starts
 
 SHORT = TaskSettings(episode_steps=40)
 

@@ -12,8 +12,17 @@ import time
 import pytest
 
 from actor.driver import (
-    CartAlreadyConnectedError, CartDisconnectedError, CartError, CartFirmwareError, CartFrameError, CartLateReplyError,
-    CartNotConnectedError, CartPowerUpError, CartTimeoutError, FrameTracker, SerialCart,
+    CartAlreadyConnectedError,
+    CartDisconnectedError,
+    CartError,
+    CartFirmwareError,
+    CartFrameError,
+    CartLateReplyError,
+    CartNotConnectedError,
+    CartPowerUpError,
+    CartTimeoutError,
+    FrameTracker,
+    SerialCart,
 )
 from protocol.firmware import ACKNOWLEDGE, ERROR_POWER_UP, ERROR_TIMEOUT, ProtocolError, Status, voltage_to_command
 from simulator.plant.effects import PlantParams

@@ -65,8 +65,9 @@ def test_sim_actors_feed_a_learner_that_sends_snapshots_back(system):
     assert watcher.versions == sorted(watcher.versions) and len(set(watcher.versions)) == len(watcher.versions)
     for actor in actors:   # an actor's policy version never goes backwards
         assert watcher.in_use[actor] == sorted(watcher.in_use[actor])
-    from protocol.telemetry import merge_recordings
     from rerun.chunk import RrdReader
+
+    from protocol.telemetry import merge_recordings
 
     merged = merge_recordings(sorted((tmp / "rerun").glob("*.rrd")), tmp / "recording.rrd")
     entities = {str(chunk.entity_path) for chunk in RrdReader(merged).stream()}

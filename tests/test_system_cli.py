@@ -30,7 +30,7 @@ def bad_config(tmp_path) -> Path:
     (("learner", "--run", "my/run"), "run name 'my/run'"),
     (("learner", "--set", "gamma=2"), "gamma must lie in (0, 1]"),
     (("learner", "--data", "/nonexistent.npz"), "/nonexistent.npz: no such golf-cart session"),
-    (("learner", "--threads", "0"), "--threads must be >= 1"),
+    (("learner", "--threads", "0"), "--threads: must be >= 1"),
     (("actor", "--port", "/dev/nonexistent-cart"), "--port /dev/nonexistent-cart: no such serial device"),
     (("actor", "--port", "/dev/null", "--id", "sim-1"), "a hardware actor's id starts with 'cart-'"),
     (("actor", "--port", "/dev/null", "--run", "a b"), "run name 'a b'"),

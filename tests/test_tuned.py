@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from simulator.evaluation import evaluate, fixed_starts
-from protocol.policy_file import read_policy, save_policy
+from deploy import cli
 from learner.core.nfq import NFQ, NFQSettings, train
 from learner.core.schedules import exploration_draws
-from deploy import cli
 from protocol.policy import FEATURES
+from protocol.policy_file import read_policy, save_policy
 from protocol.task import TaskSettings, ramp
+from simulator.evaluation import evaluate, fixed_starts
 
 torch.set_num_threads(1)
 TASK = TaskSettings()

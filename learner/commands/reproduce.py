@@ -128,14 +128,9 @@ def report(results: dict[str, dict], sweeps: list[str], best: bool, base: NFQSet
     return table
 
 
-def main(argv: list[str] | None = None) -> int:
-    from protocol.commandline import InputError, Parser, output_dir, whole
-    from protocol.golfcart import (
-        DEFAULT_DATA_DIR,
-        DataError,
-        load_transitions,
-        session_files,
-    )
+def build_parser() -> argparse.ArgumentParser:
+    from protocol.commandline import Parser, whole
+    from protocol.golfcart import DEFAULT_DATA_DIR
 
     parser = Parser(prog="dcmotor reproduce", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sweeps", nargs="*", default=list(SWEEPS), choices=list(SWEEPS), help="which sweeps")
@@ -145,6 +140,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=whole(1), default=min(2, os.cpu_count() or 1), help="parallel processes")
     parser.add_argument("--data", nargs="+", default=[str(DEFAULT_DATA_DIR)], help="golf-cart sessions for the 1-NN simulator")
     parser.add_argument("--out", default="runs/reproduce", help="folder for reproduce.json and the figures (checked first)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from protocol.commandline import InputError, output_dir
+    from protocol.golfcart import DataError, load_transitions, session_files
+
+    parser = build_parser()
     args = parser.parse_args(argv)
     if not args.sweeps and args.no_best:
         parser.error("nothing to run: --sweeps is empty and --no-best skips the best-settings run")

@@ -1,4 +1,5 @@
-"""``dcmotor train`` and ``dcmotor evaluate``: the simulated learning run and its greedy test.
+"""``dcmotor train``: a simulated learning run, its greedy test, and what it writes (``dcmotor evaluate``
+runs a saved policy again: ``learner.commands.evaluate``).
 
 Every input (options, settings, the simulator's files, the policy file, the output folder) is
 checked before any work, and a refusal is one line naming what is wrong, exit status 2
@@ -8,7 +9,6 @@ checked before any work, and a refusal is one line naming what is wrong, exit st
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
 import json
 import time
@@ -19,9 +19,9 @@ import torch
 
 from learner.commands.figures import plot_run, plot_trajectories
 from learner.core.nfq import LaneResult, NFQSettings, train
-from learner.core.settings import PRESETS
-from protocol.commandline import InputError, Parser, fail, output_dir, whole
-from protocol.policy_file import PolicyError, read_policy, save_policy
+from learner.core.settings import PRESETS, parse_overrides
+from protocol.commandline import InputError, Parser, output_dir, whole
+from protocol.policy_file import save_policy
 from protocol.task import TaskSettings
 from simulator.choice import (
     SimulatorChoice,
@@ -32,35 +32,8 @@ from simulator.choice import (
 from simulator.dynamics import Dynamics
 from simulator.evaluation import evaluate, greedy_episodes
 
-__all__ = ["add_simulator_options", "make_dynamics", "parse_overrides", "train_main", "evaluate_main"]
 
-
-def parse_overrides(pairs: list[str], settings: NFQSettings) -> NFQSettings:
-    """``key=value`` pairs onto NFQSettings; values are Python literals or bare words (strings).
-
-    Raises ValueError naming the pair or the field (NFQSettings checks every value's type)."""
-    changes = {}
-    for pair in pairs:
-        if "=" not in pair:
-            raise ValueError(f"--set expects key=value, got '{pair}'")
-        key, raw = pair.split("=", 1)
-        key = key.strip()
-        if key in changes:
-            raise ValueError(f"--set gives '{key}' twice")
-        try:
-            value = ast.literal_eval(raw.strip())
-        except (ValueError, SyntaxError, MemoryError, RecursionError):
-            value = raw
-        changes[key] = value
-    return settings.replace(**changes)
-
-
-def make_dynamics(args: argparse.Namespace, **uses: bool) -> tuple[Dynamics, str]:
-    """The simulator the options ask for, loaded, and a one-line description (``simulator.choice``)."""
-    return build_simulator(choose_simulator(args, **uses))
-
-
-def summarize(result: LaneResult, wall_s: float, dynamics: Dynamics, task: TaskSettings) -> dict:
+def run_summary(result: LaneResult, wall_s: float, dynamics: Dynamics, task: TaskSettings) -> dict:
     """The figures a run is judged by, as a flat dict."""
     evaluation = evaluate([result.layers], dynamics, task, scales=[result.settings.input_scale],
                           features=result.settings.features)[0]
@@ -94,7 +67,7 @@ def write_run(out: Path, result: LaneResult, summary: dict, dynamics: Dynamics, 
     plot_trajectories(np.arange(1, len(positions) + 1), positions, out / "trajectories.png")
 
 
-def train_main(argv: list[str]) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = Parser(prog="dcmotor train", description="NFQ in simulation (the tuned preset by default)")
     add_simulator_options(parser)
     parser.add_argument("--preset", default="tuned", help=f"NFQ settings to start from: {', '.join(PRESETS)} (default tuned)")
@@ -106,6 +79,11 @@ def train_main(argv: list[str]) -> int:
                         help="any NFQSettings field, e.g. gamma=0.98 input_scale=(1.0,25.0,1.0) mirror=True")
     parser.add_argument("--threads", type=whole(1), default=1, help="torch threads (default 1)")
     parser.add_argument("--out", default="runs/latest", help="folder for policy, log and figures (checked before training)")
+    return parser
+
+
+def main(argv: list[str]) -> int:
+    parser = build_parser()
     args = parser.parse_args(argv)
     if args.preset not in PRESETS:
         parser.error(f"argument --preset: unknown '{args.preset}'; choose one of {', '.join(PRESETS)}")
@@ -140,28 +118,8 @@ def train_main(argv: list[str]) -> int:
 
     result = train(settings, dynamics, task, progress)
     wall = time.perf_counter() - started
-    summary = summarize(result, wall, dynamics, task)
+    summary = run_summary(result, wall, dynamics, task)
     write_run(out, result, summary, dynamics, task, choice)
     print(json.dumps(summary))
     print(f"wrote {out}/policy.json, log.json, summary.json, training.png, trajectories.png")
-    return 0
-
-
-def evaluate_main(argv: list[str]) -> int:
-    parser = Parser(prog="dcmotor evaluate", description="greedy run of a saved policy from the 100 fixed starts, on the "
-                                                         "simulator it was trained on unless told otherwise")
-    parser.add_argument("policy", help="policy.json written by 'dcmotor train'")
-    add_simulator_options(parser, recorded=True)
-    args = parser.parse_args(argv)
-    try:
-        saved = read_policy(args.policy)
-        if saved.simulator is None and args.sim is None and not args.data and not args.params:
-            print(f"{args.policy} does not record its simulator (written before policies kept it); using --sim auto")
-        choice = choose_simulator(args, saved.simulator, args.policy)
-        dynamics, description = build_simulator(choice)
-    except (PolicyError, InputError) as error:
-        fail(parser.prog, error)
-    result = evaluate([saved.weights], dynamics, scales=[saved.input_scale], features=saved.features)[0]
-    print(f"simulator: {description}")
-    print(json.dumps(result.as_dict()))
     return 0

@@ -13,6 +13,7 @@ scalars Python ones. A wrong value fails here, with the field named, not later i
 
 from __future__ import annotations
 
+import ast
 import functools
 import math
 import typing
@@ -188,6 +189,24 @@ class NFQSettings:
         return replace_fields(self, changes, "NFQ setting")
 
 
+def parse_overrides(pairs: list[str], settings: NFQSettings) -> NFQSettings:
+    """``key=value`` pairs onto NFQSettings; values are Python literals or bare words (strings).
+
+    Raises ValueError naming the pair or the field (NFQSettings checks every value's type)."""
+    changes = {}
+    for pair in pairs:
+        if "=" not in pair:
+            raise ValueError(f"--set expects key=value, got '{pair}'")
+        key, raw = pair.split("=", 1)
+        key = key.strip()
+        if key in changes:
+            raise ValueError(f"--set gives '{key}' twice")
+        try:
+            value = ast.literal_eval(raw.strip())
+        except (ValueError, SyntaxError, MemoryError, RecursionError):
+            value = raw
+        changes[key] = value
+    return settings.replace(**changes)
 
 
 @functools.cache

@@ -102,7 +102,7 @@ def tuned_classical(name: str, task: TaskSettings = TaskSettings(), params_path:
     return CONTROLLERS[name](**gains), {"gains": gains, "tuning": score}
 
 
-def main(argv: list[str]) -> int:
+def build_parser() -> Parser:
     parser = Parser(prog="dcmotor reference", description=__doc__.splitlines()[0])
     parser.add_argument("controller", help=f"one of {', '.join(REFERENCES)}")
     add_simulator_options(parser)
@@ -110,6 +110,11 @@ def main(argv: list[str]) -> int:
                         help=f"evaluate on 100 uniform starts from this seed (default {EVAL_SEED}, the fixed evaluation)")
     parser.add_argument("--seeds", type=whole(0), nargs="+", default=[0], help="training seeds (sb3_dqn)")
     parser.add_argument("--beam", type=whole(1), default=256, help="beam width of the plant's planner (oracle on physics)")
+    return parser
+
+
+def main(argv: list[str]) -> int:
+    parser = build_parser()
     args = parser.parse_args(argv)
     if args.controller not in REFERENCES:
         parser.error(f"argument controller: unknown '{args.controller}'; choose one of {', '.join(REFERENCES)}")

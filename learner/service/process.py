@@ -23,62 +23,24 @@ bounds an iteration's cost whatever the actors do; (3) simulated rows can weigh 
 
 from __future__ import annotations
 
-import argparse
 import logging
 import multiprocessing
 import os
 import socket
-import sys
-import threading
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import zenoh
 
-from learner.core.nfq import NFQSettings
-from learner.core.settings import PRESETS
 from learner.service.checkpoint import CheckpointError
 from learner.service.ingest import Ingest
+from learner.service.settings import LearnerSettings
 from learner.service.store import DatasetStore
 from learner.service.trainer import TrainerConfig, run_trainer
-from protocol import telemetry, transport, wire
+from protocol import wire
 from protocol.keys import RunKeys
-from protocol.signing import SnapshotSigner
 
 log = logging.getLogger("dcmotor.learner")
-
-@dataclass(frozen=True)
-class LearnerSettings:
-    """The learner process; ``nfq`` is the algorithm, the rest how it is fed and kept."""
-
-    nfq: NFQSettings = field(default_factory=NFQSettings.tuned)
-    """NFQ settings (default: the tuned preset); ``episodes`` is the horizon of the schedules,
-    counted in episodes received."""
-    sim_weight: float = 1.0
-    """Weight of a simulated row relative to a real one."""
-    sim_weight_halflife: int = 0
-    """Real transitions after which simulated rows weigh half as much again (0: never)."""
-    sim_window: int = 200_000
-    """Distinct simulated rows kept in the fit, the most recently seen (0: all)."""
-    commit_interval_s: float = 0.02
-    """Group commit: the dataset is fsynced (then acknowledged) this often."""
-    ack_every_s: float = 1.0
-    """Every actor heard from is told what is stored this often, even with nothing new."""
-    checkpoint_every_s: float = 10.0
-    status_every_s: float = 1.0
-    map_every_s: float = 5.0
-    """How often the Q function and greedy policy images go to Rerun."""
-    latency_window_s: float = 30.0
-    """The status reports latencies over this last stretch of time."""
-    min_iteration_s: float = 0.01
-    """Iterations start at most this often: on a few hundred rows an iteration takes well under
-    a millisecond, and no actor can use more than one snapshot per 20 ms step."""
-
-    def __post_init__(self) -> None:
-        if not self.sim_weight > 0 or self.sim_weight_halflife < 0 or self.sim_window < 0:
-            raise ValueError("sim_weight must be > 0, sim_weight_halflife and sim_window >= 0")
-
 
 class LearnerService:
     """The learner process: intake, the fit process, publishing; ``run()`` until told to stop."""
@@ -207,78 +169,3 @@ class LearnerService:
                 entity.undeclare()
             except zenoh.ZError:
                 pass
-
-
-# --- the command ----------------------------------------------------------------------------------
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="dcmotor learner", description="refit NFQ continuously on every actor's "
-                                     "transitions and publish a weight snapshot after every iteration")
-    parser.add_argument("--state-dir", metavar="DIR", default=None,
-                        help="dataset, checkpoint and version reservation (default ~/.local/state/dcmotor-rl/<run>/learner); "
-                             "a restart with the same directory resumes")
-    parser.add_argument("--data", nargs="+", metavar="NPZ", help="recorded golf-cart sessions to learn from before any actor comes")
-    parser.add_argument("--preset", choices=PRESETS, default="tuned", help="NFQ settings to start from (default tuned)")
-    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="NFQSettings fields, e.g. gamma=0.98")
-    parser.add_argument("--sim-weight", type=float, default=1.0, help="weight of a simulated row against a real one")
-    parser.add_argument("--sim-weight-halflife", type=int, default=0, metavar="ROWS",
-                        help="real transitions after which simulated rows weigh half as much again (default: never)")
-    parser.add_argument("--sim-window", type=int, default=200_000, metavar="ROWS",
-                        help="distinct simulated rows kept in the fit, newest first (0: all)")
-    parser.add_argument("--signing-key", metavar="FILE", help="sign every snapshot with this Ed25519 key (dcmotor keys: "
-                                                            "snapshot-signing.key); actors with --verify-key need it")
-    parser.add_argument("--seconds", type=float, help="stop after this long")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
-    parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
-    transport.add_options(parser, listens_by_default=True)
-    telemetry.add_options(parser)
-    return parser
-
-
-def main(argv: list[str]) -> int:
-    import signal
-
-    from learner.commands.train import parse_overrides
-    from protocol.golfcart import DataError, load_transitions, session_files
-
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    prog = parser.prog
-    logging.basicConfig(level=args.log_level, format="%(asctime)s learner %(levelname)s %(message)s")
-    try:
-        if args.threads < 1:
-            raise ValueError(f"--threads must be >= 1, got {args.threads}")
-        settings = LearnerSettings(parse_overrides(args.set, NFQSettings.preset(args.preset)), args.sim_weight,
-                                   args.sim_weight_halflife, args.sim_window)
-        config = transport.config_from_options(args, listens_by_default=True)
-        data = [str(p) for p in session_files(args.data)] if args.data else None
-        if data:
-            load_transitions(data)  # refused here, with the file named, rather than in the fit process
-        if args.signing_key:
-            SnapshotSigner(args.signing_key, args.run)
-    except (ValueError, DataError, transport.TransportError) as error:
-        print(f"{prog}: {error}", file=sys.stderr)
-        return 2
-    sys.setswitchinterval(0.001)  # the receiver and the committer take turns quickly
-    state_dir = Path(args.state_dir) if args.state_dir else (
-        Path(os.environ.get("XDG_STATE_HOME", Path.home() / ".local" / "state")) / "dcmotor-rl" / args.run / "learner")
-    stop = threading.Event()
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, lambda *_: stop.set())
-    if args.seconds is not None:
-        timer = threading.Timer(args.seconds, stop.set)
-        timer.daemon = True
-        timer.start()
-    try:
-        with transport.open_session(config, "learner session") as session:
-            service = LearnerService(settings, session, args.run, state_dir, data, args.rerun_save, args.rerun_connect,
-                                     args.threads, args.signing_key)
-            log.info("learner %s on run '%s', state in %s", service.id, args.run, state_dir)
-            service.run(stop.is_set)
-    except (transport.TransportError, CheckpointError) as error:
-        print(f"{prog}: {error}", file=sys.stderr)
-        return 2
-    except RuntimeError as error:
-        print(f"{prog}: {error}", file=sys.stderr)
-        return 1
-    return 0

@@ -27,6 +27,7 @@ import torch
 
 from learner.core.nfq import NFQ, from_network
 from learner.service.checkpoint import Checkpoint, CheckpointError, VersionCounter
+from learner.service.settings import LearnerSettings
 from protocol import telemetry, wire
 from protocol.keys import actor_source
 from protocol.recordlog import RecordLog
@@ -47,8 +48,7 @@ RECORDED, FIRST_ACTOR_SOURCE = 1, 2
 class TrainerConfig:
     """What the fit process is started with (it is spawned afresh, so everything is here)."""
 
-    settings: object
-    """learner.service.LearnerSettings."""
+    settings: LearnerSettings
     run: str
     state_dir: str
     learner_id: str

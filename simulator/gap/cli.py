@@ -10,7 +10,6 @@ option, and exit status 2, before any fit runs.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import sys
 import time
@@ -23,7 +22,7 @@ from simulator.gap.diagnose import DiagnosisSettings, check_effect_names, diagno
 from simulator.gap.models import BASE_EFFECTS, FitSettings
 
 
-def parse(argv: list[str]) -> argparse.Namespace:
+def build_parser() -> Parser:
     parser = Parser(prog="dcmotor gap", description=__doc__.split("\n")[0])
     parser.add_argument("--real", nargs="+", help="golf-cart .npz recordings (or directories of them)")
     parser.add_argument("--sim", nargs="+", default=["physics"],
@@ -46,7 +45,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--selftest", action="store_true",
                         help="diagnose plants whose effect is withheld (tests/bench/gap_selftest.py runs the full one)")
     parser.add_argument("--cases", type=whole(1), default=None, help="--selftest: run only the first N cases")
-    return parser.parse_args(argv)
+    return parser
 
 
 def sim_spec(words: list[str]) -> str:
@@ -60,7 +59,7 @@ def sim_spec(words: list[str]) -> str:
 def main(argv: list[str] | None = None, learn_policy: PolicyLearner | None = None) -> int:
     """``dcmotor gap``; ``learn_policy`` learns the policy gap's policy and the self-test's nfq
     collection policy (``deploy.gap`` hands it the learner's), without it those parts are refused."""
-    args = parse(list(sys.argv[1:] if argv is None else argv))
+    args = build_parser().parse_args(list(sys.argv[1:] if argv is None else argv))
     began = time.time()
     try:
         if args.selftest:

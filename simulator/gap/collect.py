@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.golfcart import Transitions
+from protocol.golfcart import Recording
 from protocol.policy import QNetwork
 from protocol.task import TaskSettings
 from simulator.env import GolfCartVecEnv
@@ -37,7 +37,7 @@ class CollectSettings:
 
 
 def collect(params: PlantParams, policy: str, settings: CollectSettings, network: QNetwork | None = None,
-            source: str = "plant") -> Transitions:
+            source: str = "plant") -> Recording:
     """``settings.episodes`` episodes of ``params`` under ``policy`` (``network``: the Q network for nfq)."""
     if policy not in POLICIES:
         raise ValueError(f"unknown collection policy '{policy}'; known: {', '.join(POLICIES)}")
@@ -65,7 +65,7 @@ def collect(params: PlantParams, policy: str, settings: CollectSettings, network
     columns = {name: values[order] for name, values in columns.items()}
     session = (columns["episode"] >= n // 2).astype(np.int16)
     columns["episode"] = np.where(session == 1, columns["episode"] - n // 2, columns["episode"]).astype(np.int32)
-    return Transitions(**{k: v.astype(_DTYPES.get(k, np.float64)) for k, v in columns.items()}, session=session,
+    return Recording(**{k: v.astype(_DTYPES.get(k, np.float64)) for k, v in columns.items()}, session=session,
                        sources=(f"{source}_a.npz", f"{source}_b.npz"))
 
 

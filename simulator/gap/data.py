@@ -17,7 +17,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from protocol.golfcart import DataError, Transitions, load_transitions, session_files
+from protocol.golfcart import DataError, Recording, load_transitions, session_files
 
 
 class GapError(ValueError):
@@ -38,14 +38,14 @@ class SplitSettings:
 
 @dataclass(frozen=True)
 class Split:
-    fit: Transitions
-    held: Transitions
+    fit: Recording
+    held: Recording
     held_sessions: tuple[str, ...]
     """Sessions held out whole (file names)."""
     description: str
 
 
-def load_real(files: Sequence[str | os.PathLike], option: str = "--real") -> Transitions:
+def load_real(files: Sequence[str | os.PathLike], option: str = "--real") -> Recording:
     """The transitions of ``files``; anything that is not one consistent golf-cart recording is a GapError."""
     if not files:
         raise GapError(f"{option}: no files given")
@@ -70,7 +70,7 @@ def load_real(files: Sequence[str | os.PathLike], option: str = "--real") -> Tra
     return transitions
 
 
-def _check_one_encoder(transitions: Transitions, option: str, counts_per_rev: int = 11208) -> None:
+def _check_one_encoder(transitions: Recording, option: str, counts_per_rev: int = 11208) -> None:
     """Files whose positions are whole encoder counts cannot be mixed with files whose are not."""
     whole = []
     for index, source in enumerate(transitions.sources):
@@ -83,7 +83,7 @@ def _check_one_encoder(transitions: Transitions, option: str, counts_per_rev: in
                        f"(1/{counts_per_rev} rev) while {counted} does; record both the same way")
 
 
-def split(transitions: Transitions, settings: SplitSettings = SplitSettings(),
+def split(transitions: Recording, settings: SplitSettings = SplitSettings(),
           keep_in_fit: Iterable[str] = ()) -> Split:
     """Fitting and held-out parts (see the module docstring); ``keep_in_fit`` names sessions never held out."""
     names = [Path(source).name for source in transitions.sources]
@@ -113,14 +113,14 @@ def split(transitions: Transitions, settings: SplitSettings = SplitSettings(),
     return Split(transitions.select(~rows), transitions.select(rows), held_names, description)
 
 
-def episodes_of(transitions: Transitions) -> int:
+def episodes_of(transitions: Recording) -> int:
     return len(transitions.episode_starts())
 
 
-def transitions_from_arrays(arrays: dict[str, np.ndarray], source: str) -> Transitions:
-    """A Transitions from per-row arrays in the golf-cart format (a synthetic 'real' recording)."""
+def transitions_from_arrays(arrays: dict[str, np.ndarray], source: str) -> Recording:
+    """A Recording from per-row arrays in the golf-cart format (a synthetic 'real' recording)."""
     columns = {name: np.asarray(arrays[name]) for name in ("pos", "vel", "voltage", "action", "cost", "next_pos",
                                                             "next_vel", "next_voltage", "failed", "episode", "step")}
     session = np.asarray(arrays.get("session", np.zeros(len(columns["pos"]), dtype=np.int16)))
     sources = tuple(f"{source}#{i}" for i in range(int(session.max()) + 1))
-    return Transitions(**columns, session=session, sources=sources)
+    return Recording(**columns, session=session, sources=sources)

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from protocol.golfcart import Transitions
+from protocol.golfcart import Recording
 from simulator.evaluation import PolicyLearner
 from simulator.gap.data import GapError, SplitSettings, episodes_of, split
 from simulator.gap.models import (
@@ -63,7 +63,7 @@ class Diagnosis:
     selection: Selection = field(repr=False)
 
 
-def diagnose(real: Transitions, sim_spec: str, real_files: list[str], settings: DiagnosisSettings = DiagnosisSettings(),
+def diagnose(real: Recording, sim_spec: str, real_files: list[str], settings: DiagnosisSettings = DiagnosisSettings(),
              real_system=None, log=print, learn_policy: PolicyLearner | None = None) -> Diagnosis:
     """The whole diagnosis of ``sim_spec`` against ``real``; ``real_system`` (a PlantParams or Dynamics)
     is what the policy is also run on, where the real system can be run; ``learn_policy`` learns the
@@ -172,7 +172,7 @@ def _decision(selection: Selection) -> str:
     return "no significant effect"
 
 
-def session_drift(real: Transitions, final: Model, settings: DiagnosisSettings) -> list[dict]:
+def session_drift(real: Recording, final: Model, settings: DiagnosisSettings) -> list[dict]:
     """The final model refitted on each session of ``real`` alone (motor and chosen effects), each value
     with a 90 % interval; a parameter drifts when a session's value lies over 3 sigma from the pooled
     mean and the sessions spread over 10 % of it. (Not an improvement figure, so every session counts.)"""

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from protocol.golfcart import Transitions
+from protocol.golfcart import Recording
 from simulator.gap.data import GapError, load_real
 from simulator.knn import KnnDynamics
 from simulator.plant import EFFECTS, ParamsError, PlantParams, load_params
@@ -98,7 +98,7 @@ class Starts:
     """Per start: how many episodes its session holds in this part."""
 
     @classmethod
-    def of(cls, transitions: Transitions, max_starts: int | None, seed: int = 0) -> "Starts":
+    def of(cls, transitions: Recording, max_starts: int | None, seed: int = 0) -> "Starts":
         episodes = build_episodes(transitions)
         rows, steps = episodes.starts(HORIZON)
         if len(rows) == 0:
@@ -138,7 +138,7 @@ def combined(errors: dict[str, np.ndarray]) -> np.ndarray:
     return 9.0 * errors["one_step"] + sum(errors[f"rollout_{h}"] / h for h in (10, 25, 50))
 
 
-def base_params(transitions: Transitions, effects: tuple[str, ...]) -> PlantParams:
+def base_params(transitions: Recording, effects: tuple[str, ...]) -> PlantParams:
     """Starting parameters with ``effects`` on (the encoder's read off the recordings) and plausible values."""
     unknown = [name for name in effects if name not in EFFECTS]
     if unknown:
@@ -176,7 +176,7 @@ def fitting_objective(fit_episodes: Episodes, settings: FitSettings) -> Objectiv
         raise GapError(f"--real: the fitting part cannot be fitted on ({error})") from error
 
 
-def simulator_under_test(spec: str, fit_part: Transitions, real_files: list[str], base: tuple[str, ...],
+def simulator_under_test(spec: str, fit_part: Recording, real_files: list[str], base: tuple[str, ...],
                          settings: FitSettings) -> Model:
     """The model ``--sim`` names; a spec that names no usable model is a GapError naming ``--sim``."""
     kind, _, rest = spec.partition(":")

@@ -202,7 +202,7 @@ def parameter_error(case: Case, fitted: dict) -> dict[str, float]:
     return out
 
 
-def summarise(results: list[dict]) -> dict:
+def selftest_summary(results: list[dict]) -> dict:
     singles = [r for r in results if len(r["effects"]) == 1]
     pairs = [r for r in results if len(r["effects"]) == 2]
     confusion: dict[str, Counter] = {}
@@ -256,7 +256,7 @@ def run_selftest(settings: SelftestSettings = SelftestSettings(), out: Path | No
         if out is not None:  # one line per case as it ends: a run cut short still leaves its cases
             with open(out / "selftest.jsonl", "a") as lines:
                 lines.write(json.dumps(results[-1]) + "\n")
-    summary = summarise(results)
+    summary = selftest_summary(results)
     summary["not_in_selftest"] = {k: v for k, v in NOT_CANDIDATES.items() if k != "viscous_friction"}
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)

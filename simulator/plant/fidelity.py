@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.golfcart import Transitions
+from protocol.golfcart import Recording
 from simulator.knn import KnnDynamics
 from simulator.plant.effects import PlantParams
 from simulator.plant.model import Coefficients, WheelState, integrate_step
@@ -44,7 +44,7 @@ class Episodes:
     """Command applied over each step (0 before the start and after the end)."""
     action: np.ndarray
     length: np.ndarray
-    """Transitions per episode."""
+    """Recording per episode."""
     approach: np.ndarray
     """Sign of the unrecorded move that brought the wheel to its start (0 if unknown)."""
     pad: int
@@ -86,7 +86,7 @@ class Episodes:
         return np.concatenate(rows), np.concatenate(steps)
 
 
-def build_episodes(transitions: Transitions, pad: int = DEFAULT_WARMUP + 4) -> Episodes:
+def build_episodes(transitions: Recording, pad: int = DEFAULT_WARMUP + 4) -> Episodes:
     """Padded episode arrays from recorded transitions (pad >= warm-up + largest latency)."""
     first = transitions.episode_starts()
     ends = np.r_[first[1:], len(transitions)]
@@ -196,7 +196,7 @@ def knn_rollout(knn: KnnDynamics, episodes: Episodes, rows: np.ndarray, steps: n
 class LinearModel:
     """Least squares next_vel = w . (pos, vel, voltage, action, 1), fitted on recorded transitions."""
 
-    def __init__(self, transitions: Transitions):
+    def __init__(self, transitions: Recording):
         features = self._features(transitions.pos, transitions.vel, transitions.voltage, transitions.action)
         self.weights, *_ = np.linalg.lstsq(features, transitions.next_vel, rcond=None)
 

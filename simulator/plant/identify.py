@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from protocol.commandline import InputError, Parser, number, output_file, whole
-from protocol.golfcart import DataError, Transitions, load_transitions
+from protocol.golfcart import DataError, Recording, load_transitions
 from simulator.plant.effects import EFFECTS, ParamsError, PlantParams
 from simulator.plant.fidelity import DEFAULT_OBSERVER_GAIN, Episodes, build_episodes
 from simulator.plant.fitting import PRIOR_FIXED, FitResult, Objective, fit
@@ -62,7 +62,7 @@ SECOND_FRICTION_START = {"kinetic": 5.0, "breakaway": 10.0, "stribeck_speed": 0.
 """A narrow-Stribeck start for the final fit: friction falling to kinetic soon after breakaway."""
 
 
-def encoder_effects(transitions: Transitions, params: PlantParams) -> tuple[PlantParams, dict]:
+def encoder_effects(transitions: Recording, params: PlantParams) -> tuple[PlantParams, dict]:
     """Switch quantization/sensor_noise on or off from what the recorded readings show."""
     counts_per_rev = int(params.value("quantization", "counts_per_rev"))
     counts = transitions.pos * counts_per_rev
@@ -79,7 +79,7 @@ def encoder_effects(transitions: Transitions, params: PlantParams) -> tuple[Plan
     return params, {"positions_whole_counts": whole, "rest_jitter_std_counts": noise_std}
 
 
-def identify(transitions: Transitions, candidates: tuple[str, ...] = CANDIDATES, min_gain: float = 0.01,
+def identify(transitions: Recording, candidates: tuple[str, ...] = CANDIDATES, min_gain: float = 0.01,
              validation_every: int = 4, max_evaluations: int = 40, starts: int = 2000,
              latencies: tuple[int, ...] = (0, 1, 2), log=print) -> tuple[PlantParams, float]:
     """Identified parameters and the observer gain for warm-up (see the module docstring)."""
@@ -173,7 +173,7 @@ def _split(episodes: Episodes, mask: np.ndarray) -> Episodes:
                     episodes.approach[mask], episodes.pad)
 
 
-def _parse(argv: list[str]) -> argparse.Namespace:
+def build_parser() -> Parser:
     parser = Parser(prog="dcmotor identify", description=__doc__.split("\n")[0])
     parser.add_argument("files", nargs="+", help="golf-cart session .npz files or directories of them")
     parser.add_argument("--out", default="params.json",
@@ -187,6 +187,11 @@ def _parse(argv: list[str]) -> argparse.Namespace:
                         help="least-squares evaluations per fit, not counting the finite-difference Jacobian "
                              "(default 40)")
     parser.add_argument("--starts", type=whole(50), default=2000, help="recorded starts per objective (default 2000, at least 50)")
+    return parser
+
+
+def _parse(argv: list[str]) -> argparse.Namespace:
+    parser = build_parser()
     args = parser.parse_args(argv)
     names = [name.strip() for name in args.effects.split(",") if name.strip()]
     fittable = set(EFFECTS) - {"latency", "quantization", "sensor_noise"}

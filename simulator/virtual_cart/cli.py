@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import signal
 import sys
-import threading
 
-from protocol.commandline import Parser, number, whole
+from protocol.commandline import Parser, number, stop_event, whole
 from simulator.virtual_cart.faults import FaultPlan
 
 
@@ -58,14 +56,9 @@ def main(argv: list[str] | None = None) -> int:
     print(cart.open(), flush=True)
     sys.setswitchinterval(0.0005)  # the device loop gets the GIL back within 0.5 ms of the recorder's writes
 
-    def request_stop(signum: int, frame: object) -> None:
-        # The loop runs in a worker thread; the main thread only waits, so stop() cannot deadlock.
-        threading.Thread(target=cart.stop, daemon=True).start()
-
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, request_stop)
+    stop = stop_event()
     cart.start()
-    while not cart.wait(0.2):
+    while not cart.wait(0.2) and not stop.is_set():
         pass
     cart.stop()
     if cart.failure is not None:

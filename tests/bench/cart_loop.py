@@ -32,10 +32,9 @@ import numpy as np  # noqa: E402
 
 from actor.driver import CartError, SerialCart  # noqa: E402
 from protocol.policy_file import read_policy  # noqa: E402
-from simulator.evaluation import (EVAL_SEED, Controller, Evaluation, GreedyController, fixed_starts,  # noqa: E402
-                                  summarise)
-from simulator.rollout import Episodes  # noqa: E402
 from protocol.task import TaskSettings, classify_one, ramp_one  # noqa: E402
+from simulator.evaluation import EVAL_SEED, Controller, Evaluation, GreedyController, evaluations_of, fixed_starts  # noqa: E402
+from simulator.rollout import Episodes  # noqa: E402
 
 
 def cart_episode(controller: Controller, start: float, task: TaskSettings, seed: int, params: str | None = None
@@ -112,7 +111,7 @@ def evaluate_on_cart(controller: Controller, starts: np.ndarray, task: TaskSetti
             played.next_states[ran:, i] = ns[ran - 1]
     finally:
         gc.enable()
-    return summarise(played, 1, task)[0], errors
+    return evaluations_of(played, 1, task)[0], errors
 
 
 def cart_report(classical: dict, networks: dict[str, list], starts: np.ndarray, settings,

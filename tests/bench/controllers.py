@@ -34,14 +34,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from protocol.policy_file import save_policy  # noqa: E402
-from simulator.evaluation import (EVAL_SEED, controller_episodes, fixed_starts,  # noqa: E402
-                                  greedy_episodes, summarise)
 from learner.core.nfq import NFQSettings, train_lanes  # noqa: E402
 from learner.references.command import authors_networks, oracle_for, tuned_classical  # noqa: E402
 from learner.references.sb3_baseline import available as sb3_available  # noqa: E402
 from protocol.golfcart import DEFAULT_DATA_DIR  # noqa: E402
+from protocol.policy_file import save_policy  # noqa: E402
 from protocol.task import TaskSettings  # noqa: E402
+from simulator.evaluation import EVAL_SEED, controller_episodes, evaluations_of, fixed_starts, greedy_episodes  # noqa: E402
 
 TASK = TaskSettings()
 
@@ -49,7 +48,7 @@ TASK = TaskSettings()
 def figures(played, lanes: int) -> tuple[list[dict], np.ndarray]:
     """Per lane: the evaluation's figures; and steps to goal per (lane, start), NaN where it failed."""
     steps = played.steps_to_goal(TASK.episode_steps, TASK).reshape(lanes, -1)
-    return [e.as_dict() for e in summarise(played, lanes, TASK)], steps
+    return [e.as_dict() for e in evaluations_of(played, lanes, TASK)], steps
 
 
 def mean_over(rows: list[dict], extra: dict | None = None) -> dict:

@@ -23,7 +23,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from deploy.gap import learn_policy  # noqa: E402
-from simulator.gap.selftest import SelftestSettings, run_selftest, summarise  # noqa: E402
+from simulator.gap.selftest import SelftestSettings, run_selftest, selftest_summary  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
                 if key not in seen:
                     seen.add(key)
                     results.append(case)
-        summary = summarise(results)
+        summary = selftest_summary(results)
         summary["seconds"] = round(sum(case["seconds"] for case in results), 1)
     else:
         done = {(tuple(c["effects"]), c["policy"], c["seed"]) for path in args.skip

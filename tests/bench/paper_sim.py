@@ -26,8 +26,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from learner.commands.train import run_summary  # noqa: E402
 from learner.core import fused  # noqa: E402
-from learner.commands.train import summarize  # noqa: E402
 from learner.core.nfq import NFQSettings, train  # noqa: E402
 from protocol.golfcart import DEFAULT_DATA_DIR  # noqa: E402
 from protocol.task import TaskSettings  # noqa: E402
@@ -38,7 +38,7 @@ def run(settings: NFQSettings, dynamics: KnnDynamics, task: TaskSettings) -> dic
     started = time.perf_counter()
     result = train(settings, dynamics, task)
     wall = time.perf_counter() - started
-    return summarize(result, wall, dynamics, task)
+    return run_summary(result, wall, dynamics, task)
 
 
 def run_authors(directory: Path, data: str, episodes: int, seed: int) -> dict:

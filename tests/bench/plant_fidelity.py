@@ -23,11 +23,17 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from protocol.golfcart import DEFAULT_DATA_DIR, load_transitions, session_files  # noqa: E402
+from simulator.gap.ablation import ablation  # noqa: E402
 from simulator.knn import KnnDynamics  # noqa: E402
 from simulator.plant import load_params  # noqa: E402
-from simulator.plant.fidelity import (DEFAULT_OBSERVER_GAIN, LinearModel, build_episodes, evaluate,  # noqa: E402
-                                      knn_rollout, physics_rollout)
-from simulator.gap.ablation import ablation  # noqa: E402
+from simulator.plant.fidelity import (  # noqa: E402
+    DEFAULT_OBSERVER_GAIN,
+    LinearModel,
+    build_episodes,
+    evaluate,
+    knn_rollout,
+    physics_rollout,
+)
 from simulator.plant.identify import identify  # noqa: E402
 
 DEFAULT_TEST_SESSIONS = ("session_20210506_195602", "session_20210506_201740", "session_20210506_203442")

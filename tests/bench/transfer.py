@@ -19,10 +19,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from controllers import mean_over  # noqa: E402
-from protocol.policy_file import read_policy  # noqa: E402
-from simulator.evaluation import EVAL_SEED, evaluate, fixed_starts  # noqa: E402
+
 from protocol.golfcart import DEFAULT_DATA_DIR  # noqa: E402
+from protocol.policy_file import read_policy  # noqa: E402
 from protocol.task import TaskSettings  # noqa: E402
+from simulator.evaluation import EVAL_SEED, evaluate, fixed_starts  # noqa: E402
 
 
 def main() -> int:

@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
                 device.wait()
         records = read_records(record)
 
-    result = summarise(records, driver_side)
+    result = timing_summary(records, driver_side)
     result["seconds"] = args.seconds
     result["command"] = " ".join(["tests/bench/virtual_cart_timing.py", *(sys.argv[1:] if argv is None else argv)])
     print(json.dumps(result))
@@ -93,7 +93,7 @@ def run_driver(port: str, seconds: float) -> dict:
     return {"received_ns": received, "errors": errors, "bad_frames": bad_frames, "drained": drained, "end_ns": end_ns}
 
 
-def summarise(records: list[dict], driver_side: dict) -> dict:
+def timing_summary(records: list[dict], driver_side: dict) -> dict:
     statuses = of_kind(records, "status")
     acks = [c["loop"] for c in of_kind(records, "command") if c["byte"] == 0x80 and not c["discarded"]]
     first = (acks[0] if acks else 0) + SETTLE_LOOPS

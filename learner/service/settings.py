@@ -1,0 +1,46 @@
+"""The learner process's settings: how NFQ is fed and kept, one dataclass with a docstring per field.
+
+``dcmotor learner`` makes one flag per user-facing field (``protocol.commandline.settings_options``),
+so each default is written once, here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Annotated
+
+from msgspec import Meta
+
+from learner.core.settings import NFQSettings
+
+
+@dataclass(frozen=True)
+class LearnerSettings:
+    """The learner process; ``nfq`` is the algorithm, the rest how it is fed and kept."""
+
+    nfq: NFQSettings = field(default_factory=NFQSettings.tuned)
+    """NFQ settings (default: the tuned preset); ``episodes`` is the horizon of the schedules,
+    counted in episodes received."""
+    sim_weight: Annotated[float, Meta(gt=0)] = 1.0
+    """Weight of a simulated row relative to a real one."""
+    sim_weight_halflife: Annotated[int, Meta(ge=0)] = 0
+    """Real transitions after which simulated rows weigh half as much again (0: never)."""
+    sim_window: Annotated[int, Meta(ge=0)] = 200_000
+    """Distinct simulated rows kept in the fit, the most recently seen (0: all)."""
+    commit_interval_s: float = 0.02
+    """Group commit: the dataset is fsynced (then acknowledged) this often."""
+    ack_every_s: float = 1.0
+    """Every actor heard from is told what is stored this often, even with nothing new."""
+    checkpoint_every_s: float = 10.0
+    status_every_s: float = 1.0
+    map_every_s: float = 5.0
+    """How often the Q function and greedy policy images go to Rerun."""
+    latency_window_s: float = 30.0
+    """The status reports latencies over this last stretch of time."""
+    min_iteration_s: float = 0.01
+    """Iterations start at most this often: on a few hundred rows an iteration takes well under
+    a millisecond, and no actor can use more than one snapshot per 20 ms step."""
+
+    def __post_init__(self) -> None:
+        if not self.sim_weight > 0 or self.sim_weight_halflife < 0 or self.sim_window < 0:
+            raise ValueError("sim_weight must be > 0, sim_weight_halflife and sim_window >= 0")

@@ -1,7 +1,7 @@
 """``dcmotor gap`` wired: the diagnosis (``simulator.gap``) handed the learner's policy learner.
 
 The simulator layer never imports the learner; the policy gap and the self-test's nfq collection
-policy need one, so the application, which sits above both, passes ``learner.core.nfq.learn_policy``
+policy need one, so the application, which sits above both, passes ``learner.core.loop.learn_policy``
 (imported only when a policy is learned: a refused input costs no torch import).
 """
 
@@ -13,8 +13,8 @@ from simulator.gap import cli
 
 
 def learn_policy(dynamics: Dynamics, episodes: int, seed: int) -> QNetwork:
-    """``learner.core.nfq.learn_policy``, imported on first use."""
-    from learner.core.nfq import learn_policy as nfq_learn_policy
+    """``learner.core.loop.learn_policy``, imported on first use."""
+    from learner.core.loop import learn_policy as nfq_learn_policy
 
     return nfq_learn_policy(dynamics, episodes, seed)
 

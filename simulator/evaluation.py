@@ -42,7 +42,7 @@ class GreedyController:
 PolicyLearner = Callable[[Dynamics, int, int], QNetwork]
 """Learns a greedy policy in a simulator: ``(dynamics, episodes, seed) -> QNetwork``. Whoever needs
 one (the gap diagnosis) is handed it by the command that wires the layers together
-(``deploy.gap``: ``learner.core.nfq.learn_policy``), so that the simulator never imports the learner."""
+(``deploy.gap``: ``learner.core.loop.learn_policy``), so that the simulator never imports the learner."""
 
 
 EVAL_SEED = 20210507

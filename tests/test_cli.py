@@ -79,7 +79,7 @@ def test_train_writes_policy_log_summary_and_figures(trained_run):
     # the summary is also printed as one JSON line
     assert summary in json_lines(stdout)
     weights, scale, meta = load_policy(out / "policy.json")
-    from learner.core.nfq import NFQSettings
+    from learner.core.settings import NFQSettings
     assert sum(w.size + b.size for w, b in weights) == NFQSettings(**meta["settings"]).parameter_count
     assert meta["settings"]["episodes"] == 3 and meta["summary"] == summary
     np.testing.assert_array_equal(scale, meta["settings"]["input_scale"])
@@ -109,8 +109,7 @@ def test_unknown_setting_exits_non_zero_with_a_clear_message(tmp_path):
 
 
 def test_set_values_reach_the_settings():
-    from learner.core.nfq import NFQSettings
-    from learner.core.settings import parse_overrides
+    from learner.core.settings import NFQSettings, parse_overrides
     settings = parse_overrides(["gamma=0.98", "exploration=constant_2", "input_scale=(1.0, 25.0, 1.0)"], NFQSettings())
     assert (settings.gamma, settings.exploration, settings.input_scale) == (0.98, "constant_2", (1.0, 25.0, 1.0))
     with pytest.raises(ValueError, match="key=value"):

@@ -10,16 +10,9 @@ import torch
 
 from learner.core.fit import StackedMLP
 from learner.core.network import ARCHITECTURES, init_weights
-from learner.core.nfq import (
-    NFQ,
-    VALUE_TRANSFORMS,
-    NFQSettings,
-    compute_targets,
-    from_network,
-    to_network,
-    train,
-    train_lanes,
-)
+from learner.core.loop import train, train_lanes
+from learner.core.nfq import NFQ, compute_targets
+from learner.core.settings import VALUE_TRANSFORMS, NFQSettings, from_network, to_network
 from learner.core.patterns import PatternSet
 from learner.core.schedules import epsilon
 from protocol.policy import q_values_numpy

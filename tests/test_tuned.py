@@ -7,8 +7,10 @@ import pytest
 import torch
 
 from deploy import cli
-from learner.core.nfq import NFQ, NFQSettings, train
+from learner.core.loop import train
+from learner.core.nfq import NFQ
 from learner.core.schedules import exploration_draws
+from learner.core.settings import NFQSettings
 from protocol.policy import FEATURES
 from protocol.policy_file import read_policy, save_policy
 from protocol.task import TaskSettings, ramp

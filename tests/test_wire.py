@@ -107,7 +107,7 @@ def test_bad_messages_are_refused_by_name(data, error, words):
 ])
 def test_bad_transition_values_are_named(name, value, words):
     with pytest.raises(wire.InvalidFieldError, match=words):
-        wire.decode(wire._ENCODER.encode(wire._to_wire(transitions(**{name: value}))))
+        wire.decode(wire.ENCODER.encode(wire._to_wire(transitions(**{name: value}))))
     with pytest.raises(wire.InvalidFieldError, match=words):
         wire.encode(transitions(**{name: value}))  # nothing bad ever leaves either
 

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from learner.core.nfq import NFQSettings
+from learner.core.settings import NFQSettings
 
 SWEEPS: dict[str, tuple[str, list]] = {
     "a_parameters": ("parameters", [39, 61, 91, 121, 171]),
@@ -48,7 +48,7 @@ def _train_group(job: dict) -> dict:
     dynamics = KnnDynamics.from_files(job["data"])
     lanes = [NFQSettings(**settings) for settings in job["lanes"]]
     started = time.perf_counter()
-    from learner.core.nfq import train_lanes
+    from learner.core.loop import train_lanes
 
     results = train_lanes(lanes, dynamics)
     wall = time.perf_counter() - started

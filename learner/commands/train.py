@@ -18,8 +18,8 @@ import numpy as np
 import torch
 
 from learner.commands.figures import plot_run, plot_trajectories
-from learner.core.nfq import LaneResult, NFQSettings, train
-from learner.core.settings import PRESETS, parse_overrides
+from learner.core.loop import LaneResult, train
+from learner.core.settings import PRESETS, NFQSettings, parse_overrides
 from protocol.commandline import InputError, Parser, output_dir, whole
 from protocol.policy_file import save_policy
 from protocol.task import TaskSettings

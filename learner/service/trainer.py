@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from learner.core.nfq import NFQ, from_network
+from learner.core.nfq import NFQ
+from learner.core.settings import from_network
 from learner.service.checkpoint import Checkpoint, CheckpointError, VersionCounter
 from learner.service.settings import LearnerSettings
 from protocol import telemetry, wire

@@ -22,8 +22,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import torch  # noqa: E402
 from controllers import mean_over  # noqa: E402
 
-from learner.core.nfq import NFQSettings, train_lanes  # noqa: E402
-from learner.core.settings import TUNED  # noqa: E402
+from learner.core.loop import train_lanes  # noqa: E402
+from learner.core.settings import (
+    TUNED,  # noqa: E402
+    NFQSettings,  # noqa: E402
+)
 from protocol.golfcart import DEFAULT_DATA_DIR  # noqa: E402
 from protocol.task import TaskSettings  # noqa: E402
 from simulator.evaluation import EVAL_SEED, evaluate, fixed_starts  # noqa: E402

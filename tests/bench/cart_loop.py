@@ -139,7 +139,7 @@ def main() -> int:
     parser.add_argument("--seeds", type=int, nargs="*", default=None, help="only the networks of these training seeds")
     args = parser.parse_args()
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from learner.core.nfq import NFQSettings
+    from learner.core.settings import NFQSettings
     from learner.references.command import tuned_classical
     task = TaskSettings()
     classical = {name: tuned_classical(name, task) for name in ("pid", "bang_bang")}

@@ -34,7 +34,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from learner.core.nfq import NFQSettings, train_lanes  # noqa: E402
+from learner.core.loop import train_lanes  # noqa: E402
+from learner.core.settings import NFQSettings  # noqa: E402
 from learner.references.command import authors_networks, oracle_for, tuned_classical  # noqa: E402
 from learner.references.sb3_baseline import available as sb3_available  # noqa: E402
 from protocol.golfcart import DEFAULT_DATA_DIR  # noqa: E402

@@ -28,7 +28,8 @@ import torch  # noqa: E402
 
 from learner.commands.train import run_summary  # noqa: E402
 from learner.core import fused  # noqa: E402
-from learner.core.nfq import NFQSettings, train  # noqa: E402
+from learner.core.loop import train  # noqa: E402
+from learner.core.settings import NFQSettings  # noqa: E402
 from protocol.golfcart import DEFAULT_DATA_DIR  # noqa: E402
 from protocol.task import TaskSettings  # noqa: E402
 from simulator.knn import KnnDynamics  # noqa: E402

@@ -1,0 +1,138 @@
+"""The paper's synchronous loop over NFQ, for many lanes at once: one episode per lane in a
+simulator, its transitions added, one NFQ iteration (``learner.core.nfq.NFQ``), and again.
+
+``train_lanes`` runs lanes that share the network size side by side (one batched network pass);
+``train`` is one lane; ``learn_policy`` is the policy learner the gap diagnosis is handed
+(``simulator.evaluation.PolicyLearner``). Each lane's generator seeds its starts, exploration and
+hint rows, and the simulator's noise is seeded from the lanes' seeds, so a run replays exactly.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import torch
+
+from learner.core.nfq import NFQ
+from learner.core.schedules import exploration_draws
+from learner.core.settings import NFQSettings
+from protocol.policy import GreedyPolicy, QNetwork
+from protocol.task import TaskSettings
+from simulator.dynamics import Dynamics
+from simulator.env import GolfCartVecEnv
+from simulator.rollout import Episodes, run_episodes
+
+
+@dataclass
+class EpisodeLog:
+    """What happened in one episode of one lane."""
+
+    episode: int
+    length: int
+    cost: float
+    success: bool
+    loss: float
+    epochs: int
+    transitions: int
+    start: float
+    epsilon: float
+    reset: bool
+    act_s: float
+    """Wall time of the episode's acting (simulator and policy)."""
+    fit_s: float
+    """Wall time of the NFQ iteration (targets and Rprop)."""
+
+
+@dataclass
+class LaneResult:
+    settings: NFQSettings
+    log: list[EpisodeLog] = field(default_factory=list)
+    layers: list[tuple[np.ndarray, np.ndarray]] | None = None
+    """Final network (fan_in, fan_out) per layer."""
+
+    @property
+    def train_successes(self) -> int:
+        return sum(entry.success for entry in self.log)
+
+    @property
+    def transitions(self) -> int:
+        return self.log[-1].transitions if self.log else 0
+
+
+ProgressCallback = Callable[[int, list[LaneResult]], None]
+
+
+def train_lanes(lane_settings: list[NFQSettings], dynamics: Dynamics, task: TaskSettings = TaskSettings(),
+                progress: ProgressCallback | None = None) -> list[LaneResult]:
+    """Run NFQ for every lane in the paper's loop: one episode per lane, then one NFQ iteration.
+
+    Lanes share the network size, episode count and fitting schedule.
+    """
+    learner = NFQ(lane_settings, task)
+    lanes, episodes = learner.lanes, lane_settings[0].episodes
+    # seeded from the lanes' seeds: a stochastic simulator (the plant's sensor noise) replays too
+    env = GolfCartVecEnv(dynamics, lanes, task, seed=int(np.random.SeedSequence([s.seed for s in lane_settings]).generate_state(1)[0]))
+    results = [LaneResult(s) for s in lane_settings]
+    uses_pending = "pending" in learner.features
+
+    for episode in range(episodes):
+        starts = np.array([learner.draw_start(lane, rng) for lane, rng in enumerate(learner.rngs)])
+        eps = np.array([learner.epsilon(lane) for lane in range(lanes)])
+        began = time.perf_counter()
+        played = _play(env, learner.policy(), starts, eps, learner.rngs, task, uses_pending, lane_settings[0].explore_run)
+        acted = time.perf_counter()
+        successes = played.success(task.episode_steps, task)
+        for lane in range(lanes):
+            learner.add_transitions(lane, *played.lane_rows(lane, uses_pending))
+            learner.end_episodes(lane)
+        report = learner.iterate()
+        fitted = time.perf_counter()
+
+        for lane, result in enumerate(results):
+            result.log.append(EpisodeLog(
+                episode=episode, length=int(played.length[lane]), cost=float(played.total_cost[lane]),
+                success=bool(successes[lane]), loss=float(report.loss[lane]), epochs=int(report.epochs[lane]),
+                transitions=int(learner.patterns.transitions[lane]), start=float(starts[lane]), epsilon=float(eps[lane]),
+                reset=bool(report.reset[lane]), act_s=acted - began, fit_s=fitted - acted))
+        if progress is not None:
+            progress(episode, results)
+
+    final = learner.stacked_layers()
+    for lane, result in enumerate(results):
+        result.layers = [(w[lane], b[lane, 0]) for w, b in final]
+    return results
+
+
+def _play(env: GolfCartVecEnv, policy: GreedyPolicy, starts: np.ndarray, eps: np.ndarray,
+          rngs: list[np.random.Generator], task: TaskSettings, with_pending: bool = False, run: int = 1) -> Episodes:
+    """One epsilon-greedy episode per lane; the random draws are made up front, per lane."""
+    steps = task.episode_steps
+    draws = [exploration_draws(rng, steps, e, run) for rng, e in zip(rngs, eps)]
+    explore = np.stack([d[0] for d in draws], axis=1)                                     # (T, lanes)
+    random_actions = np.stack([d[1] for d in draws], axis=1)
+    columns = policy.columns
+
+    def act(states: np.ndarray, t: int) -> np.ndarray:
+        greedy = policy((states[:, columns] if with_pending else states)[:, None, :])[:, 0]
+        return np.where(explore[t], random_actions[t], greedy)
+
+    return run_episodes(env, act, starts, with_pending)
+
+
+def train(settings: NFQSettings, dynamics: Dynamics, task: TaskSettings = TaskSettings(),
+          progress: ProgressCallback | None = None) -> LaneResult:
+    """One learning run (a single lane)."""
+    return train_lanes([settings], dynamics, task, progress)[0]
+
+
+def learn_policy(dynamics: Dynamics, episodes: int, seed: int) -> QNetwork:
+    """A ``simulator.evaluation.PolicyLearner``: the paper preset for ``episodes`` in ``dynamics``,
+    one torch thread; its network, with the run's training successes in ``meta``."""
+    torch.set_num_threads(1)
+    settings = NFQSettings(episodes=episodes, seed=seed)
+    result = train(settings, dynamics)
+    return QNetwork(result.layers, tuple(settings.input_scale), tuple(settings.features),
+                    {"training_successes": result.train_successes})

@@ -1,4 +1,4 @@
-"""Named failures of the serial link to the cart's Arduino (see ``actor.serial_driver``).
+"""Named failures of the serial link to the cart's Arduino (see ``actor.driver.serial_cart``).
 
 Every way the link can go wrong on the hardware path ends in one of these, so that the
 actor can decide per kind: reconnect, acknowledge and go on, or stop the run.

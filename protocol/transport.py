@@ -4,6 +4,10 @@ The defaults are the one-machine set-up: peer mode over TCP on loopback, multica
 off (it does not work on loopback here), the learner listening on ``DEFAULT_ENDPOINT`` and
 every other role connecting to it. ``--zenoh-config FILE`` (JSON5, Zenoh's own format; see
 ``deploy/zenoh/``) replaces the defaults; ``--connect`` and ``--listen`` override its endpoints.
+
+``NetworkOptions`` is those four options as one typed value: what a command's parsed arguments
+give (``NetworkOptions.from_args``) and what a process started by another carries across (the
+hardware actor's courier: ``actor.courier.launch``). ``config_from_options`` takes either.
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ import json
 import os
 from pathlib import Path
 
+import msgspec
 import zenoh
 
 from protocol.keys import check_run
@@ -23,6 +28,24 @@ DEFAULT_RUN = "default"
 
 class TransportError(RuntimeError):
     """A Zenoh configuration that cannot be read or a session that cannot be opened."""
+
+
+class NetworkOptions(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """Where a role's session goes: the run's key space, a Zenoh configuration file, endpoints."""
+
+    run: str = DEFAULT_RUN
+    zenoh_config: str | None = None
+    """A Zenoh JSON5 configuration file (None: the one-machine defaults)."""
+    connect: tuple[str, ...] | None = None
+    """Endpoints to connect to, replacing the configuration's (None: keep them)."""
+    listen: tuple[str, ...] | None = None
+    """Endpoints to listen on, replacing the configuration's (None: keep them)."""
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> "NetworkOptions":
+        """The options ``add_options`` added, as parsed."""
+        return cls(args.run, args.zenoh_config, None if args.connect is None else tuple(args.connect),
+                   None if args.listen is None else tuple(args.listen))
 
 
 def add_options(parser: argparse.ArgumentParser, listens_by_default: bool = False) -> None:
@@ -41,12 +64,14 @@ def add_options(parser: argparse.ArgumentParser, listens_by_default: bool = Fals
                        f"; this role {where} {DEFAULT_ENDPOINT} by default")
 
 
-def config_from_options(args: argparse.Namespace, listens_by_default: bool = False,
+def config_from_options(args: argparse.Namespace | NetworkOptions, listens_by_default: bool = False,
                         mode: str | None = None) -> zenoh.Config:
-    """The session config the options ask for; errors name the file or the option."""
-    check_run(args.run)
-    if args.zenoh_config:
-        path = Path(args.zenoh_config)
+    """The session config the options ask for (parsed arguments or ``NetworkOptions``); errors name
+    the file or the option."""
+    options = args if isinstance(args, NetworkOptions) else NetworkOptions.from_args(args)
+    check_run(options.run)
+    if options.zenoh_config:
+        path = Path(options.zenoh_config)
         if not path.is_file():
             raise TransportError(f"--zenoh-config {path}: no such file")
         try:
@@ -67,10 +92,10 @@ def config_from_options(args: argparse.Namespace, listens_by_default: bool = Fal
             config.insert_json5("connect/endpoints", json.dumps(connect))
         elif mode is not None:
             config.insert_json5("mode", json.dumps(mode))
-        if args.connect is not None:
-            config.insert_json5("connect/endpoints", json.dumps(args.connect))
-        if args.listen is not None:
-            config.insert_json5("listen/endpoints", json.dumps(args.listen))
+        if options.connect is not None:
+            config.insert_json5("connect/endpoints", json.dumps(list(options.connect)))
+        if options.listen is not None:
+            config.insert_json5("listen/endpoints", json.dumps(list(options.listen)))
     except (zenoh.ZError, ValueError) as error:
         raise TransportError(f"--connect/--listen: {error}") from None
     return config

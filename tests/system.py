@@ -47,6 +47,27 @@ def free_endpoint() -> str:
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
+def loopback_session(connect: list[str] = (), listen: list[str] = ("tcp/127.0.0.1:0",)) -> zenoh.Session:
+    """A peer session on loopback: multicast scouting off, explicit endpoints."""
+    config = zenoh.Config()
+    for key, value in (("mode", "peer"), ("scouting/multicast/enabled", False), ("connect/endpoints", list(connect)),
+                       ("listen/endpoints", list(listen))):
+        config.insert_json5(key, json.dumps(value))
+    return zenoh.open(config)
+
+
+def received(subscriber, count: int = 1, timeout_s: float = 5.0) -> list:
+    """At least ``count`` samples from a FIFO subscriber (fewer if ``timeout_s`` passes first)."""
+    samples, deadline = [], time.monotonic() + timeout_s
+    while len(samples) < count and time.monotonic() < deadline:
+        sample = subscriber.try_recv()
+        if sample is None:
+            time.sleep(0.01)
+        else:
+            samples.append(sample)
+    return samples
+
+
 class Processes:
     """Started roles, each with its log; ``stop_all`` ends them (SIGTERM, then SIGKILL)."""
 

@@ -97,6 +97,25 @@ def journal_of(state_dir, batches: int, rows: int) -> None:
     journal.close()
 
 
+def test_the_resend_window_counts_rows_not_bytes(sessions, tmp_path):
+    """After a restart the whole journal is due at once; 65,536 rows of it go out (32 sim batches of
+    2,048), the rest once those are acknowledged. Counting bytes, the window held ~540 rows: one batch."""
+    actor_session, _ = sessions
+    journal_of(tmp_path, batches=40, rows=2048)
+    box = outbox(actor_session, tmp_path)
+    assert box.journal.entries[0].length > CourierSettings().resend_window_rows    # a batch is larger in bytes
+    box.resend()
+    assert box.resent_batches == 32
+    assert sum(e.count for e in box.journal.entries if e.tries) == CourierSettings().resend_window_rows
+    box.resend()
+    assert box.resent_batches == 32                                                 # the window is full
+    box.journal.acknowledge(upto=16 * 2048)
+    box.resend()
+    assert box.resent_batches == 40                                                 # room again: the rest goes
+    box.close()
+    box.journal.close()
+
+
 def test_a_learner_that_appears_gets_everything_unacknowledged_again(sessions, tmp_path):
     actor_session, learner = sessions
     subscriber = learner.declare_subscriber(KEYS.transitions("sim-p-0"), zenoh.handlers.FifoChannel(64))

@@ -21,7 +21,7 @@ import zenoh
 
 from actor.courier.publisher import Publisher, PutFailures, undeclare
 from actor.courier.settings import CourierIdentity, CourierSettings
-from actor.journal import Entry, Journal
+from actor.journal import Journal
 from actor.ring import RingReader
 from protocol import wire
 from protocol.keys import RunKeys, actor_source
@@ -118,7 +118,7 @@ class Outbox:
                     entry.sent_at, entry.tries = 0.0, 0
         s, now = self.settings, time.monotonic()
         stalled = now - self._ack_progress_at > s.resend_after_s
-        in_flight = sum(_window_size(e) for e in self.journal.entries if now - e.sent_at < s.resend_after_s)
+        in_flight = sum(e.count for e in self.journal.entries if now - e.sent_at < s.resend_after_s)  # rows
         budget = s.resend_window_rows - in_flight
         for entry in self.journal.entries:  # oldest first
             if budget <= 0:
@@ -130,7 +130,7 @@ class Outbox:
             self.publisher.put(self.journal.read(entry))
             entry.sent_at = now
             entry.tries += 1
-            budget -= _window_size(entry)
+            budget -= entry.count
             self.resent_batches += 1
 
     # -- figures and the end ---------------------------------------------------------------
@@ -144,8 +144,3 @@ class Outbox:
         """Undeclare; the journal is closed (synced) by whoever stops the syncing first."""
         undeclare(self._learners, self._sub_ack)
         self.publisher.undeclare()
-
-
-def _window_size(entry: Entry) -> int:
-    """What a batch takes of the resend window."""
-    return entry.length

@@ -28,7 +28,7 @@ import numpy as np
 from actor.courier.publisher import Publisher
 from actor.ring import IN_USE, OVERRUNS, REFUSED, SWITCH_LATENCY_US, SWITCHES, SharedBlock
 from protocol import wire
-from protocol.telemetry import Telemetry
+from protocol.telemetry import Telemetry, percentiles
 
 CART_SIGNALS = {"position": ("next_state", 0), "velocity": ("next_state", 1), "voltage": ("next_state", 2),
                 "action": ("action", None), "cost": ("cost", None), "step_period_ms": ("period_ms", None),
@@ -71,15 +71,9 @@ class Heartbeat:
         return values
 
     def _latencies(self) -> dict[str, float]:
-        figures = {}
-        if self.reply_ms:
-            replies = np.fromiter(self.reply_ms, float)
-            figures.update(reply_p99_ms=float(np.percentile(replies, 99)), reply_max_ms=float(replies.max()))
-        recent = np.array([ms for when, ms in self.switch_ms if when > time.monotonic() - 30])
-        if recent.size:
-            figures.update(snapshot_latency_p50_ms=float(np.percentile(recent, 50)),
-                           snapshot_latency_p99_ms=float(np.percentile(recent, 99)),
-                           snapshot_latency_max_ms=float(recent.max()))
+        figures = {f"reply_{name}_ms": value for name, value in percentiles(self.reply_ms, (99,)).items()}
+        recent = [ms for when, ms in self.switch_ms if when > time.monotonic() - 30]
+        figures.update({f"snapshot_latency_{name}_ms": value for name, value in percentiles(recent, (50, 99)).items()})
         return figures
 
     def publish(self) -> None:

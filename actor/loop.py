@@ -1,8 +1,9 @@
 """The actor loop: act with the newest policy, write every transition to the ring. One loop for
 the cart and for simulators (``actor.environments``).
 
-Each step: take a new snapshot from the slot if one came (decoded and validated here too; one
-that fails, or is not newer than the one in use, is refused and the old one kept), choose
+Each step: take a new snapshot from the slot if one came (the courier decoded and checked it;
+here it is only read back from its compact form, ``actor.compact``: one that is not whole, or not
+newer than the one in use, is refused and the old one kept), choose
 epsilon-greedy actions with the numpy policy, step the environment, write the transitions into
 the ring. Nothing here waits on the network, the learner or a log: the courier does all that on
 the far side of the ring. Between episodes each wheel starts again from where the learner's
@@ -28,6 +29,7 @@ from typing import Callable
 
 import numpy as np
 
+from actor import compact
 from actor.environments import DeviceLost, StepOutcome
 from actor.ring import (
     HEARTBEAT_NS,
@@ -104,23 +106,20 @@ class ActorLoop:
     # -- the policy ------------------------------------------------------------------------
 
     def poll_snapshot(self) -> bool:
-        """Take a newer, valid snapshot from the slot; True if the policy changed."""
+        """Take a newer snapshot from the slot; True if the policy changed."""
         payload = self.slot.poll()
         if payload is None:
             return False
         try:
-            snapshot = wire.decode(payload, expect="snapshot")
-            if snapshot.version <= self.version:
-                raise wire.InvalidFieldError(f"snapshot version {snapshot.version} is not newer than {self.version}")
-            policy = snapshot.policy()
-        except (wire.WireError, ValueError) as error:
+            taken = compact.unpack(payload, newer_than=self.version)
+        except compact.CompactFormError as error:
             self.refused += 1
             self.block.header[REFUSED] = self.refused
             log.warning("refused a snapshot, keeping version %d: %s", self.version, error)
             return False
-        self.policy, self.version, self.directions = policy, snapshot.version, snapshot.directions
+        self.policy, self.version, self.directions = taken.policy, taken.version, taken.directions
         self.block.header[IN_USE] = self.version
-        self.block.header[SWITCH_LATENCY_US] = int(max(time.time() - snapshot.t_wall, 0.0) * 1e6)
+        self.block.header[SWITCH_LATENCY_US] = int(max(time.time() - taken.t_wall, 0.0) * 1e6)
         self.block.header[SWITCHES] += 1
         self._started_on_version, self._version_since = 0, time.monotonic()
         return True

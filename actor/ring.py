@@ -8,8 +8,9 @@ memory when loop and courier are threads of one process (sim actors), a memory-m
 
 Ring rows carry everything the wire's ``Transitions`` needs but the sequence number (the
 courier numbers rows as it journals them, so that numbers stay gap-free across restarts), plus
-what only telemetry needs (reply times, lateness). The slot holds the validated msgpack bytes of
-the newest snapshot behind a sequence counter and a CRC, so a torn read is simply retried.
+what only telemetry needs (reply times, lateness). The slot holds the newest snapshot, checked
+by the courier, in its compact form (``actor.compact``), behind a sequence counter and a CRC, so
+a torn read is simply retried.
 """
 
 from __future__ import annotations

@@ -8,6 +8,7 @@ import time
 
 import pytest
 
+from actor import compact
 from actor.courier.snapshots import SnapshotIntake
 from actor.ring import PolicySlot, SharedBlock
 from protocol import wire
@@ -22,7 +23,7 @@ KEYS = RunKeys(RUN)
 def in_slot(slot: PolicySlot) -> int | None:
     """The version of what the loop would find in its slot (None: nothing new)."""
     payload = slot.poll()
-    return None if payload is None else wire.decode(payload, expect="snapshot").version
+    return None if payload is None else compact.unpack(payload, newer_than=0).version
 
 
 @pytest.fixture

@@ -6,8 +6,9 @@
 | signature (with ``verify_key``) | refused, counted in ``forged_snapshots`` (``protocol.signing``)  |
 | newer than the newest taken (kept in ``snapshot_version.json``, so a replay after a restart is refused too) | ignored, counted in ``stale_snapshots`` |
 
-What passes goes into the loop's latest-wins slot (``actor.ring.PolicySlot``). Snapshots come
-latest-wins on a subscriber, and the newest the learner has answers a query at start-up.
+What passes goes into the loop's latest-wins slot (``actor.ring.PolicySlot``) in its compact
+form (``actor.compact``): the loop does not decode or check the wire's rules again. Snapshots
+come latest-wins on a subscriber, and the newest the learner has answers a query at start-up.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import logging
 
 import zenoh
 
+from actor import compact
 from actor.courier.publisher import undeclare
 from actor.courier.settings import CourierIdentity
 from actor.ring import PolicySlot
@@ -73,7 +75,7 @@ class SnapshotIntake:
             self.stale += 1
             return False  # an old or replayed one: the loop keeps the newer policy it has
         self.best_version = snapshot.version
-        self.slot.publish(payload)
+        self.slot.publish(compact.pack(snapshot))
         self.forwarded += 1
         return True
 

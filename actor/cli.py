@@ -10,7 +10,7 @@ courier a thread. Neither imports the learner: they meet it only on the wire.
 from __future__ import annotations
 
 import argparse
-import json
+import dataclasses
 import logging
 import os
 import signal
@@ -245,12 +245,15 @@ def actor_main(argv: list[str]) -> int:
 
 def _run_actor(args: argparse.Namespace, actor: str, simulator: str, env, settings: LoopSettings,
                seed: int | None, courier_in_thread: bool) -> int:
+    from actor.courier import CourierIdentity, CourierLaunch, preset
+
     state_dir = Path(args.state_dir) if args.state_dir else default_state_dir(args.run, actor)
-    courier_settings = {"run": args.run, "actor": actor, "simulator": simulator, "state_dir": str(state_dir),
-                        "verify_key": args.verify_key, "drain_seconds": args.drain_seconds,
-                        "gather": settings.pace != "realtime" and simulator != "cart",
-                        "zenoh_config": args.zenoh_config, "connect": args.connect, "listen": args.listen,
-                        "rerun_save": args.rerun_save, "rerun_connect": args.rerun_connect}
+    identity = CourierIdentity(args.run, actor, simulator, state_dir, args.verify_key)
+    gathers = settings.pace != "realtime" and simulator != "cart"
+    network = transport.NetworkOptions.from_args(args)
+    courier_settings = CourierLaunch(identity, dataclasses.replace(preset(actor, gathers), drain_seconds=args.drain_seconds),
+                                     network.zenoh_config, network.connect, network.listen, args.rerun_save,
+                                     args.rerun_connect)
     stop = _stop_flag(args.seconds)
     if courier_in_thread:
         block = SharedBlock(RING_ROWS)
@@ -291,7 +294,7 @@ class CourierThread:
     """A sim actor's courier, a thread of the actor's process; if it fails, the actor stops
     (with status 1, so that whoever started it can start it again: the journal keeps its data)."""
 
-    def __init__(self, block: SharedBlock, settings: dict, stop: threading.Event):
+    def __init__(self, block: SharedBlock, settings, stop: threading.Event):
         from actor.courier import run_courier
 
         self.failed = False
@@ -317,8 +320,8 @@ class CourierThread:
 class CourierProcess:
     """The hardware actor's courier, a process of its own (``python -m actor.courier``)."""
 
-    def __init__(self, block: SharedBlock, settings: dict):
-        self.command = [sys.executable, "-m", "actor.courier", str(block.path), str(block.capacity), json.dumps(settings)]
+    def __init__(self, block: SharedBlock, settings):
+        self.command = [sys.executable, "-m", "actor.courier", str(block.path), str(block.capacity), settings.encode()]
         self.process = subprocess.Popen(self.command)
 
     def revive(self) -> None:

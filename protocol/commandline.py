@@ -11,7 +11,8 @@ imported: a refusal costs no torch import.
 - ``read_json``: a JSON file's document, or an error naming the file and what it should have been.
 - ``settings_options``, ``settings_from``: one flag per field of a settings dataclass (its type, its
   docstring as help, its default written once, in the dataclass), and the settings the flags give.
-- ``stop_event``: how a process stops: SIGINT or SIGTERM (or ``seconds`` passing) set one event.
+- ``stop_event``: how a process stops: SIGINT or SIGTERM (or ``seconds`` passing) set one event;
+  ``ignore_stop_signals``, the one exception: a helper process its parent stops in order.
 """
 
 from __future__ import annotations
@@ -253,7 +254,8 @@ def stop_event(seconds: float | None = None) -> threading.Event:
     """An event set by SIGINT or SIGTERM, or once ``seconds`` have passed (None: never by time).
 
     Every long-running command stops this way: its loop polls the event, finishes what it is doing
-    and closes in order (an actor commands the motor 0, a learner writes its checkpoint)."""
+    and closes in order (an actor commands the motor 0, a learner writes its checkpoint). The one
+    exception is a helper process its parent stops in order: ``ignore_stop_signals``."""
     stop = threading.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: stop.set())
@@ -262,3 +264,12 @@ def stop_event(seconds: float | None = None) -> threading.Event:
         timer.daemon = True
         timer.start()
     return stop
+
+
+def ignore_stop_signals() -> None:
+    """The one exception to ``stop_event``: a helper process that its parent stops in order ignores
+    SIGINT and SIGTERM (a Ctrl-C reaches the whole process group). The hardware actor's courier is
+    one: its control loop stops first (the motor commanded 0), then the courier sees the loop has
+    stopped, sends what is left in the ring and exits."""
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, signal.SIG_IGN)

@@ -18,10 +18,12 @@ loses while a peer reconnects, stays in the journal until acknowledged, and is s
 | ``status``     | the heartbeat's values and the Rerun telemetry                                       |
 | ``publisher``  | publishers whose put never blocks for long nor raises (failures counted)             |
 | ``settings``   | ``CourierIdentity`` (whom it speaks for) and ``CourierSettings`` (how often it does what) |
+| ``launch``     | ``CourierLaunch``: all a courier is started with, one typed value (JSON across processes) |
 | ``__main__``   | ``python -m actor.courier``: the hardware actor's courier process                     |
 """
 
 from actor.courier.core import Courier, run_courier
-from actor.courier.settings import CourierIdentity, CourierSettings
+from actor.courier.launch import CourierLaunch, LaunchError
+from actor.courier.settings import CourierIdentity, CourierSettings, preset
 
-__all__ = ["Courier", "CourierIdentity", "CourierSettings", "run_courier"]
+__all__ = ["Courier", "CourierIdentity", "CourierLaunch", "CourierSettings", "LaunchError", "preset", "run_courier"]

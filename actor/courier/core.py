@@ -20,11 +20,9 @@ can stop the loop: it only reads the ring and fills the slot.
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import threading
 import time
-from pathlib import Path
 from typing import Callable
 
 import zenoh
@@ -32,7 +30,8 @@ import zenoh
 from actor.courier.episodes import EpisodeBook
 from actor.courier.outbox import Outbox
 from actor.courier.publisher import Publisher, PutFailures, undeclare
-from actor.courier.settings import CourierIdentity, CourierSettings, preset
+from actor.courier.launch import CourierLaunch
+from actor.courier.settings import CourierIdentity, CourierSettings
 from actor.courier.snapshots import SnapshotIntake
 from actor.courier.status import Heartbeat, TelemetryLog
 from actor.ring import ABORTED, EPISODE_BASE, LOOP_PID, STOPPED, PolicySlot, RingReader, SharedBlock
@@ -194,14 +193,9 @@ def alive(pid: int) -> bool:
     return True
 
 
-def run_courier(block: SharedBlock, options: dict, should_stop: Callable[[], bool]) -> None:
-    """Open the session and telemetry ``options`` name, then run a Courier until told to stop."""
-    network = transport.NetworkOptions(options["run"], options.get("zenoh_config"), options.get("connect"),
-                                       options.get("listen"))
-    identity = CourierIdentity(options["run"], options["actor"], options["simulator"], Path(options["state_dir"]),
-                               options.get("verify_key"))
-    settings = dataclasses.replace(preset(options["actor"], bool(options.get("gather"))),
-                                   drain_seconds=float(options.get("drain_seconds", 3.0)))
-    telemetry = Telemetry(options["run"], options.get("rerun_save"), options.get("rerun_connect"))
-    with transport.open_session(transport.config_from_options(network), f"session of {options['actor']}") as session:
-        Courier(identity, settings, block, session, telemetry).run(should_stop)
+def run_courier(block: SharedBlock, launch: CourierLaunch, should_stop: Callable[[], bool]) -> None:
+    """Open the session and telemetry ``launch`` names, then run a Courier until told to stop."""
+    identity = launch.identity
+    telemetry = Telemetry(identity.run, launch.rerun_save, launch.rerun_connect)
+    with transport.open_session(transport.config_from_options(launch.network), f"session of {identity.actor}") as session:
+        Courier(identity, launch.settings, block, session, telemetry).run(should_stop)

@@ -77,6 +77,20 @@ def write_session(tmp_path) -> Callable[..., Path]:
 
 
 @pytest.fixture
+def sessions():
+    """(an actor's Zenoh session, a learner's), joined on loopback: peer mode, multicast scouting off,
+    explicit endpoints (``tests.system``)."""
+    from tests.system import free_endpoint, loopback_session
+
+    endpoint = free_endpoint()
+    learner = loopback_session(listen=[endpoint])
+    actor = loopback_session(connect=[endpoint])
+    yield actor, learner
+    actor.close()
+    learner.close()
+
+
+@pytest.fixture
 def quiet_gc():
     """No garbage-collector pauses during a real-time test.
 

@@ -1,6 +1,6 @@
-"""What the courier's part tests share: a learner-side and an actor-side Zenoh session joined on
-loopback (multicast scouting off, explicit endpoints), ring rows as a loop writes them, and an
-identity in a temporary state folder."""
+"""What the courier's part tests share: ring rows as a loop writes them, an identity in a temporary
+state folder, a ring holding rows (the ``sessions`` fixture, a learner-side and an actor-side Zenoh
+session joined on loopback, is in ``tests/conftest.py``)."""
 
 from __future__ import annotations
 
@@ -8,25 +8,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from actor.courier import CourierIdentity
 from actor.ring import ROW, RingWriter, SharedBlock
 from protocol import wire
-from tests.system import free_endpoint, loopback_session
 
 RUN = "parts"
-
-
-@pytest.fixture
-def sessions():
-    """(actor's session, learner's session), connected."""
-    endpoint = free_endpoint()
-    learner = loopback_session(listen=[endpoint])
-    actor = loopback_session(connect=[endpoint])
-    yield actor, learner
-    actor.close()
-    learner.close()
 
 
 def settle(seconds: float = 0.5) -> None:

@@ -16,7 +16,7 @@ from actor.journal import Journal
 from actor.ring import RingReader
 from protocol import wire
 from protocol.keys import RunKeys
-from tests.courier_parts import RUN, block_with, decoded, identity, ring_rows, sessions, settle  # noqa: F401
+from tests.courier_parts import RUN, block_with, decoded, identity, ring_rows, settle
 from tests.system import received
 from tests.test_wire import transitions
 

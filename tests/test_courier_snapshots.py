@@ -14,7 +14,7 @@ from actor.ring import PolicySlot, SharedBlock
 from protocol import wire
 from protocol.keys import RunKeys
 from protocol.signing import SnapshotSigner
-from tests.courier_parts import RUN, identity, sessions, settle  # noqa: F401
+from tests.courier_parts import RUN, identity, settle
 from tests.test_wire import snapshot
 
 KEYS = RunKeys(RUN)

@@ -9,10 +9,9 @@ import zenoh
 from actor.courier.publisher import Publisher, PutFailures
 from actor.courier.status import CART_SIGNALS, Heartbeat, TelemetryLog
 from actor.ring import IN_USE, OVERRUNS, REFUSED, SWITCH_LATENCY_US, SWITCHES, SharedBlock
-from protocol import wire
 from protocol.keys import RunKeys
 from protocol.telemetry import Telemetry
-from tests.courier_parts import RUN, decoded, ring_rows, sessions, settle  # noqa: F401
+from tests.courier_parts import RUN, decoded, ring_rows, settle
 from tests.system import received
 
 KEYS = RunKeys(RUN)

@@ -28,9 +28,9 @@ from typing import Callable
 import zenoh
 
 from actor.courier.episodes import EpisodeBook
+from actor.courier.launch import CourierLaunch
 from actor.courier.outbox import Outbox
 from actor.courier.publisher import Publisher, PutFailures, undeclare
-from actor.courier.launch import CourierLaunch
 from actor.courier.settings import CourierIdentity, CourierSettings
 from actor.courier.snapshots import SnapshotIntake
 from actor.courier.status import Heartbeat, TelemetryLog

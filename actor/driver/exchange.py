@@ -21,7 +21,14 @@ import logging
 import time
 from typing import Callable, NoReturn, TypeVar
 
-from actor.driver.errors import CartDisconnectedError, CartError, CartFrameError, CartNotConnectedError, CartTimeoutError, firmware_error
+from actor.driver.errors import (
+    CartDisconnectedError,
+    CartError,
+    CartFrameError,
+    CartNotConnectedError,
+    CartTimeoutError,
+    firmware_error,
+)
 from actor.driver.frames import FrameTracker, split_burst
 from actor.driver.link import SerialLink
 from protocol.firmware import TIMEOUT_MS, Status

@@ -24,9 +24,11 @@ from __future__ import annotations
 
 import logging
 import time
+import typing
 from dataclasses import dataclass
-from typing import Callable
+from typing import Annotated, Callable, Literal
 
+import msgspec
 import numpy as np
 
 from actor import compact
@@ -49,16 +51,20 @@ from protocol.task import TaskSettings
 
 log = logging.getLogger(__name__)
 
-PACES = ("free", "realtime", "snapshot")
+Pace = Literal["free", "realtime", "snapshot"]
+PACES: tuple[str, ...] = typing.get_args(Pace)
 
 
 @dataclass(frozen=True)
 class LoopSettings:
-    """How an actor loop paces itself and acts before it has a snapshot."""
+    """How an actor loop paces itself and acts before it has a snapshot (``pace`` and
+    ``episodes_per_snapshot`` are flags of ``dcmotor sim-actor``; the cart's loop runs 'free', its
+    device is its clock)."""
 
-    pace: str = "free"
-    """free, realtime or snapshot (see the module doc)."""
-    episodes_per_snapshot: int = 1
+    pace: Pace = "snapshot"
+    """free: as fast as possible; realtime: 50 Hz; snapshot: one episode per wheel per snapshot
+    version, so the learner stays current."""
+    episodes_per_snapshot: Annotated[int, msgspec.Meta(ge=1)] = 1
     """With pace 'snapshot': episodes each wheel may start on one snapshot version."""
     pace_timeout_s: float = 2.0
     """With pace 'snapshot': how long to wait for a newer snapshot before going on with the old."""

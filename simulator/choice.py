@@ -1,6 +1,7 @@
 """Which simulator a command runs on (``--sim``, ``--data``, ``--params``), decided and checked before any work.
 
-The rule, the same for ``dcmotor train``, ``evaluate`` and ``reference``:
+The rule, the same for ``dcmotor train``, ``evaluate``, ``reference`` and ``sim-actor`` (whose
+``--sim`` is physics unless told otherwise, and never auto):
 
 - ``--sim knn`` is the paper's 1-NN over ``--data`` (default: the shared recordings); ``--params``
   with it is refused, since the 1-NN model would not read it.
@@ -30,13 +31,20 @@ from simulator.dynamics import Dynamics
 SIM_CHOICES = ("auto", "knn", "physics")
 
 
-def add_simulator_options(parser: argparse.ArgumentParser, recorded: bool = False) -> None:
-    """``--sim``, ``--data``, ``--params``; ``recorded``: the default is the policy file's own simulator."""
-    default = ("the one the policy was trained on (recorded in the file), else auto" if recorded else "auto")
-    parser.add_argument("--sim", choices=SIM_CHOICES, default=None,
-                        help=f"simulator: knn (the paper's 1-NN over recorded data), physics (the identified plant) "
-                             f"or auto: physics when only --params is given, 1-NN when --data is given or the shared "
-                             f"recordings are present, else physics (default: {default})")
+def add_simulator_options(parser: argparse.ArgumentParser, recorded: bool = False, default: str | None = None) -> None:
+    """``--sim``, ``--data``, ``--params``; ``recorded``: the default is the policy file's own simulator;
+    ``default``: a command that runs one kind unless told otherwise (``dcmotor sim-actor``: physics)
+    offers knn and physics only, that one by default."""
+    if default is not None:
+        parser.add_argument("--sim", choices=SIM_CHOICES[1:], default=default,
+                            help=f"simulator: knn (the paper's 1-NN over recorded data) or physics (the identified "
+                                 f"plant) (default {default})")
+    else:
+        shown = ("the one the policy was trained on (recorded in the file), else auto" if recorded else "auto")
+        parser.add_argument("--sim", choices=SIM_CHOICES, default=None,
+                            help=f"simulator: knn (the paper's 1-NN over recorded data), physics (the identified plant) "
+                                 f"or auto: physics when only --params is given, 1-NN when --data is given or the shared "
+                                 f"recordings are present, else physics (default: {shown})")
     parser.add_argument("--data", nargs="+", default=None,
                         help=f"golf-cart .npz files or directories for the 1-NN simulator (default {DEFAULT_DATA_DIR}); "
                              f"refused with --sim physics, which would not read them")
@@ -125,9 +133,11 @@ def _params_file(params: str | None, what: str) -> Path | None:
     return path
 
 
-def build_simulator(choice: SimulatorChoice, what: str = "") -> tuple[Dynamics, str]:
+def build_simulator(choice: SimulatorChoice, what: str = "", wheels: int = 1,
+                    seed: int | None = None) -> tuple[Dynamics, str]:
     """The chosen simulator, loaded (files validated: DataError/ParamsError become InputError), and a
-    one-line description that says why it was chosen."""
+    one-line description that says why it was chosen. ``wheels``, ``seed``: the physics plant's slots
+    to start with and the seed of its noise (the 1-NN model has neither)."""
     if choice.kind == "knn":
         from simulator.knn import KnnDynamics
         try:
@@ -142,6 +152,6 @@ def build_simulator(choice: SimulatorChoice, what: str = "") -> tuple[Dynamics, 
             params = load_params(choice.params)
         except ParamsError as error:
             raise InputError(f"{what or '--params'}: {error}") from None
-        dynamics = PlantDynamics(params)
+        dynamics = PlantDynamics(params, n=wheels, seed=seed)
         description = f"physics plant ({choice.params or 'shipped parameters'})"
     return dynamics, f"{description}; {choice.why}" if choice.why else description

@@ -65,7 +65,7 @@ def test_the_boundary_check_sees_an_import_inside_a_function(tmp_path):
 
 
 def test_the_actor_process_needs_no_torch():
-    code = ("import sys; import actor.cli, actor.courier, actor.loop, actor.environments, protocol.wire; "
+    code = ("import sys; import actor.commands.hardware, actor.commands.sim, actor.courier, actor.loop, actor.environments, protocol.wire; "
             "print('torch' in sys.modules)")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert result.stdout.strip() == "False", result.stderr

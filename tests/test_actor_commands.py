@@ -1,0 +1,57 @@
+"""``dcmotor actor`` and ``dcmotor sim-actor`` as commands: flags made from the settings they set (each
+default written once, in the dataclass), and ``--count`` starting one real process per actor id."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from actor.commands import hardware, sim
+from actor.commands.running import courier_launch
+from actor.courier import CourierSettings
+from actor.loop import LoopSettings
+from protocol.commandline import settings_from
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_the_sim_actor_s_flags_default_to_its_settings():
+    args = sim.build_parser().parse_args([])
+    assert (args.sim, args.count, args.wheels, args.nice) == ("physics", 1, 1, 10)
+    assert settings_from(args, LoopSettings, LoopSettings(block_when_full=True)) == LoopSettings(
+        pace="snapshot", episodes_per_snapshot=1, block_when_full=True)
+    launch = courier_launch(args, "sim-c-0", "physics", gathers=True)
+    assert launch.settings.drain_seconds == CourierSettings().drain_seconds == 3.0
+    assert (launch.settings.min_batch_rows, launch.settings.max_unacked_rows) == (1024, 200_000)
+    given = sim.build_parser().parse_args(["--pace", "realtime", "--episodes-per-snapshot", "3", "--drain-seconds", "0.5",
+                                           "--connect", "tcp/127.0.0.1:9"])
+    assert settings_from(given, LoopSettings, LoopSettings()) == LoopSettings(pace="realtime", episodes_per_snapshot=3)
+    launch = courier_launch(given, "sim-c-0", "physics", gathers=False)
+    assert launch.settings.drain_seconds == 0.5 and launch.network.connect == ("tcp/127.0.0.1:9",)
+
+
+def test_the_hardware_actor_s_flags(tmp_path):
+    args = hardware.build_parser().parse_args(["--port", "/dev/x", "--state-dir", str(tmp_path)])
+    assert (args.id, args.priority, args.drain_seconds) == ("cart-0", 50, None)   # None: the dataclass's default
+    launch = courier_launch(args, args.id, "cart", gathers=False)
+    assert launch.identity.state_dir == tmp_path and launch.settings == CourierSettings()
+    help_text = hardware.build_parser().format_help()
+    assert "(default 3.0)" in " ".join(help_text.split())
+
+
+@pytest.mark.slow
+def test_count_starts_one_sim_actor_process_per_id(tmp_path):
+    env = {**os.environ, "XDG_STATE_HOME": str(tmp_path)}
+    result = subprocess.run([sys.executable, "-m", "deploy.cli", "sim-actor", "--count", "2", "--id", "sim-c", "--run",
+                             "count", "--seconds", "3", "--drain-seconds", "0.2", "--pace", "free", "--nice", "0",
+                             "--connect", "tcp/127.0.0.1:9"], env=env, cwd=ROOT, capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 0, result.stderr[-3000:]
+    for actor in ("sim-c-0", "sim-c-1"):
+        journal = tmp_path / "dcmotor-rl" / "count" / actor / "journal"
+        assert any(journal.glob("journal-*.log")), f"{actor} kept no journal"
+    assert "sim-c-0: 1 wheel(s) in physics plant" in result.stderr and "sim-c-1:" in result.stderr

@@ -132,13 +132,10 @@ class Watcher:
         if config_file is not None:  # e.g. the watcher role of a secured deployment (dcmotor keys)
             config = zenoh.Config.from_file(str(config_file))
             config.insert_json5("connect/endpoints", json.dumps([endpoint]))
+            self.session = zenoh.open(config)
         else:
-            config = zenoh.Config()
-            for key, value in (("mode", "peer"), ("scouting/multicast/enabled", False), ("connect/endpoints", [endpoint]),
-                               ("listen/endpoints", ["tcp/127.0.0.1:0"])):
-                config.insert_json5(key, json.dumps(value))
+            self.session = loopback_session(connect=[endpoint])
         self.keys = RunKeys(run)
-        self.session = zenoh.open(config)
         self._statuses = [self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(4096))
                           for key in (self.keys.actor_status(), self.keys.learner_status)]
         self._snapshots = self.session.declare_subscriber(self.keys.snapshot, zenoh.handlers.FifoChannel(4096))

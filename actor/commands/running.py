@@ -20,6 +20,7 @@ import sys
 import tempfile
 import threading
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from actor.courier import CourierIdentity, CourierLaunch, CourierSettings, preset
 from actor.loop import ActorLoop, LoopSettings
@@ -28,6 +29,9 @@ from actor.ring import LOOP_PID, STOPPED, SharedBlock
 from protocol import telemetry, transport
 from protocol.commandline import fail, number, settings_from, settings_options, stop_event, whole
 from protocol.task import TaskSettings
+
+if TYPE_CHECKING:
+    from actor.environments import CartEnvironment, SimEnvironment
 
 log = logging.getLogger("dcmotor.actor")
 
@@ -91,8 +95,8 @@ def log_off_the_loop(level: str, fmt: str) -> None:
     atexit.register(listener.stop)
 
 
-def run_actor(args: argparse.Namespace, actor: str, simulator: str, env, settings: LoopSettings,
-              seed: int | None, courier_in_thread: bool, priority: int = 0) -> int:
+def run_actor(args: argparse.Namespace, actor: str, simulator: str, env: SimEnvironment | CartEnvironment,
+              settings: LoopSettings, seed: int | None, courier_in_thread: bool, priority: int = 0) -> int:
     """Run one actor until ``--episodes``, ``--seconds`` or a signal; its exit status.
 
     A sim actor's courier is a thread (``courier_in_thread``); the hardware actor's a process of its

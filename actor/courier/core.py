@@ -57,11 +57,10 @@ class Courier:
         self.outbox.episode_base = int(block.header[EPISODE_BASE]) - 1
         self.episodes = EpisodeBook(actor, self.outbox.episode_base,
                                     Publisher(session, keys.episodes(actor), actor, self.failures), task)
+        self.snapshots = SnapshotIntake(identity, session, PolicySlot(block), self.rejections)
         self.heartbeat = Heartbeat(actor, identity.simulator, block,
                                    Publisher(session, keys.actor_status(actor), actor, self.failures),
-                                   [self.outbox.figures, self.episodes.figures, self._counts])
-        self.snapshots = SnapshotIntake(identity, session, PolicySlot(block), self.rejections)
-        self.heartbeat.parts.append(self.snapshots.figures)
+                                   [self.outbox.figures, self.episodes.figures, self.snapshots.figures, self._counts])
         self.telemetry = TelemetryLog(actor, telemetry or Telemetry(identity.run))
         self._token = session.liveliness().declare_token(keys.alive_actor(actor))
         self._sync = SyncThread([self.outbox.journal.sync, self.snapshots.persist])

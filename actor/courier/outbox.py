@@ -141,6 +141,6 @@ class Outbox:
                 "resent_batches": self.resent_batches}
 
     def close(self) -> None:
-        """Undeclare; the journal is closed (synced) by whoever stops the syncing first."""
+        """Undeclare its Zenoh entities (the courier closes the journal once its sync thread has stopped)."""
         undeclare(self._learners, self._sub_ack)
         self.publisher.undeclare()

@@ -44,7 +44,7 @@ class ProtocolError(ValueError):
 
 
 @dataclass(frozen=True)
-class Status:
+class StatusFrame:
     """One decoded status frame."""
 
     counts: int
@@ -74,14 +74,14 @@ def encode_status(counts: int, quadrature_errors: int = 0, reply_ms: int = 0, er
     return struct.pack(STATUS_FORMAT, counts, quadrature_errors & 0xFF, last)
 
 
-def decode_status(frame: bytes) -> Status:
+def decode_status(frame: bytes) -> StatusFrame:
     """Decode one 4-byte status frame."""
     if len(frame) != STATUS_SIZE:
         raise ProtocolError(f"status frame must be {STATUS_SIZE} bytes, got {len(frame)}")
     counts, errors, last = struct.unpack(STATUS_FORMAT, frame)
     if last & ERROR_FLAG:
-        return Status(counts, errors, None, last)
-    return Status(counts, errors, last, None)
+        return StatusFrame(counts, errors, None, last)
+    return StatusFrame(counts, errors, last, None)
 
 
 def wrap_counts(counts: int) -> int:

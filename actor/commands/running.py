@@ -27,7 +27,7 @@ from actor.loop import ActorLoop, LoopSettings
 from actor.realtime import enter_realtime, freeze_gc
 from actor.ring import LOOP_PID, STOPPED, SharedBlock
 from protocol import telemetry, transport
-from protocol.commandline import fail, number, settings_from, settings_options, stop_event, whole
+from protocol.commandline import default_state_dir, fail, number, settings_from, settings_options, stop_event, whole
 from protocol.task import TaskSettings
 
 if TYPE_CHECKING:
@@ -37,11 +37,6 @@ log = logging.getLogger("dcmotor.actor")
 
 RING_ROWS = 1 << 16
 """About 22 minutes of the cart's transitions; seconds of a free-running simulator's."""
-
-
-def default_state_dir(run: str, actor: str) -> Path:
-    base = Path(os.environ.get("XDG_STATE_HOME", Path.home() / ".local" / "state"))
-    return base / "dcmotor-rl" / run / actor
 
 
 def common_options(parser: argparse.ArgumentParser) -> None:

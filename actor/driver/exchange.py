@@ -31,7 +31,7 @@ from actor.driver.errors import (
 )
 from actor.driver.frames import FrameTracker, split_burst
 from actor.driver.link import SerialLink
-from protocol.firmware import TIMEOUT_MS, Status
+from protocol.firmware import TIMEOUT_MS, StatusFrame
 
 log = logging.getLogger("actor.driver.serial_cart")
 
@@ -107,7 +107,7 @@ class Exchange:
     def read_burst(self, timeout_s: float) -> bytes | None:
         return self.guarded(self.require_link().read_burst, timeout_s)  # None: nothing came
 
-    def next_status(self, timeout_s: float) -> Status | None:
+    def next_status(self, timeout_s: float) -> StatusFrame | None:
         """Wait for the next status (None when garbled); it then waits for one answer."""
         link = self.require_link()
         if self.tentative_drain:
@@ -121,7 +121,7 @@ class Exchange:
             self.fail(CartTimeoutError(f"{self.port}: no status within {timeout_s * 1000:.0f} ms"))
         return self.take_burst(burst)
 
-    def take_burst(self, burst: bytes) -> Status | None:
+    def take_burst(self, burst: bytes) -> StatusFrame | None:
         link = self.require_link()
         answered = self.answered_ns
         self.previous_reply_ms = None if answered is None else (answered - self.received_ns) / 1e6

@@ -18,7 +18,7 @@ from protocol.firmware import (
     PERIOD_MS,
     STATUS_SIZE,
     TIMEOUT_MS,
-    Status,
+    StatusFrame,
     counts_to_position,
     decode_status,
     wrap_counts,
@@ -85,16 +85,16 @@ class FrameTracker:
         self._velocity: float | None = None
         self._quadrature: int = 0
         self._received_ns: int = 0
-        self._rejected: tuple[Status, int] | None = None
+        self._rejected: tuple[StatusFrame, int] | None = None
 
     @staticmethod
-    def decode(frame: bytes) -> Status:
+    def decode(frame: bytes) -> StatusFrame:
         return decode_status(frame)
 
     def _steps_since_last(self, received_ns: int) -> int:
         return max(1, round((received_ns - self._received_ns) / (PERIOD_MS * 1e6)))
 
-    def judge(self, status: Status, received_ns: int) -> str | None:
+    def judge(self, status: StatusFrame, received_ns: int) -> str | None:
         """Why this error-free status is implausible, or None when it may be trusted.
 
         When two statuses in a row
@@ -115,7 +115,7 @@ class FrameTracker:
             self._rejected = (status, received_ns)
         return reason
 
-    def _against_history(self, status: Status, received_ns: int) -> str | None:
+    def _against_history(self, status: StatusFrame, received_ns: int) -> str | None:
         if self._counts is None:
             return None
         steps = self._steps_since_last(received_ns)
@@ -131,14 +131,14 @@ class FrameTracker:
             return f"quadrature error count went from {self._quadrature} to {status.quadrature_errors}"
         return None
 
-    def _consistent(self, earlier: tuple[Status, int], status: Status, received_ns: int) -> bool:
+    def _consistent(self, earlier: tuple[StatusFrame, int], status: StatusFrame, received_ns: int) -> bool:
         earlier_status, earlier_ns = earlier
         steps = max(1, round((received_ns - earlier_ns) / (PERIOD_MS * 1e6)))
         rise = ((status.quadrature_errors - earlier_status.quadrature_errors + 0x80) & 0xFF) - 0x80
         return (abs(wrap_counts(status.counts - earlier_status.counts)) <= self.max_speed_counts * steps
                 and 0 <= rise <= self.max_quadrature_step)
 
-    def accept(self, status: Status, received_ns: int, skipped_frames: int) -> CartReading:
+    def accept(self, status: StatusFrame, received_ns: int, skipped_frames: int) -> CartReading:
         """Take a status as the new truth and return it as a reading."""
         if self._counts is None:
             counts = status.counts

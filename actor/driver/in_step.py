@@ -17,7 +17,7 @@ import time
 from actor.driver.errors import CartFrameError
 from actor.driver.exchange import Exchange, log
 from actor.driver.frames import REPLY_SLACK_MS
-from protocol.firmware import Status
+from protocol.firmware import StatusFrame
 
 PROBE_DELAY_S = 0.009
 PROBE_MIN_REPORTED_MS = 7
@@ -25,7 +25,7 @@ PROBE_MIN_REPORTED_MS = 7
 ms when the device is slow to read it (a virtual cart sharing the GIL)."""
 
 
-def probe_step(exchange: Exchange, status: Status) -> bool:
+def probe_step(exchange: Exchange, status: StatusFrame) -> bool:
     """One step of getting in step on a clean status that waits for an answer. True when the link
     is now known to be in step and ``status`` is the caller's to answer."""
     if exchange.probe_sent:
@@ -42,7 +42,7 @@ def probe_step(exchange: Exchange, status: Status) -> bool:
     return False
 
 
-def answered_early(exchange: Exchange, status: Status, measured: float | None) -> bool:
+def answered_early(exchange: Exchange, status: StatusFrame, measured: float | None) -> bool:
     """True (and one answer drained, probing again) when the firmware saw our answer sooner than we
     sent it: it used a byte queued earlier, and every answer now lags a loop."""
     if measured is None or status.reply_ms >= measured - REPLY_SLACK_MS:

@@ -40,7 +40,7 @@ from actor.driver.errors import CartAlreadyConnectedError, CartError, CartFrameE
 from actor.driver.exchange import STOP_COMMAND, Exchange, log
 from actor.driver.frames import CartReading, FrameTracker
 from actor.driver.reading import read_trusted
-from protocol.firmware import ACKNOWLEDGE, BAUD_RATE, ERROR_POWER_UP, TIMEOUT_MS, Status, voltage_to_command
+from protocol.firmware import ACKNOWLEDGE, BAUD_RATE, ERROR_POWER_UP, TIMEOUT_MS, StatusFrame, voltage_to_command
 
 
 class SerialCart:
@@ -120,7 +120,7 @@ class SerialCart:
             exchange.close()
             raise
 
-    def _first_status(self) -> Status:
+    def _first_status(self) -> StatusFrame:
         exchange = self._exchange
         deadline = time.monotonic() + self.connect_timeout_s
         bad = 0

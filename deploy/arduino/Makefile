@@ -1,7 +1,7 @@
 # Firmware for the Arduino Uno (ATmega328P, 16 MHz) and its host test harness.
 #   make                 build/firmware.hex (avr-gcc)
 #   make check-size      flash and static RAM against the Uno's limits (fails when over)
-#   make host            build/host/protocol_harness (host cc) for tests/test_firmware_host.py
+#   make host            build/host/protocol_harness (host cc) for tests/deploy/test_firmware_host.py
 #   make vectors         regenerate test_vectors.json from protocol/firmware_logic.py
 #   make flash PORT=/dev/ttyACM0   upload with avrdude through the Uno's bootloader
 #   make sim             build/sim/: simavr driver + a hang-test firmware variant (libsimavr-dev)
@@ -63,7 +63,7 @@ flash: $(BUILD)/firmware.hex
 clean:
 	rm -rf $(BUILD)
 
-# simavr runs of the real firmware image (tests/test_firmware_host.py): the driver program, and a
+# simavr runs of the real firmware image (tests/deploy/test_firmware_host.py): the driver program, and a
 # variant whose main loop hangs after HANG_AFTER_LOOPS loops, to exercise the watchdog.
 HANG_AFTER_LOOPS ?= 10
 SIM_CFLAGS = -O2 -std=gnu11 -Wall -Wextra -Werror $(shell pkg-config --cflags simavr 2>/dev/null || echo -I/usr/include/simavr)

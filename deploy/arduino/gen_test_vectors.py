@@ -1,7 +1,7 @@
 """Generate deploy/arduino/test_vectors.json from the Python reference (protocol.firmware_logic).
 
 Each scenario is a list of harness events (the input language of host/protocol_harness.c) and
-the lines the reference says the firmware must print for them. tests/test_firmware_host.py runs
+the lines the reference says the firmware must print for them. tests/deploy/test_firmware_host.py runs
 the C harness on the events and compares its output line by line.
 
     .venv/bin/python deploy/arduino/gen_test_vectors.py           # rewrite the file

@@ -1,7 +1,7 @@
 /* The serial protocol's state machine: what to send, what to apply, error latching, timeout.
  *
  * Plain C with no AVR headers, so the host test harness compiles it unchanged. The rules are
- * those of protocol/firmware_logic.py (the Python reference); tests/test_firmware_host.py checks
+ * those of protocol/firmware_logic.py (the Python reference); tests/deploy/test_firmware_host.py checks
  * this module against vectors generated from it (deploy/arduino/test_vectors.json).
  */
 #ifndef DCMOTOR_PROTOCOL_H

@@ -27,7 +27,7 @@ def copy_slots(plant: PlantDynamics, source: np.ndarray, target: np.ndarray) -> 
     """Give wheels ``target`` the complete hidden state of wheels ``source`` (the plant's own arrays).
 
     This reaches into ``PlantDynamics`` (its wheel state, latency buffer and encoder remainder);
-    ``tests/test_references.py`` checks that a copied wheel then moves exactly as its original.
+    ``tests/learner/test_references.py`` checks that a copied wheel then moves exactly as its original.
     """
     plant._state.put(target, plant._state.take(source))
     plant._buffer[target] = plant._buffer[source]

@@ -44,7 +44,7 @@ from protocol import wire  # noqa: E402
 from protocol.keys import RunKeys  # noqa: E402
 from simulator.virtual_cart import read_records  # noqa: E402
 from tests.system import Processes, Watcher, free_endpoint, stored_sequences, veth_namespace  # noqa: E402
-from tests.test_wire import snapshot, transitions  # noqa: E402
+from tests.protocol.test_wire import snapshot, transitions  # noqa: E402
 
 NS, HOST_IF, NS_IF, HOST_IP, NS_IP = "dcmchaos", "vhchaos", "vgchaos", "10.233.1.1", "10.233.1.2"
 

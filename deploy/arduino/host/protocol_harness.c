@@ -1,5 +1,5 @@
 /* Host test harness: drives protocol.c and quadrature.c with events read from stdin, one per
- * line, and prints what the firmware would do, one line per event. tests/test_firmware_host.py
+ * line, and prints what the firmware would do, one line per event. tests/deploy/test_firmware_host.py
  * feeds it deploy/arduino/test_vectors.json and compares with the Python reference.
  *
  *   reset                      -> (nothing)      power-up state, encoder at BA 00, counts 0

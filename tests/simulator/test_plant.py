@@ -424,7 +424,7 @@ def test_advance_refuses_bad_input():
 
 def test_the_previously_shipped_first_format_file_still_loads():
     # tests/data/plant_params_v1.json is the golfcart_params.json shipped before the effects were split.
-    old = load_params(Path(__file__).parent / "data" / "plant_params_v1.json")
+    old = load_params(Path(__file__).parents[1] / "data" / "plant_params_v1.json")
     assert old.enabled("tyre_windup") and old.enabled("current_limit") and not old.enabled("end_stop")
     assert not old.enabled("thermal_drift")
     assert old.value("tyre_windup", "stiffness") == pytest.approx(369.0690295530171)

@@ -16,7 +16,7 @@ from actor.courier import CourierSettings
 from actor.loop import LoopSettings
 from protocol.commandline import settings_from
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_the_sim_actor_s_flags_default_to_its_settings():

@@ -9,12 +9,12 @@ import pytest
 import torch
 
 from learner.core.fit import StackedMLP
-from learner.core.network import ARCHITECTURES, init_weights
 from learner.core.loop import train, train_lanes
+from learner.core.network import ARCHITECTURES, init_weights
 from learner.core.nfq import NFQ, compute_targets
-from learner.core.settings import VALUE_TRANSFORMS, NFQSettings, from_network, to_network
 from learner.core.patterns import PatternSet
 from learner.core.schedules import epsilon
+from learner.core.settings import VALUE_TRANSFORMS, NFQSettings, from_network, to_network
 from protocol.policy import q_values_numpy
 from protocol.task import TaskSettings
 from simulator.env import GolfCartVecEnv

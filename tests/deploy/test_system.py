@@ -14,7 +14,7 @@ import pytest
 
 from protocol import wire
 from tests.system import Processes, Watcher, free_endpoint, stored_sequences
-from tests.test_wire import snapshot
+from tests.protocol.test_wire import snapshot
 
 pytestmark = pytest.mark.slow
 SIM = ("--sim", "physics", "--wheels", "2")

@@ -9,7 +9,7 @@ from actor.courier.episodes import EpisodeBook
 from actor.courier.publisher import Publisher, PutFailures
 from protocol import wire
 from protocol.keys import RunKeys
-from tests.courier_parts import RUN, decoded, ring_rows, settle
+from tests.actor.courier_parts import RUN, decoded, ring_rows, settle
 from tests.system import received
 
 KEYS = RunKeys(RUN)

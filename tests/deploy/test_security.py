@@ -18,8 +18,8 @@ import zenoh
 from protocol import wire
 from protocol.signing import KeyFileError, SnapshotSigner, SnapshotVerifier
 from tests.system import Processes, Watcher, free_endpoint
-from tests.test_system_cli import dcmotor
-from tests.test_wire import snapshot
+from tests.deploy.test_system_cli import dcmotor
+from tests.protocol.test_wire import snapshot
 
 pytestmark = pytest.mark.slow
 RUN = "secure"

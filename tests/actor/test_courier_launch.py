@@ -16,10 +16,10 @@ from actor.courier import CourierIdentity, CourierLaunch, LaunchError, preset
 from actor.ring import LOOP_PID, STOPPED, RingWriter, SharedBlock
 from protocol import transport
 from protocol.keys import RunKeys
-from tests.courier_parts import RUN, decoded, ring_rows, settle
+from tests.actor.courier_parts import RUN, decoded, ring_rows, settle
 from tests.system import free_endpoint, loopback_session, received
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def launch(state_dir: Path, actor: str = "cart-0", **changes) -> CourierLaunch:

@@ -23,7 +23,7 @@ from simulator.virtual_cart.record import of_kind
 
 pytestmark = pytest.mark.usefixtures("quiet_gc")
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 PYTHON = sys.executable
 
 

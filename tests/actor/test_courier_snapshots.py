@@ -14,8 +14,8 @@ from actor.ring import PolicySlot, SharedBlock
 from protocol import wire
 from protocol.keys import RunKeys
 from protocol.signing import SnapshotSigner
-from tests.courier_parts import RUN, identity, settle
-from tests.test_wire import snapshot
+from tests.actor.courier_parts import RUN, identity, settle
+from tests.protocol.test_wire import snapshot
 
 KEYS = RunKeys(RUN)
 

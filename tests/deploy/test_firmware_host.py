@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-ARDUINO_DIR = Path(__file__).resolve().parents[1] / "deploy" / "arduino"
+ARDUINO_DIR = Path(__file__).resolve().parents[2] / "deploy" / "arduino"
 VECTORS_PATH = ARDUINO_DIR / "test_vectors.json"
 HOST_CC = shutil.which("gcc") or shutil.which("cc")
 AVR_TOOLS = ("avr-gcc", "avr-objcopy", "avr-size", "avr-nm")

@@ -17,7 +17,7 @@ import pytest
 from deploy.cli import main as dcmotor
 from protocol.golfcart import TRANSITION_FIELDS
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def session(path: Path, drop: str | None = None, nan: str | None = None) -> Path:

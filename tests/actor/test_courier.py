@@ -14,7 +14,7 @@ from actor.courier import Courier, CourierSettings
 from actor.ring import ABORTED, EPISODE_BASE, LOOP_PID, STOPPED, RingWriter
 from protocol import wire
 from protocol.keys import RunKeys
-from tests.courier_parts import RUN, block_with, decoded, identity, ring_rows, settle
+from tests.actor.courier_parts import RUN, block_with, decoded, identity, ring_rows, settle
 from tests.system import received
 
 KEYS = RunKeys(RUN)

@@ -24,7 +24,7 @@ from actor.driver import (
     FrameTracker,
     SerialCart,
 )
-from protocol.firmware import ACKNOWLEDGE, ERROR_POWER_UP, ERROR_TIMEOUT, ProtocolError, Status, voltage_to_command
+from protocol.firmware import ACKNOWLEDGE, ERROR_POWER_UP, ERROR_TIMEOUT, ProtocolError, StatusFrame, voltage_to_command
 from simulator.plant.effects import PlantParams
 from simulator.virtual_cart import FaultPlan, VirtualCart, reply_times_ms, status_periods_ms
 from simulator.virtual_cart.record import of_kind
@@ -301,19 +301,19 @@ def test_misuse_fails_clearly(virtual_cart, tmp_path) -> None:
 def test_frame_tracker_unwraps_and_rejects_impossible_jumps() -> None:
     tracker = FrameTracker()
     period = 20_000_000
-    first = tracker.accept(Status(32700, 0, 0, None), 0, 0)
+    first = tracker.accept(StatusFrame(32700, 0, 0, None), 0, 0)
     assert first.counts == 32700
-    wrapped = Status(-32736, 0, 0, None)  # 100 counts on, across the int16 wrap
+    wrapped = StatusFrame(-32736, 0, 0, None)  # 100 counts on, across the int16 wrap
     assert tracker.judge(wrapped, period) is None
     assert tracker.accept(wrapped, period, 0).counts == 32800
-    assert "jumped" in tracker.judge(Status(-32736 + 2000, 0, 0, None), 2 * period)
-    assert "off the current speed" in tracker.judge(Status(-32736 + 100 + 400, 0, 0, None), 2 * period)
-    assert tracker.judge(Status(-32736 + 110, 0, 0, None), 2 * period) is None
-    assert "window" in tracker.judge(Status(-32736 + 100, 0, 60, None), 2 * period)
-    assert "quadrature" in tracker.judge(Status(-32736 + 100, 1, 0, None), 2 * period)
+    assert "jumped" in tracker.judge(StatusFrame(-32736 + 2000, 0, 0, None), 2 * period)
+    assert "off the current speed" in tracker.judge(StatusFrame(-32736 + 100 + 400, 0, 0, None), 2 * period)
+    assert tracker.judge(StatusFrame(-32736 + 110, 0, 0, None), 2 * period) is None
+    assert "window" in tracker.judge(StatusFrame(-32736 + 100, 0, 60, None), 2 * period)
+    assert "quadrature" in tracker.judge(StatusFrame(-32736 + 100, 1, 0, None), 2 * period)
     # Two statuses that agree with each other overrule one bad accepted baseline.
     tracker = FrameTracker()
-    tracker.accept(Status(5000, 0, 0, None), 0, 0)  # (a corrupted one, accepted)
-    assert tracker.judge(Status(1000, 0, 0, None), period) is not None
-    assert tracker.judge(Status(1010, 0, 0, None), 2 * period) is None
-    assert tracker.accept(Status(1010, 0, 0, None), 2 * period, 0).counts == 1010
+    tracker.accept(StatusFrame(5000, 0, 0, None), 0, 0)  # (a corrupted one, accepted)
+    assert tracker.judge(StatusFrame(1000, 0, 0, None), period) is not None
+    assert tracker.judge(StatusFrame(1010, 0, 0, None), 2 * period) is None
+    assert tracker.accept(StatusFrame(1010, 0, 0, None), 2 * period, 0).counts == 1010

@@ -13,7 +13,7 @@ from learner.service.checkpoint import VERSION_BLOCK, Checkpoint, CheckpointErro
 from learner.service.store import DatasetStore, SeqSet
 from protocol import wire
 from protocol.recordlog import LogCorruptError, LogLockedError, RecordLog
-from tests.test_wire import transitions
+from tests.protocol.test_wire import transitions
 
 
 def test_a_torn_or_corrupt_tail_is_cut_off_with_a_warning(tmp_path, caplog):

@@ -17,7 +17,7 @@ from learner.core.network import ARCHITECTURES, init_weights, lane_weights
 from protocol.policy_file import load_policy, save_policy
 from simulator.evaluation import evaluate, fixed_starts
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 DCMOTOR = REPO / ".venv" / "bin" / "dcmotor"
 RUN_FILES = ("policy.json", "log.json", "summary.json", "training.png", "trajectories.png")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

@@ -16,9 +16,9 @@ from actor.journal import Journal
 from actor.ring import RingReader
 from protocol import wire
 from protocol.keys import RunKeys
-from tests.courier_parts import RUN, block_with, decoded, identity, ring_rows, settle
+from tests.actor.courier_parts import RUN, block_with, decoded, identity, ring_rows, settle
 from tests.system import received
-from tests.test_wire import transitions
+from tests.protocol.test_wire import transitions
 
 KEYS = RunKeys(RUN)
 

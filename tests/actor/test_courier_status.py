@@ -11,7 +11,7 @@ from actor.courier.status import CART_SIGNALS, Heartbeat, TelemetryLog
 from actor.ring import IN_USE, OVERRUNS, REFUSED, SWITCH_LATENCY_US, SWITCHES, SharedBlock
 from protocol.keys import RunKeys
 from protocol.telemetry import Telemetry
-from tests.courier_parts import RUN, decoded, ring_rows, settle
+from tests.actor.courier_parts import RUN, decoded, ring_rows, settle
 from tests.system import received
 
 KEYS = RunKeys(RUN)

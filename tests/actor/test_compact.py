@@ -19,9 +19,9 @@ from actor.loop import ActorLoop, LoopSettings
 from actor.ring import IN_USE, REFUSED, SWITCH_LATENCY_US, SWITCHES, PolicySlot, SharedBlock
 from protocol import wire
 from protocol.task import TaskSettings
-from tests.test_wire import snapshot
+from tests.protocol.test_wire import snapshot
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.mark.parametrize("features", [("pos", "vel", "voltage"), ("vel", "pos", "pending", "voltage")])

@@ -63,27 +63,27 @@ class RunKeys:
         return f"{ROOT}/{self.run}"
 
     def transitions(self, actor: str = "*") -> str:
-        return f"{self.base}/actor/{actor if actor == '*' else check_actor(actor)}/transitions"
+        return f"{self.base}/actor/{_actor_part(actor)}/transitions"
 
     def episodes(self, actor: str = "*") -> str:
-        return f"{self.base}/actor/{actor if actor == '*' else check_actor(actor)}/episodes"
+        return f"{self.base}/actor/{_actor_part(actor)}/episodes"
 
     def actor_status(self, actor: str = "*") -> str:
-        return f"{self.base}/actor/{actor if actor == '*' else check_actor(actor)}/status"
+        return f"{self.base}/actor/{_actor_part(actor)}/status"
 
     @property
     def snapshot(self) -> str:
         return f"{self.base}/learner/snapshot"
 
     def ack(self, actor: str = "*") -> str:
-        return f"{self.base}/learner/ack/{actor if actor == '*' else check_actor(actor)}"
+        return f"{self.base}/learner/ack/{_actor_part(actor)}"
 
     @property
     def learner_status(self) -> str:
         return f"{self.base}/learner/status"
 
     def alive_actor(self, actor: str = "*") -> str:
-        return f"{self.base}/alive/actor/{actor if actor == '*' else check_actor(actor)}"
+        return f"{self.base}/alive/actor/{_actor_part(actor)}"
 
     @property
     def alive_learner(self) -> str:
@@ -105,3 +105,8 @@ class RunKeys:
         if rest[:2] == ["learner", "ack"] and len(rest) == 3:
             return rest[2]
         return None
+
+
+def _actor_part(actor: str) -> str:
+    """An actor id checked, or the wildcard ``*`` (every actor) as it is."""
+    return actor if actor == "*" else check_actor(actor)

@@ -11,7 +11,7 @@ import sys
 
 SUBCOMMANDS = {
     "train": ("learner.commands.train:main", "learn in simulation (the main job): NFQ on the 1-NN or physics simulator"),
-    "evaluate": ("learner.commands.evaluate:main", "run a saved policy greedily from the 100 fixed starts"),
+    "evaluate": ("deploy.evaluate:main", "run a saved policy greedily from the 100 fixed starts"),
     "reference": ("learner.references.command:main", "the controllers NFQ is measured against (oracle, PID, bang-bang, the authors' nets, SB3 DQN)"),
     "reproduce": ("learner.commands.reproduce:main", "the paper's Fig. 3 sweeps and best-settings run, next to the paper's numbers"),
     "identify": ("simulator.plant.identify:main", "fit the physics plant's effects to golf-cart sessions"),

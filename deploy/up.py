@@ -24,9 +24,10 @@ from pathlib import Path
 import zenoh
 
 from protocol import transport, wire
-from protocol.commandline import InputError, Parser, stop_event
+from protocol.commandline import InputError, Parser, stop_event, whole
 from protocol.golfcart import DEFAULT_DATA_DIR
 from protocol.keys import RunKeys
+from protocol.policy import QNetwork
 from protocol.telemetry import merge_recordings
 from simulator import choice as simulator_choice
 
@@ -86,6 +87,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--rerun-connect", metavar="URL", help="also stream to a live Rerun viewer")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--learner-set", nargs="*", default=[], metavar="KEY=VALUE", help="NFQSettings for the learner")
+    parser.add_argument("--device-starts", type=whole(0, 100), default=20,
+                        help="with --port: greedy test of the final policy on the device from this many of the fixed "
+                             "starts (default 20; 0: none)")
     return parser
 
 
@@ -281,40 +285,75 @@ def _figures(watch: Watch) -> str:
 
 
 def closing_lines(args, run: str, out: Path, watch: Watch, sim: str, why: str, children: list[Child]) -> str:
-    """The closing lines: what was learned, in plain words, and what to do next."""
+    """The closing lines: what was learned, in plain words, and what to do next; the same figures go
+    to ``summary.json`` in the run folder (``run_summary``)."""
+    summary = run_summary(args, out, watch, sim, why)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     lines = [""]
-    cart = watch.actors.get("cart-0", {})
-    sims = [v for k, v in watch.actors.items() if k.startswith("sim-")]
-    minutes = float(cart.get("rows", 0)) * 0.02 / 60
-    lines.append(f"The {'real' if args.port else 'virtual'} cart ran {int(cart.get('episodes', 0))} episodes "
-                 f"({minutes:.1f} min of steps, more with the repositioning between episodes), "
-                 f"{int(cart.get('successes', 0))} of them ending on target; the sim actors ran "
-                 f"{int(sum(s.get('episodes', 0) for s in sims))} episodes in {sim}.")
-    lines.append(f"The learner ran {int(watch.learner.get('iteration', 0))} NFQ iterations on "
-                 f"{int(watch.learner.get('stored_rows', 0)):,} stored transitions and published a snapshot "
-                 f"after each (the last is version {int(watch.learner.get('version', 0))}; versions only grow).")
-    if watch.snapshot is not None:
-        evaluation, policy = _evaluate(watch.snapshot, out)
+    device = "real" if args.port else "virtual"
+    lines.append(f"The {device} cart ran {summary['cart_episodes']} episodes ({summary['cart_minutes']:.1f} min of "
+                 f"steps, more with the repositioning between episodes), {summary['cart_successes']} of them ending on "
+                 f"target; the sim actors ran {summary['sim_episodes']} episodes in {sim}.")
+    lines.append(f"The learner ran {summary['iterations']} NFQ iterations on {summary['stored_rows']:,} stored "
+                 f"transitions and published a snapshot after each (the last is version "
+                 f"{int(watch.learner.get('version', 0))}; versions only grow).")
+    if summary["greedy_success"] is not None:
+        model = "the virtual cart's model" if not args.port else "the project's model of the golf cart, not this device"
         lines.append(f"Greedy test: the final policy, run without exploration from the 100 fixed starts on the physics "
-                     f"plant (the virtual cart's model), succeeded from {round(evaluation.success_rate * 100)} of them "
+                     f"plant ({model}), succeeded from {round(summary['greedy_success'] * 100)} of them "
                      f"(success: at step 250 the wheel is within 0.05 rev = 18 degrees of the target and moving slower "
-                     f"than 0.01 rev per step); mean steps to goal {evaluation.mean_steps_to_goal:.0f}, "
-                     f"{evaluation.failures} left the allowed range.")
-        lines.append(f"For comparison, {PAPER}; this run's cart had {int(cart.get('successes', 0))} successes in "
-                     f"{int(cart.get('episodes', 0))} episodes.")
-        lines.append(f"Policy saved to {policy}.")
+                     f"than 0.01 rev per step); mean steps to goal {summary['greedy_steps_to_goal']:.0f}, "
+                     f"{summary['greedy_failures']} left the allowed range.")
+        if summary["device_greedy_success"] is not None:
+            lines.append(f"On the device itself ({args.port}): {round(summary['device_greedy_success'] * 100)} % of "
+                         f"{summary['device_greedy_starts']} starts, the wheel driven to each first, no exploration; "
+                         f"mean steps to goal {summary['device_steps_to_goal']:.0f}.")
+        lines.append(f"For comparison, {PAPER}; this run's cart had {summary['cart_successes']} successes in "
+                     f"{summary['cart_episodes']} episodes.")
+        lines.append(f"Policy saved to {out / 'policy.json'}.")
     else:
         lines.append("No snapshot came from the learner, so there is no policy to test (see logs/learner.log).")
     lines.append(f"Simulator: {why}.")
     recording = _merge(out)
     lines.append("Next:")
-    if watch.snapshot is not None:
+    if summary["greedy_success"] is not None:
         lines.append(f"  dcmotor evaluate {out / 'policy.json'} --sim physics     # the greedy test again, or --sim knn")
+        if args.port:
+            lines.append(f"  dcmotor evaluate {out / 'policy.json'} --port {args.port}     # on the device again")
     if recording is not None:
         lines.append(f"  rerun {recording}                        # open the recording (where there is a display)")
         lines.append(f"  rerun --serve-web {recording}            # headless: serve it, then open the printed URL in a browser")
-    lines.append(f"  logs of every process: {out / 'logs'}")
+    lines.append(f"  logs of every process: {out / 'logs'}; figures: {out / 'summary.json'}")
     return "\n".join(lines)
+
+
+def run_summary(args, out: Path, watch: Watch, sim: str, why: str) -> dict:
+    """What the run did and what its final policy does, in the simulator and on the device (--port)."""
+    cart = watch.actors.get("cart-0", {})
+    sims = [v for k, v in watch.actors.items() if k.startswith("sim-")]
+    summary = {"minutes": args.minutes, "cart_episodes": int(cart.get("episodes", 0)),
+               "cart_successes": int(cart.get("successes", 0)), "cart_minutes": float(cart.get("rows", 0)) * 0.02 / 60,
+               "sim_episodes": int(sum(s.get("episodes", 0) for s in sims)), "sims": args.sims, "sims_model": sim,
+               "sims_model_note": why, "iterations": int(watch.learner.get("iteration", 0)),
+               "stored_rows": int(watch.learner.get("stored_rows", 0)), "greedy_success": None,
+               "greedy_steps_to_goal": None, "greedy_failures": None, "device": args.port,
+               "device_greedy_success": None, "device_greedy_starts": None, "device_steps_to_goal": None}
+    if watch.snapshot is None:
+        return summary
+    evaluation = _evaluate(watch.snapshot, out)
+    summary.update(greedy_success=evaluation.success_rate, greedy_steps_to_goal=evaluation.mean_steps_to_goal,
+                   greedy_failures=evaluation.failures)
+    if args.port and args.device_starts:
+        from actor.device_test import greedy_on_device
+        from simulator.evaluation import fixed_starts
+
+        print(f"dcmotor up: greedy test on {args.port} from {args.device_starts} starts ...", flush=True)
+        snapshot = watch.snapshot
+        network = QNetwork(snapshot.layers, tuple(snapshot.input_scale), snapshot.features)
+        device = greedy_on_device(args.port, network, fixed_starts(args.device_starts), priority=50)
+        summary.update(device_greedy_success=device.success_rate, device_greedy_starts=device.starts,
+                       device_steps_to_goal=device.mean_steps_to_goal, device_test=device.as_dict())
+    return summary
 
 
 def _evaluate(snapshot: wire.Snapshot, out: Path):
@@ -324,11 +363,10 @@ def _evaluate(snapshot: wire.Snapshot, out: Path):
 
     evaluation = evaluate([snapshot.layers], PlantDynamics(load_params()), scales=[snapshot.input_scale],
                           features=snapshot.features)[0]
-    path = out / "policy.json"
-    save_policy(path, snapshot.layers, snapshot.input_scale,
+    save_policy(out / "policy.json", snapshot.layers, snapshot.input_scale,
                 meta={"snapshot_version": snapshot.version, "learner": snapshot.learner, "trained_on": "dcmotor up",
                       "greedy_physics": evaluation.as_dict()}, features=snapshot.features)
-    return evaluation, path
+    return evaluation
 
 
 def _merge(out: Path) -> Path | None:

@@ -23,6 +23,7 @@ from protocol.policy import GreedyPolicy, QNetwork
 from protocol.task import TaskSettings
 from simulator.dynamics import Dynamics
 from simulator.env import GolfCartVecEnv
+from simulator.evaluation import evaluations_of, greedy_episodes
 from simulator.rollout import Episodes, run_episodes
 
 
@@ -51,7 +52,10 @@ class LaneResult:
     settings: NFQSettings
     log: list[EpisodeLog] = field(default_factory=list)
     layers: list[tuple[np.ndarray, np.ndarray]] | None = None
-    """Final network (fan_in, fan_out) per layer."""
+    """The run's network (fan_in, fan_out) per layer: the last one, or with a population the one that
+    validated best."""
+    validation: dict | None = None
+    """With a population: the chosen network's member, episode and validation figures."""
 
     @property
     def train_successes(self) -> int:
@@ -65,17 +69,66 @@ class LaneResult:
 ProgressCallback = Callable[[int, list[LaneResult]], None]
 
 
+def member_seed(seed: int, member: int) -> int:
+    """The seed of member ``member`` of a population grown from ``seed`` (member 0 keeps ``seed``)."""
+    return seed if member == 0 else int(np.random.SeedSequence([seed, member]).generate_state(1)[0] >> 1)
+
+
+def validation_starts(settings: NFQSettings, task: TaskSettings) -> np.ndarray:
+    """A run's validation starts: uniform over the start range from the run's own seed (a generator no
+    evaluation uses), so that what selects a network never sees the starts it is judged on."""
+    rng = np.random.default_rng([settings.seed, 0x5A11D])
+    return rng.uniform(-task.start_range, task.start_range, settings.validation_starts)
+
+
+class Selection:
+    """The best network each run's population has shown on its validation starts (lowest mean cost:
+    the task's own measure, which counts failures, stalls and slow approaches alike)."""
+
+    def __init__(self, runs: list[NFQSettings], task: TaskSettings):
+        self.runs, self.task = runs, task
+        self.starts = [validation_starts(s, task) for s in runs]
+        self.best: list[dict | None] = [None] * len(runs)
+
+    def due(self, episode: int) -> bool:
+        s = self.runs[0]
+        return s.population > 1 and episode + 1 >= s.validate_from * s.episodes and (
+            (episode + 1) % s.validate_every == 0 or episode + 1 == s.episodes)
+
+    def consider(self, learner: NFQ, dynamics: Dynamics, episode: int) -> None:
+        """Validate every member of every run now; keep each run's best so far."""
+        population = self.runs[0].population
+        stacked = learner.stacked_layers()
+        for run, settings in enumerate(self.runs):
+            members = range(run * population, (run + 1) * population)
+            networks = [[(w[m], b[m, 0]) for w, b in stacked] for m in members]
+            played = greedy_episodes(networks, dynamics, self.task, self.starts[run],
+                                     [settings.input_scale] * population, settings.features)
+            for member, figures in enumerate(evaluations_of(played, population, self.task)):
+                best = self.best[run]
+                if best is None or figures.mean_cost < best["mean_cost"]:
+                    self.best[run] = {"member": member, "episode": episode + 1, "layers": networks[member],
+                                      **figures.as_dict()}
+
+
 def train_lanes(lane_settings: list[NFQSettings], dynamics: Dynamics, task: TaskSettings = TaskSettings(),
                 progress: ProgressCallback | None = None) -> list[LaneResult]:
     """Run NFQ for every lane in the paper's loop: one episode per lane, then one NFQ iteration.
 
-    Lanes share the network size, episode count and fitting schedule.
+    Lanes share the network size, episode count and fitting schedule. With ``population`` P > 1 each
+    given lane is a run of P members (P lanes side by side) and its result the network ``Selection``
+    chose; its log is that of member 0.
     """
-    learner = NFQ(lane_settings, task)
+    population = lane_settings[0].population
+    if any(s.population != population for s in lane_settings):
+        raise ValueError("lanes trained together must share 'population'")
+    members = [s.replace(seed=member_seed(s.seed, m)) for s in lane_settings for m in range(population)]
+    learner = NFQ(members, task)
     lanes, episodes = learner.lanes, lane_settings[0].episodes
     # seeded from the lanes' seeds: a stochastic simulator (the plant's sensor noise) replays too
-    env = GolfCartVecEnv(dynamics, lanes, task, seed=int(np.random.SeedSequence([s.seed for s in lane_settings]).generate_state(1)[0]))
+    env = GolfCartVecEnv(dynamics, lanes, task, seed=int(np.random.SeedSequence([s.seed for s in members]).generate_state(1)[0]))
     results = [LaneResult(s) for s in lane_settings]
+    selection = Selection(lane_settings, task)
     uses_pending = "pending" in learner.features
 
     for episode in range(episodes):
@@ -90,8 +143,11 @@ def train_lanes(lane_settings: list[NFQSettings], dynamics: Dynamics, task: Task
             learner.end_episodes(lane)
         report = learner.iterate()
         fitted = time.perf_counter()
+        if selection.due(episode):
+            selection.consider(learner, dynamics, episode)
 
-        for lane, result in enumerate(results):
+        for run, result in enumerate(results):
+            lane = run * population
             result.log.append(EpisodeLog(
                 episode=episode, length=int(played.length[lane]), cost=float(played.total_cost[lane]),
                 success=bool(successes[lane]), loss=float(report.loss[lane]), epochs=int(report.epochs[lane]),
@@ -101,8 +157,13 @@ def train_lanes(lane_settings: list[NFQSettings], dynamics: Dynamics, task: Task
             progress(episode, results)
 
     final = learner.stacked_layers()
-    for lane, result in enumerate(results):
-        result.layers = [(w[lane], b[lane, 0]) for w, b in final]
+    for run, result in enumerate(results):
+        best = selection.best[run]
+        if best is None:
+            result.layers = [(w[run * population], b[run * population, 0]) for w, b in final]
+        else:
+            result.layers = best.pop("layers")
+            result.validation = best
     return results
 
 

@@ -119,7 +119,7 @@ class NFQ:
                  capacity: int | None = None):
         first = lane_settings[0]
         shared = ("parameters", "hidden", "features", "explore_run", "weigh_repeats", "mirror", "episodes", "value_transform", "tolerance", "window", "min_epochs",
-                  "iterations", "action_gap")
+                  "iterations", "action_gap", "fit_rows")
         for name in shared:
             if any(getattr(s, name) != getattr(first, name) for s in lane_settings):
                 raise ValueError(f"lanes trained together must share {', '.join(shared)}; '{name}' differs")
@@ -148,6 +148,8 @@ class NFQ:
         """Calls of ``iterate`` so far."""
         self.source_weights: torch.Tensor | None = None
         """Optional factor per source index on every row's weight in the fit (None: all 1)."""
+        self._draws = [torch.Generator().manual_seed(int(np.random.SeedSequence([s.seed, 2]).generate_state(1)[0]))
+                       for s in lane_settings]  # each lane's draw of the rows a fit uses (``fit_rows``)
 
     # -- what the actors should do next ----------------------------------------------------
 
@@ -255,6 +257,9 @@ class NFQ:
         a reset where due (after the first targets, as the authors do), then Rprop."""
         first = self.settings[0]
         inputs, next_states, costs, bootstrap, row_weight = self.patterns.view(self.source_weights, first.weigh_repeats)
+        if first.fit_rows and inputs.shape[-1] > first.fit_rows:
+            inputs, next_states, costs, bootstrap, row_weight = self._draw_rows(
+                first.fit_rows, inputs, next_states, costs, bootstrap, row_weight)
         reset = self.resets_due()
         epochs_run = np.zeros(self.lanes, dtype=np.int64)
         for iteration in range(first.iterations):
@@ -271,6 +276,17 @@ class NFQ:
         self._episodes_at_fit = self.episodes.copy()
         self.iterations += 1
         return IterationReport(epochs_run, report.loss, reset)
+
+    def _draw_rows(self, k: int, inputs: torch.Tensor, next_states: torch.Tensor, costs: torch.Tensor,
+                   bootstrap: torch.Tensor, row_weight: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``k`` rows per lane, drawn with replacement in proportion to their weight, each then weighing
+        1/k: the fit's loss and gradient stay unbiased estimates of the whole pattern set's."""
+        index = torch.stack([torch.multinomial(row_weight[lane], k, replacement=True, generator=self._draws[lane])
+                             for lane in range(self.lanes)])                          # (lanes, k)
+        per_feature = index[:, None, :]
+        return (torch.gather(inputs, 2, per_feature.expand(-1, inputs.shape[1], -1)),
+                torch.gather(next_states, 2, per_feature.expand(-1, next_states.shape[1], -1)),
+                torch.gather(costs, 1, index), torch.gather(bootstrap, 1, index), torch.full((self.lanes, k), 1.0 / k))
 
     # -- what goes out ---------------------------------------------------------------------
 

@@ -112,6 +112,20 @@ class NFQSettings:
     ``pending`` is the command already sent: with the actuation delay, the state without it is not Markov."""
     hidden: tuple[int, ...] = ()
     """Hidden layer widths (at most 16 each); empty: those of ``parameters``' paper shape."""
+    fit_rows: Annotated[int, Meta(ge=0)] = 0
+    """Rows one fit uses at most: drawn anew at every iteration, in proportion to their weight, so
+    that an iteration's cost stays bounded however many rows arrive (0: every row, the paper)."""
+    population: Annotated[int, Meta(ge=1, le=64)] = 1
+    """Networks learned side by side from one seed (same data, their own initialisation and hint
+    rows); every ``validate_every`` episodes each is run greedily from validation starts of the
+    run's own (never the evaluation's), and the best network seen is the run's (1: the paper's
+    single network, its last)."""
+    validate_every: Annotated[int, Meta(ge=1)] = 10
+    """Episodes between validations of the population's networks."""
+    validate_from: Annotated[float, Meta(ge=0, le=1)] = 0.3
+    """Fraction of the run before which no network is a candidate (early ones succeed by chance)."""
+    validation_starts: Annotated[int, Meta(ge=1, le=10_000)] = 100
+    """Starts of a validation, uniform over the start range, drawn from the run's own seed."""
     seed: Annotated[int, Meta(ge=0)] = 0
     """Seeds network initialisation, start positions, exploration and hint rows."""
 

@@ -27,6 +27,17 @@ class LearnerSettings:
     """Real transitions after which simulated rows weigh half as much again (0: never)."""
     sim_window: Annotated[int, Meta(ge=0)] = 200_000
     """Distinct simulated rows kept in the fit, the most recently seen (0: all)."""
+    real_share: Annotated[float, Meta(gt=0, le=1)] = 0.25
+    """Share of every fit's weight kept for the real (and hint) rows while simulated rows would take
+    more: a flood of simulated rows never crowds the cart out."""
+    validate_every_s: Annotated[float, Meta(gt=0)] = 2.0
+    """Seconds between validation rounds of the population (``learner.service.choosing``)."""
+    cart_epsilon: Annotated[float, Meta(ge=0, le=1)] = 0.3
+    """The cart's exploration at its first episode."""
+    cart_epsilon_final: Annotated[float, Meta(ge=0, le=1)] = 0.05
+    """The cart's exploration after ``cart_epsilon_episodes`` of its own episodes."""
+    cart_epsilon_episodes: Annotated[int, Meta(ge=1)] = 20
+    """The cart's episodes over which its exploration falls (linearly) to ``cart_epsilon_final``."""
     commit_interval_s: float = 0.02
     """Group commit: the dataset is fsynced (then acknowledged) this often."""
     ack_every_s: float = 1.0

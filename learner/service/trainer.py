@@ -25,24 +25,25 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from learner.core.loop import member_seed
 from learner.core.nfq import NFQ
 from learner.core.settings import from_network
 from learner.service.checkpoint import Checkpoint, CheckpointError, VersionCounter
+from learner.service.choosing import Chooser
+from learner.service.feed import Feed
 from learner.service.settings import LearnerSettings
 from protocol import telemetry, wire
-from protocol.keys import actor_source
+from protocol.policy import QNetwork, Weights
 from protocol.recordlog import RecordLog
 from protocol.signing import KeyFileError, SnapshotSigner
 from protocol.task import TaskSettings
-from simulator.rollout import recorded_rows
+from simulator.plant import PlantDynamics, load_params
 
 log = logging.getLogger("dcmotor.learner")
 
 FIT_NICENESS = 5
 """The fit yields the CPU to the learner's intake (latency) and the cart's actor: it has throughput
 to give, they have deadlines."""
-RECORDED, FIRST_ACTOR_SOURCE = 1, 2
-"""Source indices: 0 hint rows, 1 recorded golf-cart data, then one per actor."""
 
 
 @dataclass(frozen=True)
@@ -62,36 +63,42 @@ class TrainerConfig:
 
 
 class Trainer:
-    """NFQ on everything stored so far, iteration after iteration."""
+    """NFQ on everything stored so far, iteration after iteration, for a population of lanes."""
 
     def __init__(self, config: TrainerConfig, task: TaskSettings = TaskSettings()):
         self.config, self.task = config, task
         self.settings = config.settings
         self.state_dir = Path(config.state_dir)
-        self.nfq = NFQ([self.settings.nfq], task, capacity=100_000)
+        nfq = self.settings.nfq
+        self.nfq = NFQ([nfq.replace(seed=member_seed(nfq.seed, m), population=1) for m in range(nfq.population)],
+                       task, capacity=100_000)
+        self.feed = Feed(self.nfq, self.settings)
+        self.chooser = Chooser(self.nfq, self.settings.validate_every_s, task)
+        self.model = PlantDynamics(load_params())
+        """The learner's model of the cart, which the population is validated in (the shipped plant)."""
         self.versions = VersionCounter(self.state_dir / "versions.json")
         self.signer = SnapshotSigner(config.signing_key, config.run) if config.signing_key else None
         sink_blueprint = telemetry.blueprint() if (config.rerun_save or config.rerun_connect) else None
         self.telemetry = telemetry.Telemetry(config.run, config.rerun_save, config.rerun_connect, sink_blueprint)
-        self.sources: dict[str, int] = {}
-        self.source_kind: dict[int, str] = {RECORDED: "real"}
-        self.rows_by_actor: dict[str, int] = {}
-        self.stored_rows = self.real_rows = 0
         self.version = 0
         self.report = None
         self.iteration_s = 0.0
+        self.validation_s = 0.0
+        self.drawn = {"real": 0, "sim": 0, "hint": 0}
+        """Rows the last fit used, per kind (all of them, or its draw of ``fit_rows``)."""
         if config.data:
             from protocol.golfcart import load_transitions
 
-            self._feed_recorded(load_transitions(list(config.data)))
+            self.feed.recorded(load_transitions(list(config.data)))
         self.dataset = RecordLog(self.state_dir / "dataset.log", read_only=True)
         for index, payload in enumerate(self.dataset.records()):
-            self._feed(wire.decode(payload, expect="transitions"))
+            self.feed.batch(wire.decode(payload, expect="transitions"))
             if index % 1000 == 999:
-                self._evict_sim_rows()  # keep the replay's memory and hashing to the window
+                self.feed.evict_sim_rows()  # keep the replay's memory and hashing to the window
         self._restore_checkpoint()
-        log.info("fit: %d stored transitions from %d actors, iteration %d, versions from %d", self.stored_rows,
-                 len(self.sources), self.nfq.iterations, self.versions.last + 1)
+        log.info("fit: %d stored transitions from %d actors, iteration %d, %d lanes, versions from %d",
+                 self.feed.stored_rows, len(self.feed.sources), self.nfq.iterations, self.nfq.lanes,
+                 self.versions.last + 1)
 
     def _restore_checkpoint(self) -> None:
         path = self.state_dir / "checkpoint.npz"
@@ -99,37 +106,13 @@ class Trainer:
         if checkpoint is None:
             return
         if checkpoint.flat.shape != tuple(self.nfq.net.flat.shape):
-            raise CheckpointError(f"{path}: network of {checkpoint.flat.shape[1]} parameters, these settings make "
-                                  f"{self.nfq.net.flat.shape[1]}")
+            raise CheckpointError(f"{path}: {checkpoint.flat.shape[0]} networks of {checkpoint.flat.shape[1]} parameters, "
+                                  f"these settings make {self.nfq.lanes} of {self.nfq.net.flat.shape[1]}")
         self.nfq.net.flat.copy_(torch.from_numpy(checkpoint.flat))
         self.nfq.optimizer.steps.copy_(torch.from_numpy(checkpoint.rprop_steps))
         self.nfq.optimizer.previous.copy_(torch.from_numpy(checkpoint.rprop_previous))
         self.nfq.iterations = checkpoint.iteration
         self.nfq._episodes_at_fit[:] = self.nfq.episodes  # the resets due before the kill were done
-
-    # -- rows in ---------------------------------------------------------------------------
-
-    def _feed_recorded(self, recorded) -> None:
-        states, next_states = recorded_rows(recorded)
-        self.nfq.add_transitions(0, states, recorded.action, recorded.cost, next_states, recorded.failed.astype(bool),
-                                 source=RECORDED)
-        self.real_rows += len(recorded)
-        self.rows_by_actor["recorded"] = len(recorded)
-
-    def _feed(self, batch: wire.Transitions) -> None:
-        actor = batch.actor
-        source = self.sources.get(actor)
-        if source is None:
-            source = self.sources[actor] = FIRST_ACTOR_SOURCE + len(self.sources)
-            self.source_kind[source] = actor_source(actor)
-        end = batch["end"]
-        self.nfq.add_transitions(0, batch["state"], batch["action"], batch["cost"], batch["next_state"],
-                                 end == wire.END_CODES["forbidden"], source=source)
-        self.nfq.end_episodes(0, int(np.isin(end, (wire.END_CODES["forbidden"], wire.END_CODES["time_limit"])).sum()))
-        self.rows_by_actor[actor] = self.rows_by_actor.get(actor, 0) + batch.count
-        self.stored_rows += batch.count
-        if self.source_kind[source] == "real":
-            self.real_rows += batch.count
 
     def take_new_rows(self, max_batches: int = 100) -> int:
         """Feed what the learner process stored since the last call (a backlog goes in over several
@@ -137,38 +120,27 @@ class Trainer:
         taken = 0
         for payload in self.dataset.follow(max_batches):
             batch = wire.decode(payload, expect="transitions")
-            self._feed(batch)
+            self.feed.batch(batch)
             taken += batch.count
         return taken
-
-    def _evict_sim_rows(self) -> None:
-        """Keep the ``sim_window`` most recently seen simulated rows (once they are 20 % over)."""
-        s, patterns = self.settings, self.nfq.patterns
-        sims = torch.tensor([i for i, kind in self.source_kind.items() if kind == "sim"], dtype=torch.long)
-        if s.sim_window and len(sims) and patterns.source_rows(0, sims) > 1.2 * s.sim_window:
-            patterns.evict(0, sims, s.sim_window)
-
-    def _fit_weights(self) -> None:
-        s = self.settings
-        self._evict_sim_rows()
-        sim_weight = s.sim_weight * (0.5 ** (self.real_rows / s.sim_weight_halflife) if s.sim_weight_halflife else 1.0)
-        weights = torch.ones(FIRST_ACTOR_SOURCE + len(self.sources))
-        for index, kind in self.source_kind.items():
-            if kind == "sim":
-                weights[index] = sim_weight
-        self.nfq.source_weights = None if bool((weights == 1).all()) else weights
 
     # -- the iteration ---------------------------------------------------------------------
 
     def iterate(self) -> bytes | None:
-        """New rows, one NFQ iteration; the encoded snapshot (None without data or if not valid)."""
+        """New rows, one NFQ iteration on every lane, a validation round when due; the encoded
+        snapshot of the network to publish (None without data or if not valid)."""
         self.take_new_rows()
         if self.nfq.patterns.rows[0] == 0:
             return None
-        self._fit_weights()
+        self.feed.weigh()
         began = time.perf_counter()
         self.report = self.nfq.iterate()
         self.iteration_s = time.perf_counter() - began
+        self.drawn = self.feed.rows_by_kind() if not self.settings.nfq.fit_rows else self._drawn_by_kind()
+        if self.nfq.lanes > 1 and self.chooser.due():
+            began = time.perf_counter()
+            self.chooser.consider(self.model)
+            self.validation_s = time.perf_counter() - began
         snapshot = self.snapshot()
         try:
             wire.encode(snapshot)
@@ -179,13 +151,26 @@ class Trainer:
         snapshot = replace(snapshot, version=self.version)
         return wire.encode(self.signer.sign(snapshot) if self.signer is not None else snapshot)
 
+    def _drawn_by_kind(self) -> dict[str, int]:
+        """The rows of the last draw, per kind, scaled from the kinds' shares of the fit's weight."""
+        held = self.feed.rows_by_kind()
+        total = sum(held.values())
+        budget = min(self.settings.nfq.fit_rows, total)
+        return {kind: int(round(budget * rows / total)) if total else 0 for kind, rows in held.items()}
+
+    def directions(self) -> wire.Directions:
+        """What actors do next: exploration falls with the cart's own episodes (from ``cart_epsilon``
+        to ``cart_epsilon_final`` over ``cart_epsilon_episodes``), starts over the whole range."""
+        s = self.settings
+        progress = min(self.feed.episodes["real"] / max(s.cart_epsilon_episodes, 1), 1.0)
+        epsilon = s.cart_epsilon + (s.cart_epsilon_final - s.cart_epsilon) * progress
+        return wire.Directions(float(epsilon), "uniform", self.task.start_range)
+
     def snapshot(self) -> wire.Snapshot:
-        nfq, s = self.nfq, self.settings.nfq
-        rule = "gaussian" if s.starts.startswith("gaussian_") else "uniform"
-        width = float(s.starts.split("_", 1)[1]) if rule == "gaussian" else nfq.start_limit(0)
-        return wire.Snapshot(self.config.learner_id, max(self.version, 1), nfq.iterations, self.stored_rows, nfq.layers(0),
-                             tuple(nfq.features), tuple(float(v) for v in nfq.scale[0]), s.value_transform,
-                             wire.Directions(nfq.epsilon(0), rule, min(width, 1.0)))
+        nfq = self.nfq
+        return wire.Snapshot(self.config.learner_id, max(self.version, 1), nfq.iterations, self.feed.stored_rows,
+                             self.chooser.network(), tuple(nfq.features), tuple(float(v) for v in nfq.scale[0]),
+                             self.settings.nfq.value_transform, self.directions())
 
     def checkpoint(self) -> None:
         nfq = self.nfq
@@ -194,12 +179,15 @@ class Trainer:
                    ).save(self.state_dir / "checkpoint.npz")
 
     def figures(self) -> dict[str, float]:
-        report = self.report
+        report, feed = self.report, self.feed
         values = {"iteration": self.nfq.iterations, "version": self.version, "fit_rows": int(self.nfq.patterns.rows[0]),
-                  "episodes": int(self.nfq.episodes[0]), "iteration_s": self.iteration_s, "epsilon": self.nfq.epsilon(0),
-                  "real_rows": self.real_rows, "fit_stored_rows": self.stored_rows}
+                  "episodes": int(self.nfq.episodes[0]), "cart_episodes": feed.episodes["real"],
+                  "sim_episodes": feed.episodes["sim"], "iteration_s": self.iteration_s,
+                  "validation_s": self.validation_s, "epsilon": self.directions().epsilon, "real_rows": feed.real_rows,
+                  "fit_stored_rows": feed.stored_rows, "lanes": self.nfq.lanes,
+                  **{f"drawn_rows/{kind}": rows for kind, rows in self.drawn.items()}, **self.chooser.figures()}
         if report is not None:
-            values.update(loss=float(report.loss[0]), epochs=int(report.epochs[0]))
+            values.update(loss=float(report.loss.min()), epochs=int(report.epochs.max()))
         return {k: v for k, v in values.items() if np.isfinite(v)}
 
     def log_telemetry(self, maps: bool) -> None:
@@ -207,14 +195,18 @@ class Trainer:
         if not t.enabled or self.report is None:
             return
         when = {"iteration": self.nfq.iterations, "wall": time.time()}
-        t.scalar("learner/loss", float(self.report.loss[0]), **when)
-        t.scalar("learner/epochs", int(self.report.epochs[0]), **when)
-        t.scalar("learner/iteration_s", self.iteration_s, **when)
+        figures = self.figures()
+        for name in ("loss", "epochs", "iteration_s", "validation_s", "validation_success", "validation_steps",
+                     "epsilon", "chosen_lane"):
+            if name in figures:
+                t.scalar(f"learner/{name}", figures[name], **when)
         t.scalar("learner/snapshot_version", self.version, **when)
-        for actor, rows in self.rows_by_actor.items():
+        for kind, rows in self.drawn.items():
+            t.scalar(f"learner/drawn_rows/{kind}", rows, **when)
+        for actor, rows in self.feed.rows_by_actor.items():
             t.scalar(f"learner/rows/{actor}", rows, **when)
         if maps:
-            q, greedy = q_maps(self.nfq)
+            q, greedy = q_maps(self.nfq, self.chooser.network())
             t.image("learner/q_function", q, **when)
             t.image("learner/greedy_policy", greedy, **when)
 
@@ -225,16 +217,17 @@ class Trainer:
         self.telemetry.close()
 
 
-def q_maps(nfq: NFQ, size: int = 64) -> tuple[np.ndarray, np.ndarray]:
+def q_maps(nfq: NFQ, network: Weights | None = None, size: int = 64) -> tuple[np.ndarray, np.ndarray]:
     """RGB images over position (columns, -0.7..0.7) x velocity (rows, +0.04 top): the cost-to-go
-    min_a Q (dark = near the goal) and the greedy action (blue: down, orange: up), voltage 0."""
+    min_a Q (dark = near the goal) and the greedy action (blue: down, orange: up), voltage 0, of
+    ``network`` (default: lane 0's)."""
     import matplotlib
 
     pos = np.linspace(-0.7, 0.7, size)
     vel = np.linspace(0.04, -0.04, size)
     grid = np.stack(np.meshgrid(pos, vel), axis=-1).reshape(-1, 2)
     rows = np.column_stack([grid, np.zeros((len(grid), 2))])  # FEATURES order: pos, vel, voltage 0, pending 0
-    policy = nfq.policy()
+    policy = QNetwork(network if network is not None else nfq.layers(0), tuple(nfq.scale[0]), nfq.features).policy()
     outputs = policy.q_values(rows[None, :, policy.columns])[0]
     q = from_network(torch.from_numpy(outputs.min(axis=1).astype(np.float32)), nfq.settings[0].value_transform).numpy()
     q_image = matplotlib.colormaps["viridis"](np.clip(q, 0, 1).reshape(size, size))[..., :3]

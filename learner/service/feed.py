@@ -1,0 +1,109 @@
+"""Rows into the fit: the dataset on disk (and recorded sessions), by source, into every lane of NFQ.
+
+| source index | rows                                                         |
+|--------------|--------------------------------------------------------------|
+| 0            | hint rows (``learner.core.nfq``)                             |
+| 1            | recorded golf-cart sessions (``--data``), real               |
+| 2, 3, ...    | one per actor, in the order they first appear; real (cart-*) or sim (sim-*) |
+
+The fit keeps every real row and the ``sim_window`` most recently seen distinct simulated rows.
+A fit draws at most ``fit_rows`` rows (``NFQSettings.fit_rows``); ``real_share`` of that draw is
+kept for the real rows, so that a flood of simulated rows never crowds the cart out of the fit,
+and ``sim_weight`` weighs a simulated row against a real one beyond that. Episodes are counted
+per kind: the cart's exploration follows the cart's own experience, not the simulators'.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from learner.core.nfq import NFQ
+from learner.service.settings import LearnerSettings
+from protocol import wire
+from protocol.golfcart import Recording
+from protocol.keys import actor_source
+from simulator.rollout import recorded_rows
+
+RECORDED, FIRST_ACTOR_SOURCE = 1, 2
+"""Source indices: 0 hint rows, 1 recorded golf-cart data, then one per actor."""
+ENDS_EPISODE = (wire.END_CODES["forbidden"], wire.END_CODES["time_limit"])
+
+
+class Feed:
+    """Every row the fit has taken in, by source; it adds them to every lane of ``nfq``."""
+
+    def __init__(self, nfq: NFQ, settings: LearnerSettings):
+        self.nfq, self.settings = nfq, settings
+        self.sources: dict[str, int] = {}
+        self.source_kind: dict[int, str] = {RECORDED: "real"}
+        self.rows_by_actor: dict[str, int] = {}
+        self.stored_rows = self.real_rows = 0
+        self.episodes = {"real": 0, "sim": 0}
+        """Episodes that ended (in the forbidden set or at the step limit), per kind of actor."""
+
+    def recorded(self, recording: Recording) -> None:
+        """Recorded golf-cart sessions, real rows of their own source."""
+        states, next_states = recorded_rows(recording)
+        for lane in range(self.nfq.lanes):
+            self.nfq.add_transitions(lane, states, recording.action, recording.cost, next_states,
+                                     recording.failed.astype(bool), source=RECORDED)
+        self.real_rows += len(recording)
+        self.rows_by_actor["recorded"] = len(recording)
+
+    def batch(self, batch: wire.Transitions) -> None:
+        """One stored batch of an actor's transitions."""
+        actor = batch.actor
+        source = self.sources.get(actor)
+        if source is None:
+            source = self.sources[actor] = FIRST_ACTOR_SOURCE + len(self.sources)
+            self.source_kind[source] = actor_source(actor)
+        end = batch["end"]
+        ended = int(np.isin(end, ENDS_EPISODE).sum())
+        for lane in range(self.nfq.lanes):
+            self.nfq.add_transitions(lane, batch["state"], batch["action"], batch["cost"], batch["next_state"],
+                                     end == wire.END_CODES["forbidden"], source=source)
+            self.nfq.end_episodes(lane, ended)
+        kind = self.source_kind[source]
+        self.episodes[kind] += ended
+        self.rows_by_actor[actor] = self.rows_by_actor.get(actor, 0) + batch.count
+        self.stored_rows += batch.count
+        if kind == "real":
+            self.real_rows += batch.count
+
+    def _sim_sources(self) -> torch.Tensor:
+        return torch.tensor([i for i, kind in self.source_kind.items() if kind == "sim"], dtype=torch.long)
+
+    def evict_sim_rows(self) -> None:
+        """Keep the ``sim_window`` most recently seen simulated rows (once they are 20 % over)."""
+        sims, patterns = self._sim_sources(), self.nfq.patterns
+        if not self.settings.sim_window or not len(sims):
+            return
+        for lane in range(self.nfq.lanes):
+            if patterns.source_rows(lane, sims) > 1.2 * self.settings.sim_window:
+                patterns.evict(lane, sims, self.settings.sim_window)
+
+    def weigh(self) -> None:
+        """Source weights for the next fit: ``sim_weight`` (halving with ``sim_weight_halflife``), raised
+        where needed so that simulated rows take no more than 1 - ``real_share`` of the fit's weight."""
+        s = self.settings
+        self.evict_sim_rows()
+        sim_weight = s.sim_weight * (0.5 ** (self.real_rows / s.sim_weight_halflife) if s.sim_weight_halflife else 1.0)
+        weights = torch.ones(FIRST_ACTOR_SOURCE + len(self.sources))
+        sims = self._sim_sources()
+        if len(sims):
+            weights[sims] = sim_weight
+            used = int(self.nfq.patterns.rows[0])
+            counts, source = self.nfq.patterns.counts[0, :used], self.nfq.patterns.source[0, :used]
+            sim_mass = float(counts[torch.isin(source, sims)].sum()) * sim_weight
+            real_mass = float(counts[~torch.isin(source, sims)].sum())
+            if real_mass > 0 and sim_mass > 0 and sim_mass / (sim_mass + real_mass) > 1 - s.real_share:
+                weights[sims] *= (1 - s.real_share) / s.real_share * real_mass / sim_mass
+        self.nfq.source_weights = None if bool((weights == 1).all()) else weights
+
+    def rows_by_kind(self) -> dict[str, int]:
+        """Distinct rows the fit holds, per kind of source (lane 0; every lane holds the same)."""
+        patterns, used = self.nfq.patterns, int(self.nfq.patterns.rows[0])
+        source = patterns.source[0, :used]
+        sims = torch.isin(source, self._sim_sources())
+        return {"sim": int(sims.sum()), "hint": int((source == 0).sum()), "real": int((~sims & (source != 0)).sum())}

@@ -159,17 +159,19 @@ def _write(params: PlantParams, values: dict[tuple[str, str], float]) -> tuple[P
 
 
 def fit(params: PlantParams, objective: Objective, observer_gain: float = 1.0, max_evaluations: int = 40,
-        fit_observer: bool = True, fixed: Iterable[tuple[str, str]] = PRIOR_FIXED) -> FitResult:
+        fit_observer: bool = True, fixed: Iterable[tuple[str, str]] = PRIOR_FIXED,
+        ranges: dict[tuple[str, str], tuple[float, float]] | None = None) -> FitResult:
     """Adjust the enabled effects' continuous parameters (and the observer gain) to the objective.
 
     ``max_evaluations`` bounds least squares' own evaluations; each Jacobian costs one more
     rollout per free parameter. ``fixed`` names (group, parameter) pairs to leave as they are
-    (by default ``PRIOR_FIXED``).
+    (by default ``PRIOR_FIXED``); ``ranges`` overrides ``FIT_RANGES`` for some of them.
     """
     fixed = set(fixed)
+    bounds = {**FIT_RANGES, **(ranges or {})}
     names = [name for name in free_parameters(params, fit_observer) if name not in fixed]
-    low = np.array([FIT_RANGES[n][0] for n in names])
-    high = np.array([FIT_RANGES[n][1] for n in names])
+    low = np.array([bounds[n][0] for n in names])
+    high = np.array([bounds[n][1] for n in names])
     start = np.array([_read(params, observer_gain, n) for n in names])
     z0 = np.clip((start - low) / (high - low), 0.0, 1.0)
     start_evaluations = objective.evaluations

@@ -140,6 +140,10 @@ class PlantDynamics(Dynamics):
         self._buffer[index] = 0.0
         self._remainder[index] = 0.0
 
+    def wheel_positions(self, index: np.ndarray) -> np.ndarray:
+        """The true wheel positions of slots ``index`` (rev), before the encoder's rounding and noise."""
+        return self._state.data[np.asarray(index, dtype=np.int64), WHEEL_POS].copy()
+
     def step(self, states: np.ndarray, actions: np.ndarray, index: np.ndarray) -> StepResult:
         states = np.asarray(states, dtype=np.float64)
         index = np.asarray(index, dtype=np.int64)

@@ -45,15 +45,16 @@ class CollectSettings:
 SESSIONS = 2
 
 
-def collect(params: PlantParams, policy: str, settings: CollectSettings, network: QNetwork | None = None,
+def collect(params: PlantParams | Dynamics, policy: str, settings: CollectSettings, network: QNetwork | None = None,
             source: str = "plant") -> Recording:
-    """``settings.episodes`` episodes of ``params`` under ``policy`` (``network``: the Q network for nfq)."""
+    """``settings.episodes`` episodes of ``params`` (or of a Dynamics of two wheels with
+    ``wheel_positions``, e.g. ``otherplant.OtherPlant``) under ``policy`` (``network``: the Q network for nfq)."""
     if policy not in POLICIES:
         raise ValueError(f"unknown collection policy '{policy}'; known: {', '.join(POLICIES)}")
     rng = np.random.default_rng(settings.seed)
     n, task = SESSIONS, TaskSettings()
-    env = GolfCartVecEnv(Repositioning(PlantDynamics(params, n=n, seed=settings.seed)), n=n, task=task,
-                         seed=settings.seed)
+    plant = PlantDynamics(params, n=n, seed=settings.seed) if isinstance(params, PlantParams) else params
+    env = GolfCartVecEnv(Repositioning(plant), n=n, task=task, seed=settings.seed)
     state = env.reset()
     per_session = [settings.episodes // n + (i < settings.episodes % n) for i in range(n)]
     episode = np.zeros(n, dtype=np.int64)
@@ -93,7 +94,7 @@ class Repositioning(Dynamics):
     0.1 a step toward ``side * min(0.7, max(0.3, 4 * error))`` until within 0.02 rev or past the
     start, then ramped to 0 and held for ``settle_steps``. A wheel's first reset puts it at rest."""
 
-    def __init__(self, inner: PlantDynamics, settle_steps: int = 25, max_steps: int = 400):
+    def __init__(self, inner: Dynamics, settle_steps: int = 25, max_steps: int = 400):
         self.inner, self.settle_steps, self.max_steps = inner, settle_steps, max_steps
         self.started = np.zeros(inner.n, dtype=bool)
 

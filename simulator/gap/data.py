@@ -124,3 +124,63 @@ def transitions_from_arrays(arrays: dict[str, np.ndarray], source: str) -> Recor
     session = np.asarray(arrays.get("session", np.zeros(len(columns["pos"]), dtype=np.int16)))
     sources = tuple(f"{source}#{i}" for i in range(int(session.max()) + 1))
     return Recording(**columns, session=session, sources=sources)
+
+
+MIN_RUN_EPISODES = 8
+"""A run's cart rows must hold this many episodes of 51+ steps: a fitting part and a held-out part
+(every fourth episode) each long enough to judge 50-step predictions on."""
+
+
+def is_run(paths: Sequence[str | os.PathLike]) -> bool:
+    """Whether ``--real`` names a learner's stored rows (a run folder, a state folder, a dataset.log)."""
+    if len(paths) != 1:
+        return False
+    path = Path(paths[0])
+    if path.is_dir():
+        return (path / "learner" / "dataset.log").is_file() or (path / "dataset.log").is_file() or \
+            not any(path.glob("*.npz"))
+    return path.suffix == ".log"
+
+
+def load_run(path: str | os.PathLike, option: str = "--real") -> tuple[Recording, dict]:
+    """The cart's rows a learner stored (``simulator.run_data``) and what the run held besides; a run
+    with too few rows to decide, or a bad dataset, is a GapError with one line naming it."""
+    from simulator.run_data import RunDataError, read_run
+
+    try:
+        data = read_run(path)
+    except RunDataError as error:
+        raise GapError(f"{option}: {error}") from error
+    recording = data.recording
+    first = recording.episode_starts()
+    lengths = np.diff(np.r_[first, len(recording)])
+    long_episodes = int(np.sum(lengths > 50))
+    if long_episodes < MIN_RUN_EPISODES:
+        raise GapError(f"{option}: {data.path}: too few rows to decide: the cart's rows hold {len(first)} episode(s) "
+                       f"({len(recording):,} transitions), {long_episodes} of them of 51+ steps; a diagnosis needs at "
+                       f"least {MIN_RUN_EPISODES} such episodes (about {MIN_RUN_EPISODES * 6} s of the cart's time "
+                       f"in episodes): let the run go on longer (dcmotor up --minutes 10) and ask again")
+    info = {"dataset": str(data.path), "cart_actors": list(data.actors), "cart_rows": data.cart_rows,
+            "episodes": len(first), "dropped_rows": data.dropped_rows, "sim_rows": data.sim_rows}
+    return recording, info
+
+
+def sims_model(info: dict) -> tuple[str, str]:
+    """The ``--sim`` spec of the model the run's sim actors used (the most rows), and a sentence saying so."""
+    from protocol.golfcart import DEFAULT_DATA_DIR
+    from simulator.plant import DEFAULT_PARAMS_FILE
+
+    sims = info.get("sim_rows") or {}
+    if not sims:
+        return f"physics:{DEFAULT_PARAMS_FILE}", ("the run had no sim actors; judged against the shipped physics "
+                                                  "plant, the model sim actors use by default")
+    used = max(sims, key=sims.get)
+    if used == "knn":
+        files = [str(p) for p in sorted(Path(DEFAULT_DATA_DIR).glob("*.npz"))]
+        if not files:
+            raise GapError(f"--real: the run's sim actors used the 1-NN simulator over {DEFAULT_DATA_DIR}, which is "
+                           f"not here; name a simulator with --sim")
+        return "knn:" + ",".join(files), (f"the run's sim actors used the 1-NN simulator ({sims[used]:,} rows) over "
+                                          f"the recordings in {DEFAULT_DATA_DIR} (taken as the default --data)")
+    return f"physics:{DEFAULT_PARAMS_FILE}", (f"the run's sim actors used the physics plant ({sims[used]:,} rows), "
+                                             f"taken as the shipped parameter file (the default --params)")

@@ -124,6 +124,10 @@ def assemble(sim: Model, reference: Model, selection: Selection, before_where: d
                         "params": trial.params_dict()})
     last = selection.rounds[-1]
     verdict = {"effects": selection.chosen, "tied_with": last.tied_with, "tie_reason": last.tie_reason,
+               "order": [{"effect": r.winner.effect, "share_of_whole": r.winner.share_of_whole,
+                          "of_remaining": r.winner.improvement, "ci_of_remaining": list(r.winner.ci),
+                          "decided_by": r.winner.notes} for r in selection.rounds
+                         if r.winner is not None and r.winner.effect in selection.chosen],
                "decision": _decision(selection), "dropped_again": selection.dropped,
                "params": {effect: effect_params(selection.final.params, effect) for effect in selection.chosen}}
     if last.undecided is not None:
@@ -145,8 +149,10 @@ def assemble(sim: Model, reference: Model, selection: Selection, before_where: d
         "ranking": ranking,
         "excluded": selection.excluded,
         "rounds": [{"base": r.before.name, "winner": r.winner.effect if r.winner else None, "tied_with": r.tied_with,
-                    "trials": {t.effect: {"improvement": t.improvement, "ci": list(t.ci), "status": t.status}
-                               for t in r.trials}} for r in selection.rounds],
+                    "decided_by": r.winner.notes if r.winner else [],
+                    "trials": {t.effect: {"improvement": t.improvement, "ci": list(t.ci), "status": t.status,
+                                          "share_of_whole": t.share_of_whole} for t in r.trials}}
+                   for r in selection.rounds],
         "verdict": verdict,
         "shrink": shrink,
         "shrink_ci": shrink_ci,

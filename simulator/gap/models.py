@@ -160,12 +160,12 @@ with a first-order motor is one number with 1/time_constant (a flat direction sl
 
 def fit_model(name: str, params: PlantParams, fit_episodes: Episodes, settings: FitSettings,
               observer_gain: float = DEFAULT_OBSERVER_GAIN, objective: Objective | None = None,
-              fit_observer: bool = False) -> Model:
-    """The enabled effects' parameters (and the motor's) fitted to the fitting part; the warm-up's
-    observer gain only when asked (once, for the simulator under test)."""
+              fit_observer: bool = False, fixed: tuple[tuple[str, str], ...] = ()) -> Model:
+    """The enabled effects' parameters (and the motor's) fitted to the fitting part, but ``fixed``;
+    the warm-up's observer gain only when asked (once, for the simulator under test)."""
     objective = objective or fitting_objective(fit_episodes, settings)
     result = fit(params, objective, observer_gain, settings.max_evaluations, fit_observer=fit_observer,
-                 fixed=HELD_FIXED)
+                 fixed=(*HELD_FIXED, *fixed))
     return Model(name, result.params, result.observer_gain, fit_result=result)
 
 

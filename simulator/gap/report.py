@@ -92,6 +92,13 @@ def _labels(edges: list[float]) -> list[str]:
 def markdown_report(report: dict, figures: list[str]) -> str:
     verdict, shrink = report["verdict"], report["shrink"]
     lines = [f"# Sim-to-real gap: {report['simulator']['name']}", ""]
+    run = report.get("run")
+    if run:
+        sims = ", ".join(f"{n:,} rows of {s}" for s, n in run["sim_rows"].items()) or "none"
+        lines += [f"The cart's rows of a run: {run['dataset']}: {run['cart_rows']:,} rows of "
+                  f"{', '.join(run['cart_actors'])} in {run['episodes']} episodes ({run['dropped_rows']} left out after "
+                  f"a break in their episode); simulated rows: {sims}. Simulator under test: "
+                  f"{run['simulator_under_test']}.", ""]
     if report["simulator"]["reference"]:
         lines += [f"Effects are ranked on the reference {report['simulator']['reference']} (the 1-NN model has no "
                   f"effects to add).", ""]

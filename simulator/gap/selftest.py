@@ -29,6 +29,7 @@ from simulator.gap.collect import POLICIES, CollectSettings, collect
 from simulator.gap.data import GapError, split
 from simulator.gap.diagnose import DiagnosisSettings, diagnose
 from simulator.gap.models import BASE_EFFECTS, FitSettings, Model, Starts
+from simulator.gap.otherplant import OTHER_EFFECTS, OtherPlant, draw_other
 from simulator.gap.select import NOT_CANDIDATES
 from simulator.plant import PlantDynamics, PlantParams, load_params
 
@@ -54,7 +55,11 @@ EFFECT_RANGES = {
 """Plausible values per effect (coulomb breakaway: a multiple of the kinetic friction; whole numbers
 are drawn as integers)."""
 PAIRS = (("coulomb_friction", "tyre_windup"), ("backlash", "latency"), ("dead_zone", "spring_load"),
-         ("current_limit", "cogging"), ("saturation", "end_stop"), ("thermal_drift", "backlash"))
+         ("current_limit", "cogging"), ("saturation", "end_stop"), ("thermal_drift", "backlash"),
+         ("backlash", "coulomb_friction"), ("cogging", "dead_zone"))
+"""The pairs: six of unrelated effects, and members of the look-alike groups (``lookalike.GROUPS``)."""
+OTHER_PAIRS = (("backlash", "coulomb_friction"), ("coulomb_friction", "tyre_windup"))
+"""Pairs on the second motor model (``otherplant``)."""
 UNDETECTABLE = {"viscous_friction"}
 
 
@@ -69,13 +74,20 @@ class SelftestSettings:
     """Also withhold the pairs of ``PAIRS``."""
     singles: bool = True
     """Withhold each effect on its own (False: the pairs only)."""
+    policies_per_effect: int = 3
+    """Library singles: each effect under this many of the policies (rotating, so each policy sees
+    every effect over a pass of 3)."""
+    nulls: bool = True
+    """Also cases with nothing withheld (the base motor alone: the answer must be "nothing")."""
+    other: bool = True
+    """Also cases on the second motor model (``otherplant``): each of its effects, its null, ``OTHER_PAIRS``."""
     skip: frozenset = frozenset()
     """(effects, policy, seed) of cases already run (a resumed run leaves them out)."""
     episodes: int = 60
     """Episodes recorded per case."""
     max_cases: int | None = None
     """Run only the first this many cases (the CLI's --cases)."""
-    fit: FitSettings = FitSettings(short_starts=400, long_starts=200, max_evaluations=30)
+    fit: FitSettings = FitSettings(short_starts=300, long_starts=150, max_evaluations=25)
     shard: tuple[int, int] = (0, 1)
     """(i, n): run every n-th case starting with the i-th (to spread the cases over processes)."""
     nfq_episodes: int = 100
@@ -88,6 +100,8 @@ class Case:
     effects: tuple[str, ...]
     policy: str
     seed: int
+    engine: str = "library"
+    """library (``simulator.plant``) or other (``otherplant``, the second motor model)."""
     truth: PlantParams = field(default=None, repr=False)
 
 
@@ -107,20 +121,37 @@ def draw_plant(effects: tuple[str, ...], rng: np.random.Generator) -> PlantParam
 
 
 def all_cases(settings: SelftestSettings) -> list[Case]:
-    """Every effect under every policy (then the pairs), ordered so that each pass over the effects
-    uses every effect once: a run cut short still covers the whole library."""
+    """Every effect under ``policies_per_effect`` policies, the nulls, the second model's cases, then the
+    pairs; ordered so that each pass over the effects uses every effect once (a run cut short still
+    covers the whole library)."""
     cases, seed = [], settings.seed
+    singles = []
     for repeat in range(settings.seeds):
         for index, effect in enumerate(EFFECT_RANGES):
             policy = settings.policies[(index + repeat) % len(settings.policies)]
-            for offset, chosen in enumerate((policy, *[p for p in settings.policies if p != policy])):
-                cases.append((repeat, offset, index, Case((effect,), chosen, seed)))
+            others = [p for p in settings.policies if p != policy]
+            for offset, chosen in enumerate((policy, *others)[:settings.policies_per_effect]):
+                singles.append((repeat, offset, index, Case((effect,), chosen, seed)))
                 seed += 1
-    cases = [case for *_, case in sorted(cases, key=lambda entry: entry[:3])] if settings.singles else []
+    cases = [case for *_, case in sorted(singles, key=lambda entry: entry[:3])] if settings.singles else []
+    if settings.nulls and settings.singles:
+        for policy in settings.policies:
+            cases.append(Case((), policy, seed))
+            seed += 1
+    if settings.other and settings.singles:
+        for index, effect in enumerate(OTHER_EFFECTS):
+            cases.append(Case((effect,), settings.policies[index % len(settings.policies)], seed, "other"))
+            seed += 1
+        cases.append(Case((), settings.policies[0], seed, "other"))
+        seed += 1
     if settings.pairs:
         for index, pair in enumerate(PAIRS):
             cases.append(Case(pair, settings.policies[index % len(settings.policies)], seed))
             seed += 1
+        if settings.other:
+            for index, pair in enumerate(OTHER_PAIRS):
+                cases.append(Case(pair, settings.policies[(index + 1) % len(settings.policies)], seed, "other"))
+                seed += 1
     cases = cases[:settings.max_cases] if settings.max_cases else cases
     cases = [c for c in cases if (c.effects, c.policy, c.seed) not in settings.skip]
     first, every = settings.shard
@@ -129,9 +160,14 @@ def all_cases(settings: SelftestSettings) -> list[Case]:
 
 def run_case(case: Case, settings: SelftestSettings, network: QNetwork | None, log=print) -> dict:
     rng = np.random.default_rng(case.seed)
-    case.truth = draw_plant(case.effects, rng)
-    real = collect(case.truth, case.policy, CollectSettings(settings.episodes, seed=case.seed), network,
-                   source=f"case{case.seed}")
+    collecting = CollectSettings(settings.episodes, seed=case.seed)
+    if case.engine == "other":
+        values = draw_other(case.effects, rng)
+        real = collect(OtherPlant(values, n=2, seed=case.seed), case.policy, collecting, network,
+                       source=f"other{case.seed}")
+    else:
+        case.truth = draw_plant(case.effects, rng)
+        real = collect(case.truth, case.policy, collecting, network, source=f"case{case.seed}")
     base = tuple(e for e in BASE_EFFECTS if e not in case.effects)
     diagnosis_settings = DiagnosisSettings(fit=replace(settings.fit, seed=case.seed), policy=None, base=base,
                                            max_held_starts=1500, drift=False)
@@ -140,7 +176,8 @@ def run_case(case: Case, settings: SelftestSettings, network: QNetwork | None, l
         diagnosis = diagnose(real, "physics", [], diagnosis_settings, log=lambda line: None)
     except GapError as error:  # the recording cannot support a diagnosis: that is the answer, and it is wrong
         log(f"selftest: {'+'.join(case.effects):<30} {case.policy:<6} -> cannot decide: {error}  wrong")
-        return {"effects": list(case.effects), "policy": case.policy, "seed": case.seed, "decision": "cannot decide",
+        return {"effects": list(case.effects), "policy": case.policy, "seed": case.seed, "engine": case.engine,
+                "decision": "cannot decide",
                 "reason": str(error), "named": [], "tied_with": [], "right": False, "shrink_rollout_50": 0.0,
                 "rollout_50": None, "parameter_error": {}, "seconds": round(time.time() - began, 1),
                 "transitions": len(real)}
@@ -148,14 +185,16 @@ def run_case(case: Case, settings: SelftestSettings, network: QNetwork | None, l
     verdict = report["verdict"]
     named = list(verdict["effects"])
     right = is_right(case.effects, verdict)
-    trace = footprint(case, real, diagnosis_settings)
+    trace = footprint(case, real, diagnosis_settings) if case.truth is not None and case.effects else None
     shrink = report["shrink"]["rollout_50"]
-    result = {"effects": list(case.effects), "policy": case.policy, "seed": case.seed, "decision": verdict["decision"],
+    result = {"effects": list(case.effects), "policy": case.policy, "seed": case.seed, "engine": case.engine,
+              "decision": verdict["decision"], "order": verdict.get("order", []), "tie_reason": verdict["tie_reason"],
               "named": named, "tied_with": verdict["tied_with"], "right": bool(right),
               "shrink_rollout_50": 1 - shrink[1] / shrink[0], "rollout_50": shrink,
-              "parameter_error": parameter_error(case, verdict["params"]), "seconds": round(time.time() - began, 1),
-              "transitions": len(real), "footprint_rollout_50": trace, "visible": trace >= VISIBLE}
-    log(f"selftest: {'+'.join(case.effects):<30} {case.policy:<6} -> {verdict['decision']:<22} "
+              "parameter_error": parameter_error(case, verdict["params"]) if case.truth is not None else {},
+              "seconds": round(time.time() - began, 1), "transitions": len(real), "footprint_rollout_50": trace,
+              "visible": True if trace is None else trace >= VISIBLE}
+    log(f"selftest: {case.engine[:5]} {'+'.join(case.effects) or '(nothing)':<30} {case.policy:<6} -> {verdict['decision']:<22} "
         f"{', '.join(named) or '-'}{' ~ ' + ', '.join(verdict['tied_with']) if verdict['tied_with'] else ''} "
         f"{'RIGHT' if right else 'wrong'}  50-step shrink {100 * result['shrink_rollout_50']:.0f} % "
         f"({result['seconds']:.0f} s)")
@@ -181,6 +220,8 @@ def footprint(case: Case, real, settings: DiagnosisSettings) -> float:
 def is_right(withheld: tuple[str, ...], verdict: dict) -> bool:
     """The scoring rule of the module docstring: named first, or in a tie of at most two; both of a pair."""
     named, tied = list(verdict["effects"]), list(verdict["tied_with"])
+    if not withheld:  # nothing missing: the answer must be nothing
+        return not named and not tied
     if set(withheld) <= UNDETECTABLE:
         return verdict["decision"] == "no significant effect"
     if len(withheld) == 1:  # top-1: named first, or in a tie of two that the first round ended in
@@ -205,35 +246,49 @@ def parameter_error(case: Case, fitted: dict) -> dict[str, float]:
 def selftest_summary(results: list[dict]) -> dict:
     singles = [r for r in results if len(r["effects"]) == 1]
     pairs = [r for r in results if len(r["effects"]) == 2]
+    nulls = [r for r in results if not r["effects"]]
     confusion: dict[str, Counter] = {}
     for r in singles:
         label = (("tie:" + "+".join([*r["named"][:1], *r["tied_with"]])) if r["tied_with"]
                  else (r["named"][0] if r["named"] else r["decision"]))
-        confusion.setdefault(r["effects"][0], Counter())[label] += 1
+        confusion.setdefault(f"{r['effects'][0]}" + ("/other" if r.get("engine") == "other" else ""),
+                             Counter())[label] += 1
     detectable = [r for r in singles if r["effects"][0] not in UNDETECTABLE]
-    visible = [r for r in singles if r.get("visible", True) and r["effects"][0] not in UNDETECTABLE]
+    visible = [r for r in detectable if r.get("visible", True)]
     shrinks = [r["shrink_rollout_50"] for r in detectable if r["right"]]
     errors = [v for r in results for v in r["parameter_error"].values()]
+
+    def share(rows: list[dict]) -> float | None:
+        return float(np.mean([r["right"] for r in rows])) if rows else None
+
     return {
         "cases": len(results),
         "single_cases": len(singles),
-        "top1_accuracy": float(np.mean([r["right"] for r in singles])) if singles else float("nan"),
-        "top1_accuracy_detectable": float(np.mean([r["right"] for r in detectable])) if detectable else float("nan"),
-        "top1_accuracy_visible": float(np.mean([r["right"] for r in visible])) if visible else float("nan"),
-        "invisible_cases": [f"{r['effects'][0]}/{r['policy']}: footprint {r.get('footprint_rollout_50', 0):.4f} rev"
+        "top1_accuracy": share(singles),
+        "top1_accuracy_detectable": share(detectable),
+        "top1_accuracy_visible": share(visible),
+        "top1_visible_cases": len(visible),
+        "top1_by_engine": {e: share([r for r in visible if r.get("engine", "library") == e])
+                           for e in ("library", "other")},
+        "invisible_cases": [f"{r['effects'][0]}/{r['policy']}: footprint {r.get('footprint_rollout_50') or 0:.4f} rev"
                             for r in singles if not r.get("visible", True)],
         "pair_cases": len(pairs),
-        "pair_accuracy": float(np.mean([r["right"] for r in pairs])) if pairs else None,
+        "pair_accuracy": share(pairs),
+        "null_cases": len(nulls),
+        "null_accuracy": share(nulls),
         "median_shrink_rollout_50": float(np.median(shrinks)) if shrinks else float("nan"),
         "median_shrink_rollout_50_all": float(np.median([r["shrink_rollout_50"] for r in detectable])) if detectable
         else float("nan"),
         "shrink_at_least_half": float(np.mean([s >= 0.5 for s in shrinks])) if shrinks else float("nan"),
         "median_parameter_error": float(np.median(errors)) if errors else None,
-        "accuracy_by_policy": {p: float(np.mean([r["right"] for r in singles if r["policy"] == p]))
-                               for p in sorted({r["policy"] for r in singles})},
+        "accuracy_by_policy": {p: {"singles_visible": share([r for r in visible if r["policy"] == p]),
+                                   "pairs": share([r for r in pairs if r["policy"] == p]),
+                                   "nulls": share([r for r in nulls if r["policy"] == p])}
+                               for p in sorted({r["policy"] for r in results})},
         "confusion": {k: dict(v) for k, v in confusion.items()},
-        "wrong": [f"{'+'.join(r['effects'])}/{r['policy']}: {r['decision']} {','.join(r['named'])}"
-                  f"{'~' + ','.join(r['tied_with']) if r['tied_with'] else ''}" for r in results if not r["right"]],
+        "wrong": [f"{r.get('engine', 'library')}:{'+'.join(r['effects']) or 'nothing'}/{r['policy']}: {r['decision']} "
+                  f"{','.join(r['named'])}{'~' + ','.join(r['tied_with']) if r['tied_with'] else ''}"
+                  for r in results if not r["right"]],
     }
 
 

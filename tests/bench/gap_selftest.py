@@ -5,11 +5,13 @@
     python tests/bench/gap_selftest.py --merge A/selftest.json B/selftest.json     # one summary of both
 
 Each case draws a plant (base motor plus one or two effects, values spread over plausible
-ranges), records it with a random, an epsilon-greedy NFQ or a PD policy, and diagnoses
-``--sim physics`` with the effect withheld (``simulator.gap.selftest``). Prints one line per
-case, then the summary; the last line is one JSON object with at least ``cases``,
-``top1_accuracy``, ``pair_accuracy``, ``median_shrink_rollout_50`` and ``confusion``.
-Targets: top-1 >= 0.9, 50-step shrink >= 0.5, pairs >= 0.7.
+ranges; the library's own or the second motor model's, ``simulator.gap.otherplant``; or nothing
+at all, the null cases), records it with a random, an epsilon-greedy NFQ or a PD policy, and
+diagnoses ``--sim physics`` with the effect withheld (``simulator.gap.selftest``). Prints one line
+per case, then the summary; the last line is one JSON object with at least ``cases``,
+``top1_accuracy_visible``, ``pair_accuracy``, ``null_accuracy``, ``median_shrink_rollout_50``,
+``accuracy_by_policy`` and ``confusion``. Targets: top-1 >= 0.95 over the cases whose data show
+the effect, pairs >= 0.8, nulls >= 0.95, 50-step shrink >= 0.5.
 """
 
 from __future__ import annotations
@@ -34,6 +36,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--pairs-only", action="store_true")
     parser.add_argument("--skip", nargs="+", default=(), help="selftest.jsonl files whose cases are not run again")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--policies-per-effect", type=int, default=2,
+                        help="library singles: each effect under this many collection policies (rotating; 3 = all)")
     parser.add_argument("--shard", default=None, help="i/n: run every n-th case from the i-th (two cores: two shards)")
     parser.add_argument("--merge", nargs="+", default=None,
                         help="summarise the selftest.json (or, of a run cut short, selftest.jsonl) files of shards")
@@ -59,10 +63,12 @@ def main(argv: list[str] | None = None) -> int:
         shard = tuple(int(x) for x in args.shard.split("/")) if args.shard else (0, 1)
         summary = run_selftest(SelftestSettings(seeds=args.seeds, pairs=not args.no_pairs, max_cases=args.cases,
                                                 seed=args.seed, shard=shard, singles=not args.pairs_only,
+                                                policies_per_effect=args.policies_per_effect,
                                                 skip=frozenset(done)), out=Path(args.out),
                                log=lambda line: print(line, flush=True), learn_policy=learn_policy)
         summary["seconds"] = round(time.time() - began, 1)
-    targets = {"top1_accuracy": 0.9, "median_shrink_rollout_50": 0.5, "pair_accuracy": 0.7}
+    targets = {"top1_accuracy_visible": 0.95, "median_shrink_rollout_50": 0.5, "pair_accuracy": 0.8,
+               "null_accuracy": 0.95}
     summary["targets_met"] = {k: (summary[k] is not None and summary[k] >= v) for k, v in targets.items()}
     print(json.dumps(summary))
     return 0

@@ -128,9 +128,9 @@ def all_cases(settings: SelftestSettings) -> list[Case]:
     singles = []
     for repeat in range(settings.seeds):
         for index, effect in enumerate(EFFECT_RANGES):
-            policy = settings.policies[(index + repeat) % len(settings.policies)]
-            others = [p for p in settings.policies if p != policy]
-            for offset, chosen in enumerate((policy, *others)[:settings.policies_per_effect]):
+            count = len(settings.policies)
+            rotated = [settings.policies[(index + repeat + k) % count] for k in range(count)]
+            for offset, chosen in enumerate(rotated[:settings.policies_per_effect]):
                 singles.append((repeat, offset, index, Case((effect,), chosen, seed)))
                 seed += 1
     cases = [case for *_, case in sorted(singles, key=lambda entry: entry[:3])] if settings.singles else []

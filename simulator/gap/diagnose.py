@@ -27,6 +27,7 @@ from simulator.gap.models import (
     simulator_under_test,
     squared_errors,
 )
+from simulator.gap.judge import bootstrap_ratio
 from simulator.gap.select import Selection, SelectSettings, penalised, select
 from simulator.gap.shrink import PolicySettings, policy_gap, rmse_pair, shrink_intervals
 from simulator.gap.where import WhereSettings, session_label, where
@@ -124,10 +125,7 @@ def assemble(sim: Model, reference: Model, selection: Selection, before_where: d
                         "params": trial.params_dict()})
     last = selection.rounds[-1]
     verdict = {"effects": selection.chosen, "tied_with": last.tied_with, "tie_reason": last.tie_reason,
-               "order": [{"effect": r.winner.effect, "share_of_whole": r.winner.share_of_whole,
-                          "of_remaining": r.winner.improvement, "ci_of_remaining": list(r.winner.ci),
-                          "decided_by": r.winner.notes} for r in selection.rounds
-                         if r.winner is not None and r.winner.effect in selection.chosen],
+               "order": member_shares(selection, settings),
                "decision": _decision(selection), "dropped_again": selection.dropped,
                "params": {effect: effect_params(selection.final.params, effect) for effect in selection.chosen}}
     if last.undecided is not None:
@@ -158,6 +156,21 @@ def assemble(sim: Model, reference: Model, selection: Selection, before_where: d
         "shrink_ci": shrink_ci,
         "drift": drift,
     }
+
+
+def member_shares(selection: Selection, settings: DiagnosisSettings) -> list[dict]:
+    """The chosen effects in the order they were found, each with its share of the simulator's whole
+    held-out gap and of the gap that remained when it was added, both with 90 % intervals."""
+    whole = selection.rounds[0].before_errors
+    out = []
+    for r in selection.rounds:
+        if r.winner is None or r.winner.effect not in selection.chosen:
+            continue
+        share, low, high = bootstrap_ratio(r.winner.episode_errors, r.before_errors, settings.select, gap=whole)
+        out.append({"effect": r.winner.effect, "share_of_whole": share, "ci_of_whole": [low, high],
+                    "of_remaining": r.winner.improvement, "ci_of_remaining": list(r.winner.ci),
+                    "decided_by": r.winner.notes})
+    return out
 
 
 def effect_params(params: PlantParams, effect: str) -> dict:

@@ -107,6 +107,14 @@ def markdown_report(report: dict, figures: list[str]) -> str:
     lines += ["## Which effect", "", f"Decision: **{verdict['decision']}**: {', '.join(verdict['effects']) or 'none'}"
               + (f"; tied with {', '.join(verdict['tied_with'])} ({verdict['tie_reason']})" if verdict["tied_with"] else ""),
               ""]
+    for member in verdict.get("order", []):
+        lines.append(f"- `{member['effect']}`: {100 * member['share_of_whole']:.1f} % of the whole gap "
+                     f"[{100 * member['ci_of_whole'][0]:.1f}, {100 * member['ci_of_whole'][1]:.1f}], "
+                     f"{100 * member['of_remaining']:.1f} % [{100 * member['ci_of_remaining'][0]:.1f}, "
+                     f"{100 * member['ci_of_remaining'][1]:.1f}] of what remained when it was added"
+                     + "".join(f"; {note}" for note in member["decided_by"]))
+    if verdict.get("order"):
+        lines.append("")
     if "undecided" in verdict:
         u = verdict["undecided"]
         lines += [f"Cannot decide on {u['effect']}: improvement {100 * u['improvement']:.1f} % "

@@ -121,9 +121,9 @@ def draw_plant(effects: tuple[str, ...], rng: np.random.Generator) -> PlantParam
 
 
 def all_cases(settings: SelftestSettings) -> list[Case]:
-    """Every effect under ``policies_per_effect`` policies, the nulls, the second model's cases, then the
-    pairs; ordered so that each pass over the effects uses every effect once (a run cut short still
-    covers the whole library)."""
+    """Every effect under ``policies_per_effect`` policies, the nulls, the second model's cases and the
+    pairs, ordered so that each kind of case comes once (every effect under its first policy, the
+    nulls, the second model, the pairs) before the further policies: a run cut short still covers them all."""
     cases, seed = [], settings.seed
     singles = []
     for repeat in range(settings.seeds):
@@ -133,7 +133,9 @@ def all_cases(settings: SelftestSettings) -> list[Case]:
             for offset, chosen in enumerate(rotated[:settings.policies_per_effect]):
                 singles.append((repeat, offset, index, Case((effect,), chosen, seed)))
                 seed += 1
-    cases = [case for *_, case in sorted(singles, key=lambda entry: entry[:3])] if settings.singles else []
+    ordered = sorted(singles, key=lambda entry: entry[:3]) if settings.singles else []
+    cases = [case for repeat, offset, _, case in ordered if repeat == 0 and offset == 0]
+    later = [case for repeat, offset, _, case in ordered if repeat > 0 or offset > 0]
     if settings.nulls and settings.singles:
         for policy in settings.policies:
             cases.append(Case((), policy, seed))
@@ -152,6 +154,7 @@ def all_cases(settings: SelftestSettings) -> list[Case]:
             for index, pair in enumerate(OTHER_PAIRS):
                 cases.append(Case(pair, settings.policies[(index + 1) % len(settings.policies)], seed, "other"))
                 seed += 1
+    cases += later  # every kind of case once before any is repeated: a run cut short still covers them all
     cases = cases[:settings.max_cases] if settings.max_cases else cases
     cases = [c for c in cases if (c.effects, c.policy, c.seed) not in settings.skip]
     first, every = settings.shard

@@ -197,6 +197,9 @@ def run_case(case: Case, settings: SelftestSettings, network: QNetwork | None, l
               "parameter_error": parameter_error(case, verdict["params"]) if case.truth is not None else {},
               "seconds": round(time.time() - began, 1), "transitions": len(real), "footprint_rollout_50": trace,
               "visible": True if trace is None else trace >= VISIBLE}
+    if len(case.effects) > 1 and case.truth is not None:  # each member's own footprint: is each one visible?
+        result["member_footprints"] = {e: footprint(case, real, diagnosis_settings, (e,)) for e in case.effects}
+        result["visible"] = min(result["member_footprints"].values()) >= VISIBLE
     log(f"selftest: {case.engine[:5]} {'+'.join(case.effects) or '(nothing)':<30} {case.policy:<6} -> {verdict['decision']:<22} "
         f"{', '.join(named) or '-'}{' ~ ' + ', '.join(verdict['tied_with']) if verdict['tied_with'] else ''} "
         f"{'RIGHT' if right else 'wrong'}  50-step shrink {100 * result['shrink_rollout_50']:.0f} % "
@@ -209,12 +212,12 @@ VISIBLE = 0.005
 the identified plant's 50-step error on the real cart (0.031 rev), where it would drown."""
 
 
-def footprint(case: Case, real, settings: DiagnosisSettings) -> float:
-    """How much the withheld effects change the held-out 50-step predictions of the true plant (RMS, rev):
-    a case whose data the effect barely touches cannot be diagnosed by any method."""
+def footprint(case: Case, real, settings: DiagnosisSettings, effects: tuple[str, ...] | None = None) -> float:
+    """How much the withheld effects (or ``effects`` of them) change the held-out 50-step predictions of
+    the true plant (RMS, rev): a case whose data the effect barely touches cannot be diagnosed by any method."""
     held = Starts.of(split(real, settings.split).held, settings.max_held_starts, settings.fit.seed)
     truth = Model("truth", case.truth)
-    without = Model("truth without", case.truth.with_effects(off=list(case.effects)))
+    without = Model("truth without", case.truth.with_effects(off=list(effects or case.effects)))
     a, _ = truth.predict(held.episodes, held.rows, held.steps)
     b, _ = without.predict(held.episodes, held.rows, held.steps)
     return float(np.sqrt(np.mean((a[:, -1] - b[:, -1]) ** 2)))
@@ -277,6 +280,11 @@ def selftest_summary(results: list[dict]) -> dict:
                             for r in singles if not r.get("visible", True)],
         "pair_cases": len(pairs),
         "pair_accuracy": share(pairs),
+        "pair_accuracy_visible": share([r for r in pairs if r.get("visible", True)]),
+        "pairs_with_an_invisible_member": [
+            f"{'+'.join(r['effects'])}/{r['policy']}: " + ", ".join(f"{e} {v:.4f} rev" for e, v in
+                                                             r.get("member_footprints", {}).items())
+            for r in pairs if not r.get("visible", True)],
         "null_cases": len(nulls),
         "null_accuracy": share(nulls),
         "median_shrink_rollout_50": float(np.median(shrinks)) if shrinks else float("nan"),

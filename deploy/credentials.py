@@ -149,7 +149,8 @@ def access_control(run: str, actors: list[str]) -> dict:
         subjects.append({"id": actor, "cert_common_names": [actor], "usernames": [actor]})
         policies.append({"rules": [f"from-{actor}", f"{actor}-listens", f"to-{actor}", f"{actor}-hears-subscribers"],
                          "subjects": [actor]})
-    watched = [f"{base}/actor/*/status", f"{base}/actor/*/episodes", f"{base}/learner/status", f"{base}/learner/snapshot"]
+    watched = [f"{base}/actor/*/status", f"{base}/actor/*/episodes", f"{base}/learner/status", f"{base}/learner/status/*",
+               f"{base}/learner/snapshot"]
     rules += [
         {"id": "watcher-listens", "permission": "allow", "flows": ["ingress"],
          "messages": ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],

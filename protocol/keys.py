@@ -8,6 +8,7 @@
 | ``dcmotor/<run>/learner/snapshot``       | the learner      | ``Snapshot`` (also a queryable: a get returns the newest) |
 | ``dcmotor/<run>/learner/ack/<id>``       | the learner      | ``Ack`` for actor ``<id>``  |
 | ``dcmotor/<run>/learner/status``         | the learner      | ``Status``                  |
+| ``dcmotor/<run>/learner/status/<id>``    | the learner      | ``Status``: its figures about actor ``<id>`` |
 | ``dcmotor/<run>/alive/actor/<id>``       | liveliness token of actor ``<id>`` |    |
 | ``dcmotor/<run>/alive/learner``          | liveliness token of the learner    |    |
 
@@ -82,6 +83,10 @@ class RunKeys:
     def learner_status(self) -> str:
         return f"{self.base}/learner/status"
 
+    def learner_status_of(self, actor: str = "*") -> str:
+        """The learner's heartbeat about one actor (what it holds of it), one key per actor."""
+        return f"{self.base}/learner/status/{_actor_part(actor)}"
+
     def alive_actor(self, actor: str = "*") -> str:
         return f"{self.base}/alive/actor/{_actor_part(actor)}"
 
@@ -94,7 +99,7 @@ class RunKeys:
         return f"{self.base}/**"
 
     def actor_of(self, key: str) -> str | None:
-        """The actor id in an actor key or an ack key of this run, else None."""
+        """The actor id in an actor key, an ack key or a learner's status about an actor, else None."""
         parts = str(key).split("/")
         prefix = self.base.split("/")
         if parts[:len(prefix)] != prefix or len(parts) < len(prefix) + 2:
@@ -102,7 +107,7 @@ class RunKeys:
         rest = parts[len(prefix):]
         if rest[0] == "actor" and len(rest) == 3:
             return rest[1]
-        if rest[:2] == ["learner", "ack"] and len(rest) == 3:
+        if rest[0] == "learner" and rest[1] in ("ack", "status") and len(rest) == 3:
             return rest[2]
         return None
 

@@ -7,8 +7,11 @@ any snapshot without a valid signature (forged, tampered, or for another run). R
 refused by version: an actor takes only versions above the one it acts on, and remembers it
 across its restarts.
 
-The signature covers ``CONTEXT``, the run name and the snapshot's msgpack with an empty
-``signature`` field (``protocol.wire.signed_bytes``).
+The signature is Ed25519 (RFC 8032) over ``CONTEXT``, the run name in UTF-8, one NUL byte, and
+the snapshot's ``body`` bytes exactly as they travel (``protocol/WIRE.md``, "Signatures"): a
+verifier needs the message as received and the public key, nothing re-encoded. Keys are PEM:
+the private one PKCS#8, the public one SubjectPublicKeyInfo (RFC 8410; its last 32 bytes of DER
+are the raw key).
 """
 
 from __future__ import annotations
@@ -19,15 +22,16 @@ from pathlib import Path
 
 from protocol import wire
 
-CONTEXT = b"dcmotor-rl snapshot signature v1\x00"
+CONTEXT = b"dcmotor-rl snapshot signature v2\x00"
 
 
 class KeyFileError(ValueError):
     """A key file that is missing, unreadable or not the kind of key it should be."""
 
 
-def _message(snapshot: wire.Snapshot, run: str) -> bytes:
-    return CONTEXT + run.encode() + b"\x00" + wire.signed_bytes(snapshot)
+def signed_message(body: bytes, run: str) -> bytes:
+    """What the signature covers: ``CONTEXT``, the run (UTF-8), NUL, the body's bytes as sent."""
+    return CONTEXT + run.encode() + b"\x00" + bytes(body)
 
 
 def _read(path: str | os.PathLike, what: str) -> bytes:
@@ -57,7 +61,9 @@ class SnapshotSigner:
         self._key, self.run = key, run
 
     def sign(self, snapshot: wire.Snapshot) -> wire.Snapshot:
-        return replace(snapshot, signature=self._key.sign(_message(snapshot, self.run)))
+        """The snapshot, signed: it carries the body bytes the signature covers, and is encoded with them."""
+        body = wire.snapshot_body(snapshot)
+        return wire.with_body(replace(snapshot, signature=self._key.sign(signed_message(body, self.run))), body)
 
 
 class SnapshotVerifier:
@@ -82,7 +88,8 @@ class SnapshotVerifier:
 
         if not snapshot.signature:
             raise wire.InvalidFieldError("snapshot.signature: unsigned, and this actor acts only on signed snapshots")
+        body = snapshot.body or wire.snapshot_body(snapshot)  # as received; a snapshot made here: its encoding
         try:
-            self._key.verify(snapshot.signature, _message(snapshot, self.run))
+            self._key.verify(snapshot.signature, signed_message(body, self.run))
         except InvalidSignature:
             raise wire.InvalidFieldError("snapshot.signature: does not verify (forged, tampered or for another run)") from None

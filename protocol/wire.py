@@ -1,11 +1,15 @@
 """Messages on the wire: msgpack maps with a schema version, validated field by field.
 
 Every message is a msgpack map with ``schema`` (this build: ``SCHEMA``) and ``kind``; numeric
-arrays travel as little-endian bytes whose length the row count fixes. ``decode`` checks the
-size, the msgpack, the version, the kind, every field's type, every array's shape, that every
-float is finite and every value in range, and raises a ``WireError`` subclass that says which
-field is wrong. A receiver counts and logs such errors and goes on (``Rejections``).
-``protocol/WIRE.md`` is the same contract in prose for a client in another language.
+arrays travel as little-endian bytes whose length the row count fixes. A snapshot is an
+envelope: its body's msgpack bytes, exactly as signed, and the signature over them
+(``protocol.signing``), so a receiver verifies the bytes it got, never a re-encoding. ``decode``
+checks the size, the msgpack, the version, the kind, every field's type, every array's shape,
+that every float is finite and every value in range, and raises a ``WireError`` subclass that
+says which field is wrong. ``encode`` runs the same checks on the bytes it made, so a bad message
+never leaves. A receiver counts and logs such errors and goes on (``Rejections``).
+``protocol/WIRE.md`` is the same contract in prose for a client in another language, and
+``protocol/conformance/`` holds the verdicts a decoder must reach, as files.
 
 Nothing here is pickle: msgspec encodes and decodes plain msgpack against typed structs.
 """
@@ -25,6 +29,7 @@ from protocol.policy import GreedyPolicy, Weights
 
 # the limits and the error classes are part of this module's namespace: every process names them wire.X
 from protocol.wire_schema import (  # noqa: F401
+    BODY_DECODER,
     DECODER,
     ENCODER,
     END_CODES,
@@ -36,6 +41,7 @@ from protocol.wire_schema import (  # noqa: F401
     MAX_ROWS,
     MAX_WIDTH,
     SCHEMA,
+    SIGNATURE_BYTES,
     START_RULES,
     STATE_WIDTH,
     TRANSITION_ARRAYS,
@@ -48,6 +54,7 @@ from protocol.wire_schema import (  # noqa: F401
     OnWireEpisode,
     OnWireLayer,
     OnWireSnapshot,
+    OnWireSnapshotBody,
     OnWireStatus,
     OnWireTransitions,
     UnknownKindError,
@@ -132,6 +139,10 @@ class Snapshot:
     directions: Directions
     t_wall: float = field(default_factory=time.time)
     signature: bytes = b""
+    """Ed25519 over the body's bytes (``protocol.signing``); empty: unsigned."""
+    body: bytes = field(default=b"", init=False, repr=False, compare=False)
+    """The body's msgpack exactly as received (``decode``) or signed (``SnapshotSigner``); a changed
+    copy (``dataclasses.replace``) has none and is encoded afresh, so it never carries old bytes."""
 
     def policy(self) -> GreedyPolicy:
         """The greedy policy of this network (one lane)."""
@@ -167,12 +178,12 @@ Message = Union[Transitions, Episode, Snapshot, Ack, Status]
 # --- encoding -------------------------------------------------------------------------------------
 
 def encode(message: Message) -> bytes:
-    """The msgpack bytes of a message (validated as a receiver would: a bad message never leaves)."""
-    wire = _to_wire(message)
-    check_values(wire)
-    data = ENCODER.encode(wire)
+    """The msgpack bytes of a message, decoded again as a receiver would: a bad message never leaves
+    (every limit of ``protocol.wire_schema``, the status's 256 values and 64-character names too)."""
+    data = ENCODER.encode(_to_wire(message))
     if len(data) > MAX_MESSAGE_BYTES:
         raise MessageTooLargeError(f"{type(message).__name__} of {len(data)} bytes exceeds {MAX_MESSAGE_BYTES}")
+    decode(data, _KIND_OF[type(message)])
     return data
 
 
@@ -191,15 +202,7 @@ def _to_wire(message: Message) -> OnWire:
     if isinstance(message, Episode):
         return OnWireEpisode(schema=SCHEMA, **{k: getattr(message, k) for k in OnWireEpisode.__struct_fields__ if k != "schema"})
     if isinstance(message, Snapshot):
-        layers = [OnWireLayer(fan_in=int(np.shape(w)[0]), fan_out=int(np.shape(w)[1]),
-                         weight=np.ascontiguousarray(w, "<f4").tobytes(), bias=np.ascontiguousarray(b, "<f4").tobytes())
-                  for w, b in message.layers]
-        d = message.directions
-        return OnWireSnapshot(schema=SCHEMA, learner=message.learner, version=int(message.version), iteration=int(message.iteration),
-                         dataset_rows=int(message.dataset_rows), features=list(message.features),
-                         input_scale=[float(v) for v in message.input_scale], value_transform=message.value_transform,
-                         layers=layers, directions=OnWireDirections(float(d.epsilon), d.start_rule, float(d.start_width)),
-                         t_wall=float(message.t_wall), signature=bytes(message.signature))
+        return OnWireSnapshot(schema=SCHEMA, body=message.body or snapshot_body(message), signature=bytes(message.signature))
     if isinstance(message, Ack):
         return OnWireAck(schema=SCHEMA, learner=message.learner, actor=message.actor, upto=int(message.upto),
                     ranges=[(int(lo), int(hi)) for lo, hi in message.ranges], t_wall=float(message.t_wall))
@@ -209,11 +212,26 @@ def _to_wire(message: Message) -> OnWire:
     raise TypeError(f"not a wire message: {type(message).__name__}")
 
 
-def signed_bytes(snapshot: Snapshot) -> bytes:
-    """The bytes a snapshot's signature covers: the message encoded with an empty signature."""
-    wire = _to_wire(snapshot)
-    wire.signature = b""
-    return ENCODER.encode(wire)
+_KIND_OF = {Transitions: "transitions", Episode: "episode", Snapshot: "snapshot", Ack: "ack", Status: "status"}
+
+
+def snapshot_body(snapshot: Snapshot) -> bytes:
+    """The msgpack of a snapshot's body, made afresh from its fields (what a signer signs)."""
+    layers = [OnWireLayer(fan_in=int(np.shape(w)[0]), fan_out=int(np.shape(w)[1]),
+                          weight=np.ascontiguousarray(w, "<f4").tobytes(), bias=np.ascontiguousarray(b, "<f4").tobytes())
+              for w, b in snapshot.layers]
+    d = snapshot.directions
+    return ENCODER.encode(OnWireSnapshotBody(
+        learner=snapshot.learner, version=int(snapshot.version), iteration=int(snapshot.iteration),
+        dataset_rows=int(snapshot.dataset_rows), features=list(snapshot.features),
+        input_scale=[float(v) for v in snapshot.input_scale], value_transform=snapshot.value_transform, layers=layers,
+        directions=OnWireDirections(float(d.epsilon), d.start_rule, float(d.start_width)), t_wall=float(snapshot.t_wall)))
+
+
+def with_body(snapshot: Snapshot, body: bytes) -> Snapshot:
+    """``snapshot`` carrying ``body`` as the bytes it travels as (they must be its own fields' encoding)."""
+    object.__setattr__(snapshot, "body", bytes(body))
+    return snapshot
 
 
 # --- decoding -------------------------------------------------------------------------------------
@@ -236,19 +254,26 @@ def decode(data: bytes | bytearray | memoryview, expect: str | None = None) -> M
         wire = DECODER.decode(data)
     except msgspec.DecodeError as error:
         raise MalformedMessageError(f"{header.kind}: {error}") from None
-    return _from_wire(wire, check_values(wire))
+    arrays = check_values(wire)
+    if isinstance(wire, OnWireSnapshot):
+        try:
+            body = BODY_DECODER.decode(wire.body)
+        except msgspec.DecodeError as error:
+            raise MalformedMessageError(f"snapshot.body: {error}") from None
+        return with_body(_from_wire(body, check_values(body), wire.signature), wire.body)
+    return _from_wire(wire, arrays)
 
 
-def _from_wire(wire: OnWire, arrays: dict | None) -> Message:
+def _from_wire(wire: OnWire | OnWireSnapshotBody, arrays: dict | None, signature: bytes = b"") -> Message:
     if isinstance(wire, OnWireTransitions):
         return Transitions(wire.actor, wire.source, wire.simulator, wire.first_seq, arrays)
     if isinstance(wire, OnWireEpisode):
         return Episode(**{k: getattr(wire, k) for k in OnWireEpisode.__struct_fields__ if k != "schema"})
-    if isinstance(wire, OnWireSnapshot):
+    if isinstance(wire, OnWireSnapshotBody):
         d = wire.directions
         return Snapshot(wire.learner, wire.version, wire.iteration, wire.dataset_rows, arrays["layers"],
                         tuple(wire.features), tuple(wire.input_scale), wire.value_transform,
-                        Directions(d.epsilon, d.start_rule, d.start_width), wire.t_wall, wire.signature)
+                        Directions(d.epsilon, d.start_rule, d.start_width), wire.t_wall, signature)
     if isinstance(wire, OnWireAck):
         return Ack(wire.learner, wire.actor, wire.upto, tuple(tuple(r) for r in wire.ranges), wire.t_wall)
     assert isinstance(wire, OnWireStatus)

@@ -17,8 +17,9 @@ import numpy as np
 from protocol.keys import actor_source, check_actor
 from protocol.policy import FEATURES, VALUE_TRANSFORMS, Weights, check_chain, feature_columns
 
-SCHEMA = 1
-"""The schema version this build writes and the only one it reads."""
+SCHEMA = 2
+"""The schema version this build writes and the only one it reads (1 put the snapshot's signature
+inside the map it signed; 2 signs the snapshot's body bytes as sent)."""
 MAX_MESSAGE_BYTES = 8 << 20
 """Larger payloads are refused before they are parsed."""
 MAX_ROWS = 65_536
@@ -26,10 +27,15 @@ MAX_ROWS = 65_536
 MAX_LAYERS, MAX_WIDTH = 8, 1024
 STATE_WIDTH = len(FEATURES)
 END_CODES = {"none": 0, "forbidden": 1, "time_limit": 2, "aborted": 3}
-"""Why a transition ended its episode: it did not, it entered the forbidden set (terminal),
-the episode reached its step limit (truncated), or the actor stopped it (device lost, shutdown)."""
+"""Why an episode ended: it did not, it entered the forbidden set (terminal), it reached its step
+limit (truncated), or the actor stopped it (device lost, shutdown). A transition's ``end`` is one
+of the first three (``ROW_END_MAX``): an aborted episode's rows simply stop, and only its
+``episode`` message says 'aborted'."""
+ROW_END_MAX = END_CODES["time_limit"]
 END_NAMES = {code: name for name, code in END_CODES.items()}
 START_RULES = ("uniform", "gaussian")
+SIGNATURE_BYTES = 64
+"""An Ed25519 signature; a snapshot's ``signature`` is empty (unsigned) or this long."""
 
 
 class WireError(ValueError):
@@ -114,7 +120,9 @@ class OnWireDirections(msgspec.Struct, forbid_unknown_fields=True):
     start_width: float
 
 
-class OnWireSnapshot(OnWire, tag="snapshot"):
+class OnWireSnapshotBody(msgspec.Struct, forbid_unknown_fields=True):
+    """What a snapshot says; its msgpack travels as the ``body`` bytes that the signature covers."""
+
     learner: Name
     version: Annotated[int, msgspec.Meta(ge=1)]
     iteration: NonNegative
@@ -125,7 +133,13 @@ class OnWireSnapshot(OnWire, tag="snapshot"):
     layers: Annotated[list[OnWireLayer], msgspec.Meta(min_length=1, max_length=MAX_LAYERS)]
     directions: OnWireDirections
     t_wall: float
-    signature: Annotated[bytes, msgspec.Meta(max_length=512)] = b""
+
+
+class OnWireSnapshot(OnWire, tag="snapshot"):
+    """The envelope: the body's bytes exactly as signed, and the signature (empty: unsigned)."""
+
+    body: bytes
+    signature: bytes = b""
 
 
 class OnWireAck(OnWire, tag="ack"):
@@ -153,6 +167,7 @@ class OnWireHeader(msgspec.Struct):
 
 DECODER = msgspec.msgpack.Decoder(Union[OnWireTransitions, OnWireEpisode, OnWireSnapshot, OnWireAck, OnWireStatus])
 HEADER_DECODER = msgspec.msgpack.Decoder(OnWireHeader)
+BODY_DECODER = msgspec.msgpack.Decoder(OnWireSnapshotBody)
 ENCODER = msgspec.msgpack.Encoder()
 KINDS = ("transitions", "episode", "snapshot", "ack", "status")
 
@@ -188,7 +203,7 @@ def check_values(wire: OnWire) -> dict[str, object] | None:
                                (wire.count,) if width == 1 else (wire.count, width))
                   for name, (dtype, width) in TRANSITION_ARRAYS.items()}
         _range("transitions.action", arrays["action"], 0, 1)
-        _range("transitions.end", arrays["end"], 0, max(END_NAMES))
+        _range("transitions.end", arrays["end"], 0, ROW_END_MAX)
         for name in ("episode", "step", "policy_version"):
             _range(f"transitions.{name}", arrays[name], 0, None)
         for name in ("state", "next_state"):
@@ -203,8 +218,12 @@ def check_values(wire: OnWire) -> dict[str, object] | None:
         _finite("episode", wire.cost, wire.start_requested, wire.start_actual, wire.epsilon, wire.t_wall)
         if not 0.0 <= wire.epsilon <= 1.0:
             raise InvalidFieldError(f"episode.epsilon: {wire.epsilon} outside [0, 1]")
-    elif isinstance(wire, OnWireSnapshot):
+    elif isinstance(wire, OnWireSnapshotBody):
         return {"layers": _check_snapshot(wire)}
+    elif isinstance(wire, OnWireSnapshot):
+        if len(wire.signature) not in (0, SIGNATURE_BYTES):
+            raise InvalidFieldError(f"snapshot.signature: {len(wire.signature)} bytes, expected 0 (unsigned) or "
+                                    f"{SIGNATURE_BYTES} (Ed25519)")
     elif isinstance(wire, OnWireAck):
         _check_actor(wire.actor, None)
         _finite("ack.t_wall", wire.t_wall)
@@ -230,7 +249,7 @@ def _check_actor(actor: str, source: str | None) -> None:
         raise InvalidFieldError(f"source '{source}' does not match actor '{actor}' (cart- is real, sim- is sim)")
 
 
-def _check_snapshot(wire: OnWireSnapshot) -> Weights:
+def _check_snapshot(wire: OnWireSnapshotBody) -> Weights:
     try:
         feature_columns(wire.features)
     except ValueError as error:

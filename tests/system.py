@@ -126,7 +126,8 @@ class Processes:
 
 
 class Watcher:
-    """A session that keeps the newest heartbeat per role and every snapshot version seen."""
+    """A session that keeps the newest heartbeat per role and every snapshot version seen; the
+    learner's heartbeats about each actor (``learner/status/<id>``) join its own as ``<name>/<id>``."""
 
     def __init__(self, run: str, endpoint: str, config_file: Path | None = None):
         if config_file is not None:  # e.g. the watcher role of a secured deployment (dcmotor keys)
@@ -137,7 +138,7 @@ class Watcher:
             self.session = loopback_session(connect=[endpoint])
         self.keys = RunKeys(run)
         self._statuses = [self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(4096))
-                          for key in (self.keys.actor_status(), self.keys.learner_status)]
+                          for key in (self.keys.actor_status(), self.keys.learner_status, self.keys.learner_status_of())]
         self._snapshots = self.session.declare_subscriber(self.keys.snapshot, zenoh.handlers.FifoChannel(4096))
         self.status: dict[str, dict[str, float]] = {}
         self.versions: list[int] = []
@@ -152,10 +153,15 @@ class Watcher:
                 except wire.WireError:
                     self.refused += 1  # a hostile message on a status key: a watcher shrugs too
                     continue
-                if self.keys.actor_of(str(sample.key_expr)) not in (None, status.id):
+                about = self.keys.actor_of(str(sample.key_expr))
+                if status.role == "learner":
+                    values = status.values if about is None else {f"{k}/{about}": v for k, v in status.values.items()}
+                    self.status.setdefault("learner", {}).update(values)
+                    continue
+                if about not in (None, status.id):
                     self.refused += 1
                     continue
-                self.status[status.id if status.role == "actor" else "learner"] = status.values
+                self.status[status.id] = status.values
                 if status.role == "actor":
                     self.in_use.setdefault(status.id, []).append(int(status.values["snapshot_in_use"]))
         while (sample := self._snapshots.try_recv()) is not None:

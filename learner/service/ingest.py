@@ -46,22 +46,23 @@ class Latencies:
             recent = self.values.setdefault(actor, deque(maxlen=self.size))
             recent.extend((now, float(v)) for v in values)
 
-    def summary(self, name: str, per_actor: bool = True) -> dict[str, float]:
-        """p50/p99/max over every actor, and p99 per actor (``<name>_p99_ms/<actor>``)."""
+    def _recent(self) -> dict[str, np.ndarray]:
         since = time.monotonic() - self.window_s
-        figures, everything = {}, []
         with self._lock:
-            copies = {actor: list(recent) for actor, recent in list(self.values.items())[:50]}
-        for actor, recent in copies.items():
-            values = np.array([v for t, v in recent if t >= since])
-            if values.size:
-                if per_actor:
-                    figures[f"{name}_p99_ms/{actor}"] = percentiles(values, (99,))["p99"]
-                everything.append(values)
-        if everything:
-            values = np.concatenate(everything)
-            figures.update({f"{name}_{quantile}_ms": value for quantile, value in percentiles(values).items()})
-        return figures
+            copies = {actor: list(recent) for actor, recent in self.values.items()}
+        recent = {actor: np.array([v for t, v in values if t >= since]) for actor, values in copies.items()}
+        return {actor: values for actor, values in recent.items() if values.size}
+
+    def summary(self, name: str) -> dict[str, float]:
+        """p50/p99/max over every actor (``<name>_p50_ms``, ...)."""
+        recent = self._recent()
+        if not recent:
+            return {}
+        return {f"{name}_{quantile}_ms": value for quantile, value in percentiles(np.concatenate(list(recent.values()))).items()}
+
+    def by_actor(self, name: str) -> dict[str, dict[str, float]]:
+        """p99 per actor: {actor: {``<name>_p99_ms``: value}} (for the learner's status about each actor)."""
+        return {actor: {f"{name}_p99_ms": percentiles(values, (99,))["p99"]} for actor, values in self._recent().items()}
 
 
 class Ingest:
@@ -181,5 +182,13 @@ class Ingest:
                   "queued_urgent": len(self._urgent), "queued_bulk": len(self._bulk), "overflowed": self.overflowed}
         values.update(self.transition_latency.summary("transition_latency"))
         values.update(self.durable_latency.summary("durable_latency"))
-        values.update(self.commit_time.summary("commit", per_actor=False))
+        values.update(self.commit_time.summary("commit"))
         return values
+
+    def actor_figures(self) -> dict[str, dict[str, float]]:
+        """Per actor: its transitions' latency p99s (``transition_latency_p99_ms``, ``durable_latency_p99_ms``)."""
+        figures: dict[str, dict[str, float]] = {}
+        for latencies, name in ((self.transition_latency, "transition_latency"), (self.durable_latency, "durable_latency")):
+            for actor, values in latencies.by_actor(name).items():
+                figures.setdefault(actor, {}).update(values)
+        return figures

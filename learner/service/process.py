@@ -117,16 +117,26 @@ class LearnerService:
                 self.trainer_figures = detail
 
     def status_values(self) -> dict[str, float]:
-        values = {"stored_rows": self.store.rows, "fit_restarts": self._trainer_starts - 1, **self.trainer_figures}
-        for actor, held in list(self.store.held.items())[:100]:
-            values[f"upto/{actor}"] = held.upto
-            values[f"held/{actor}"] = held.count
+        """The learner's own figures (a fixed set, whatever the number of actors)."""
+        values = {"stored_rows": self.store.rows, "fit_restarts": self._trainer_starts - 1, "actors": len(self.store.held),
+                  **self.trainer_figures}
         values.update(self.ingest.figures())
         return values
+
+    def actor_statuses(self) -> list[tuple[str, wire.Status]]:
+        """(key, heartbeat) about each actor it holds rows of, one key each (``learner/status/<id>``), so
+        that any number of actors, with ids of any legal length, fits: ``upto`` (every row below is
+        stored), ``held``, and the latency p99s of its rows."""
+        latencies = self.ingest.actor_figures()
+        return [(self.keys.learner_status_of(actor),
+                 wire.Status("learner", self.id, {"upto": held.upto, "held": held.count, **latencies.get(actor, {})}, actor))
+                for actor, held in list(self.store.held.items())]
 
     def _publish_status(self) -> None:
         try:
             self._pub_status.put(wire.encode(wire.Status("learner", self.id, self.status_values())))
+            for key, status in self.actor_statuses():
+                self.session.put(key, wire.encode(status), congestion_control=zenoh.CongestionControl.DROP)
         except (zenoh.ZError, wire.WireError) as error:
             log.warning("status not published: %s", error)
 

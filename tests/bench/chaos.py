@@ -44,7 +44,7 @@ from protocol import wire  # noqa: E402
 from protocol.keys import RunKeys  # noqa: E402
 from simulator.virtual_cart import read_records  # noqa: E402
 from tests.system import Processes, Watcher, free_endpoint, stored_sequences, veth_namespace  # noqa: E402
-from tests.protocol.test_wire import snapshot, transitions  # noqa: E402
+from tests.protocol.test_wire import pack_snapshot, raw, snapshot, transitions  # noqa: E402
 
 NS, HOST_IF, NS_IF, HOST_IP, NS_IP = "dcmchaos", "vhchaos", "vgchaos", "10.233.1.1", "10.233.1.2"
 
@@ -61,17 +61,17 @@ def make_namespace() -> None:
 def hostile_payloads(run: str, rng: np.random.Generator, old_signed: bytes, huge: bool) -> list[bytes]:
     """One of each kind of bad message the issue lists, made fresh each round (the huge one on
     one key per round: it is there to be refused unparsed, not to load the machine)."""
-    good = msgpack.unpackb(wire.encode(snapshot(version=2**62)))
+    good = raw(snapshot(version=2**62))
     nan_layer = dict(good["layers"][0], weight=np.full(32, np.nan, "<f4").tobytes())
     batch = msgpack.unpackb(wire.encode(transitions(n=4, actor="sim-chaos-0")))
     return [
         rng.bytes(int(rng.integers(1, 400))),                                        # random bytes
         wire.encode(snapshot(version=2**62))[: int(rng.integers(5, 200))],            # truncated msgpack
-        msgpack.packb(dict(good, schema=99)),                                         # unknown version
-        msgpack.packb(dict(good, version="latest")),                                  # wrong type
-        msgpack.packb(dict(good, layers=[nan_layer] + good["layers"][1:])),           # NaN weights
-        msgpack.packb(dict(good, input_scale=[float("inf")] * 3)),                    # infinite values
-        msgpack.packb(dict(good, layers=good["layers"][:1])),                         # wrong shape
+        pack_snapshot(good, schema=99),                                               # unknown version
+        pack_snapshot(dict(good, version="latest")),                                  # wrong type
+        pack_snapshot(dict(good, layers=[nan_layer] + good["layers"][1:])),           # NaN weights
+        pack_snapshot(dict(good, input_scale=[float("inf")] * 3)),                    # infinite values
+        pack_snapshot(dict(good, layers=good["layers"][:1])),                         # wrong shape
         msgpack.packb(dict(batch, count=60_000)),                                     # arrays shorter than claimed
         *([b"\x81" + b"\x00" * (wire.MAX_MESSAGE_BYTES + 1)] if huge else []),     # a huge message
         wire.encode(snapshot(version=2**62)),                                         # valid but unsigned

@@ -152,13 +152,15 @@ def test_only_the_learner_can_publish_snapshots_and_forgeries_never_move_the_mot
 
         other_key.write_bytes(make_signing_key()[0])
         forged = SnapshotSigner(other_key, "open").sign(snapshot(version=2**62))          # the wrong key
-        raw = msgpack.unpackb(wire.encode(genuine_signer.sign(snapshot(version=2**62))))
-        raw["layers"][0]["bias"] = np.ones(8, "<f4").tobytes()                            # tampered after signing
+        envelope = msgpack.unpackb(wire.encode(genuine_signer.sign(snapshot(version=2**62))))
+        body = msgpack.unpackb(envelope["body"])
+        body["layers"][0]["bias"] = np.ones(8, "<f4").tobytes()                           # tampered after signing
+        tampered = msgpack.packb(dict(envelope, body=msgpack.packb(body)))
         unsigned = wire.encode(snapshot(version=2**62))
         # snapshots are taken latest-wins: one the learner's next overwrites before the actor reads
         # it is simply never seen, so each is sent until the actor has counted it
         for payload, counter in ((wire.encode(old), "stale_snapshots"), (wire.encode(forged), "forged_snapshots"),
-                                 (msgpack.packb(raw), "forged_snapshots"), (unsigned, "forged_snapshots")):
+                                 (tampered, "forged_snapshots"), (unsigned, "forged_snapshots")):
             watcher.poll()
             before = watcher.get("sim-o-0", counter)
             deadline = time.monotonic() + 30

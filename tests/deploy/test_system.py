@@ -14,7 +14,7 @@ import pytest
 
 from protocol import wire
 from tests.system import Processes, Watcher, free_endpoint, stored_sequences
-from tests.protocol.test_wire import snapshot
+from tests.protocol.test_wire import pack_snapshot, raw, snapshot
 
 pytestmark = pytest.mark.slow
 SIM = ("--sim", "physics", "--wheels", "2")
@@ -117,10 +117,10 @@ def test_hostile_messages_are_refused_and_nothing_stops(system):
     watcher.wait(lambda w: w.get("sim-h-0", "snapshot_in_use") > 3, 60, "a policy in use")
     keys, session = watcher.keys, watcher.session
     good = wire.encode(snapshot(version=2**62))                  # valid, and far newer: accepted
-    wide = msgpack.unpackb(wire.encode(snapshot(version=2**62 + 1, sizes=(5, 6, 1), features=("pos", "vel", "voltage", "pending"))))
+    wide = raw(snapshot(version=2**62 + 1, sizes=(5, 6, 1), features=("pos", "vel", "voltage", "pending")))
     hostile = [b"\x00garbage", good[:-9], msgpack.packb(dict(msgpack.unpackb(good), schema=7)),
-               msgpack.packb(dict(wide, features=["pos", "vel", "voltage"], input_scale=[1.0] * 3)),  # wrong shape
-               msgpack.packb(dict(msgpack.unpackb(good), version="new"))]
+               pack_snapshot(dict(wide, features=["pos", "vel", "voltage"], input_scale=[1.0] * 3)),  # wrong shape
+               pack_snapshot(dict(raw(snapshot(version=2**62)), version="new"))]
     for payload in hostile:  # spaced out: an actor takes snapshots latest-wins, so a burst would be one
         session.put(keys.snapshot, payload)
         session.put(keys.transitions("sim-h-0"), payload)           # and the learner gets them too
@@ -137,6 +137,24 @@ def test_hostile_messages_are_refused_and_nothing_stops(system):
     time.sleep(1.0)
     watcher.wait(lambda w: w.get("sim-h-0", "snapshot_in_use") >= 2**62, 5, "the newer policy kept")
     assert all(p.poll() is None for p in processes.running.values()), "a process died"
+
+
+def test_the_learners_heartbeats_reach_every_receiver_whatever_the_number_of_actors_and_their_id_lengths(system):
+    """66 actors with ids of 64 characters (the longest legal): the learner's status about each
+    (learner/status/<id>) and its own heartbeat decode at every receiver; none is refused."""
+    from tests.protocol.test_wire import transitions
+
+    processes, watcher, run, endpoint, tmp = system
+    learner(processes, run, endpoint, tmp / "learner")
+    actors = [f"sim-{index:02d}-" + "x" * 57 for index in range(66)]
+    assert {len(a) for a in actors} == {64}
+    watcher.wait(lambda w: w.get("learner", "stored_rows", -1) == 0, 60, "the learner's first heartbeat")
+    for actor in actors:
+        watcher.session.put(watcher.keys.transitions(actor), wire.encode(transitions(n=5, actor=actor, first_seq=0)))
+    watcher.wait(lambda w: all(w.get("learner", f"upto/{a}") == 5 for a in actors) and w.get("learner", "actors") == 66,
+                 60, "the learner's status about every actor")
+    assert watcher.refused == 0 and watcher.get("learner", "stored_rows") == 5 * 66
+    assert processes.stop("learner") == 0
 
 
 def start_virtual_cart(processes, tmp, *faults) -> str:

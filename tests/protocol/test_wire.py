@@ -34,7 +34,9 @@ def snapshot(version: int = 3, sizes=(4, 8, 5, 1), features=("pos", "vel", "volt
 
 
 def raw(message: wire.Message) -> dict:
-    return msgpack.unpackb(wire.encode(message))
+    """The msgpack map of a message (of a snapshot: its body's map, inside the envelope)."""
+    content = msgpack.unpackb(wire.encode(message))
+    return msgpack.unpackb(content["body"]) if content["kind"] == "snapshot" else content
 
 
 def test_every_message_round_trips():
@@ -68,17 +70,26 @@ def test_the_payload_is_plain_msgpack_with_a_version():
 
 
 def corrupt(message: wire.Message, **fields) -> bytes:
-    content = raw(message)
+    """The message with ``fields`` changed (a snapshot's in its body, the envelope kept)."""
+    content = msgpack.unpackb(wire.encode(message))
+    if content["kind"] == "snapshot":
+        return pack_snapshot(dict(msgpack.unpackb(content["body"]), **fields))
     content.update(fields)
     return msgpack.packb(content)
+
+
+def pack_snapshot(body: dict, signature: bytes = b"", **envelope) -> bytes:
+    """A snapshot envelope around ``body`` (a map), as any client would make it."""
+    return msgpack.packb({"schema": wire.SCHEMA, "kind": "snapshot", "body": msgpack.packb(body), "signature": signature,
+                          **envelope})
 
 
 @pytest.mark.parametrize("data, error, words", [
     (b"\x00\x01\x02garbage", wire.MalformedMessageError, "not a msgpack map"),
     (wire.encode(transitions())[:-7], wire.MalformedMessageError, "not a msgpack map"),
     (msgpack.packb([1, 2, 3]), wire.MalformedMessageError, "not a msgpack map"),
-    (corrupt(transitions(), schema=2), wire.UnknownSchemaError, "schema version 2 not understood"),
-    (corrupt(transitions(), schema="1"), wire.UnknownSchemaError, "schema version '1'"),
+    (corrupt(transitions(), schema=3), wire.UnknownSchemaError, "schema version 3 not understood"),
+    (corrupt(transitions(), schema="2"), wire.UnknownSchemaError, "schema version '2'"),
     (corrupt(transitions(), kind="weights"), wire.UnknownKindError, "unknown message kind 'weights'"),
     (corrupt(transitions(), first_seq="ten"), wire.MalformedMessageError, "first_seq"),
     (corrupt(transitions(), first_seq=-1), wire.MalformedMessageError, "first_seq"),
@@ -101,6 +112,7 @@ def test_bad_messages_are_refused_by_name(data, error, words):
     ("cost", np.array([math.inf] * 5), "holds NaN or infinite"),
     ("action", np.array([0, 1, 2, 0, 1]), "transitions.action: values 0..2 outside"),
     ("end", np.array([0, 0, 0, 0, 9]), "transitions.end"),
+    ("end", np.array([0, 0, 0, 0, 3]), "transitions.end: values 0..3 outside \\[0, 2\\]"),   # WIRE.md: 0..2
     ("command", np.full(5, 1.5), "transitions.command"),
     ("state", np.array([[0.1, 0.0, 2.0, 0.0]] * 5), "commands"),
     ("step", np.array([0, 1, -2, 3, 4]), "transitions.step"),
@@ -116,9 +128,9 @@ def test_snapshot_weights_and_shapes_are_checked():
     snap = raw(snapshot())
     nan_layer = dict(snap["layers"][0], weight=np.full(32, np.nan, "<f4").tobytes())
     with pytest.raises(wire.InvalidFieldError, match=r"layers\[0\].weight: holds NaN"):
-        wire.decode(msgpack.packb(dict(snap, layers=[nan_layer] + snap["layers"][1:])))
+        wire.decode(pack_snapshot(dict(snap, layers=[nan_layer] + snap["layers"][1:])))
     with pytest.raises(wire.InvalidFieldError, match=r"layers\[1\].weight: 160 bytes, expected 96 \(float32 x \(8, 3\)\)"):
-        wire.decode(msgpack.packb(dict(snap, layers=[snap["layers"][0], dict(snap["layers"][1], fan_out=3)] + snap["layers"][2:])))
+        wire.decode(pack_snapshot(dict(snap, layers=[snap["layers"][0], dict(snap["layers"][1], fan_out=3)] + snap["layers"][2:])))
     wide = snapshot(sizes=(5, 6, 1))  # a network over four features offered as a three-feature one
     with pytest.raises(wire.InvalidFieldError, match="layer 0 has weight .*features: pos, vel, voltage"):
         wire.decode(corrupt(wide, features=["pos", "vel", "voltage"], input_scale=[1.0] * 3))
@@ -135,7 +147,7 @@ def test_a_message_on_the_wrong_key_is_refused():
 def test_a_receiver_counts_refusals_and_keeps_going(caplog):
     rejections = wire.Rejections("test")
     assert rejections.decode(b"junk", "dcmotor/r/learner/snapshot") is None
-    assert rejections.decode(corrupt(snapshot(), schema=9), "k") is None
+    assert rejections.decode(corrupt(transitions(), schema=9), "k") is None
     assert rejections.decode(wire.encode(snapshot()), "k").version == 3
     assert rejections.total == 2
     assert rejections.by_kind == {"MalformedMessageError": 1, "UnknownSchemaError": 1}
@@ -159,3 +171,35 @@ def test_keys_and_actor_ids():
     for bad in ("robot-1", "cart-", "sim-a/b", "sim-*"):
         with pytest.raises(ValueError, match="actor id"):
             check_actor(bad)
+
+
+def test_version_1_messages_are_refused_by_name_as_an_unknown_version():
+    old_batch = msgpack.packb(dict(raw(transitions()), schema=1))
+    old_snapshot = msgpack.packb(dict(raw(snapshot()), schema=1, kind="snapshot", signature=b""))  # schema 1's flat map
+    for data, kind in ((old_batch, "transitions"), (old_snapshot, "snapshot")):
+        with pytest.raises(wire.UnknownSchemaError, match="schema version 1 not understood \\(this build reads 2\\)"):
+            wire.decode(data, expect=kind)
+
+
+def test_a_snapshot_travels_as_its_body_bytes_and_a_signature():
+    snap = snapshot()
+    envelope = msgpack.unpackb(wire.encode(snap))
+    assert set(envelope) == {"schema", "kind", "body", "signature"} and envelope["signature"] == b""
+    assert raw(snap)["version"] == 3 and "signature" not in raw(snap)
+    back = wire.decode(wire.encode(snap))
+    assert back.body == envelope["body"]                       # the bytes as received, for a verifier
+    with pytest.raises(wire.InvalidFieldError, match="snapshot.signature: 10 bytes, expected 0 \\(unsigned\\) or 64"):
+        wire.decode(msgpack.packb(dict(envelope, signature=b"x" * 10)))
+    with pytest.raises(wire.MalformedMessageError, match="snapshot.body: .*unknown field `extra`"):
+        wire.decode(pack_snapshot(dict(raw(snap), extra=1)))
+
+
+@pytest.mark.parametrize("values, words", [
+    ({f"v{i}": 1.0 for i in range(257)}, "length <= 256"),
+    ({"transition_latency_p99_ms/" + "sim-" + "a" * 35: 1.0}, "length <= 64"),   # 65 characters
+])
+def test_a_status_beyond_the_limits_never_leaves(values, words):
+    with pytest.raises(wire.MalformedMessageError, match=words):
+        wire.encode(wire.Status("learner", "learner-x", values))
+    legal = {name[:64]: value for name, value in list(values.items())[:256]}
+    assert wire.decode(wire.encode(wire.Status("learner", "learner-x", legal))).values == legal

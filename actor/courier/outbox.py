@@ -79,7 +79,7 @@ class Outbox:
         payload = wire.encode(batch)
         entry = self.journal.append(payload, first_seq, len(rows), int(episodes.max()))
         self.publisher.put(payload)
-        entry.sent_at, entry.tries = time.monotonic(), 1
+        entry.sent_at, entry.tries = time.monotonic(), 0  # the first resend after resend_after_s, then twice as long
         self.sent_batches += 1
         self.rows += len(rows)
         self.late_steps += int(rows["late"].sum())

@@ -136,3 +136,22 @@ def test_a_learner_that_appears_gets_everything_unacknowledged_again(sessions, t
     token.undeclare()
     box.close()
     box.journal.close()
+
+
+def test_an_unacknowledged_batch_goes_again_after_resend_after_s_then_twice_as_long(sessions, tmp_path):
+    """WIRE.md: the first resend after 2 s (``resend_after_s``) without acknowledgement progress,
+    then 4, 8, ...; here with resend_after_s 1 s: again at 1 s, then 2 s after that (it was 2 and 4)."""
+    actor_session, _ = sessions
+    box = outbox(actor_session, tmp_path, dataclasses.replace(CourierSettings(), resend_after_s=1.0))
+    box.take(RingReader(block_with(ring_rows(10))))
+    sent_at, resent_at = time.monotonic(), []
+    while len(resent_at) < 2 and time.monotonic() - sent_at < 8:
+        before = box.resent_batches
+        box.resend()
+        if box.resent_batches > before:
+            resent_at.append(time.monotonic() - sent_at)
+        time.sleep(0.02)
+    assert len(resent_at) == 2, resent_at
+    assert 1.0 <= resent_at[0] < 1.6 and 2.0 <= resent_at[1] - resent_at[0] < 2.8, resent_at
+    box.close()
+    box.journal.close()

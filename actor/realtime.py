@@ -7,10 +7,14 @@ import ctypes.util
 import gc
 import logging
 import os
+import threading
 
 log = logging.getLogger(__name__)
 
 DEFAULT_PRIORITY = 50
+GRANT_FIFO = ("SCHED_FIFO (needs root or CAP_SYS_NICE: the dcmotor-actor unit grants it; or an rtprio limit, e.g. "
+              "'USER - rtprio 99' and 'USER - memlock unlimited' in /etc/security/limits.d/dcmotor.conf)")
+"""What to say where real-time scheduling is refused: what it is and how to grant it."""
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 
 
@@ -38,6 +42,24 @@ def enter_realtime(priority: int = DEFAULT_PRIORITY) -> str:
         else:
             done.append("memory not locked")
     return ", ".join(done)
+
+
+def realtime_permitted() -> bool:
+    """Whether this process may use SCHED_FIFO: tried on a throwaway thread (a thread's policy is
+    its own), which then ends."""
+    result = []
+
+    def probe() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+            result.append(True)
+        except (PermissionError, OSError, AttributeError):
+            result.append(False)
+
+    thread = threading.Thread(target=probe, name="realtime-probe")
+    thread.start()
+    thread.join()
+    return result[0]
 
 
 def leave_realtime() -> None:

@@ -23,6 +23,9 @@ from pathlib import Path
 
 import zenoh
 
+from actor.partition import CpuListError, Partition, check_request, format_list
+from actor.partition.core import Side
+from actor.realtime import GRANT_FIFO, realtime_permitted
 from protocol import transport, wire
 from protocol.commandline import InputError, Parser, stop_event
 from protocol.golfcart import DEFAULT_DATA_DIR
@@ -38,13 +41,19 @@ class Child:
     name: str
     command: list[str]
     log: Path
+    side: Side | None = "rest"
+    """Where the partition puts it: the control core (the virtual cart), the rest, or where it
+    places itself (None: the hardware actor, whose loop takes the control core, its courier the rest)."""
+    label: str = ""
     process: subprocess.Popen | None = None
 
-    def start(self) -> "Child":
+    def start(self, partition: Partition | None = None) -> "Child":
         self.log.parent.mkdir(parents=True, exist_ok=True)
         handle = open(self.log, "w")
         self.process = subprocess.Popen(self.command, stdout=handle, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                         start_new_session=True)  # Ctrl-C reaches dcmotor up only; it stops us in order
+        if partition is not None and self.side is not None:
+            partition.place(self.process.pid, self.side, self.label or self.name)
         return self
 
     def alive(self) -> bool:
@@ -86,6 +95,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--rerun-connect", metavar="URL", help="also stream to a live Rerun viewer")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--learner-set", nargs="*", default=[], metavar="KEY=VALUE", help="NFQSettings for the learner")
+    parser.add_argument("--partition", default="auto", metavar="auto|off|CPUS",
+                        help="the control loop and the virtual cart (and, as root, the kernel's unbound workqueue) on a "
+                             "core of their own, everything else on the others; put back at exit (default auto: the "
+                             "highest-numbered CPU; off: none; or a CPU list)")
     return parser
 
 
@@ -104,6 +117,11 @@ def main(argv: list[str]) -> int:
         problem = "--sims must be >= 0 and --wheels >= 1"
     elif args.port and not Path(args.port).exists():
         problem = f"--port {args.port}: no such serial device"
+    else:
+        try:
+            check_request(args.partition)
+        except CpuListError as error:
+            problem = f"--partition: {error}"
     if problem:
         print(f"{prog}: {problem}", file=sys.stderr)
         return 2
@@ -119,14 +137,20 @@ def main(argv: list[str]) -> int:
         print(f"{prog}: --out {args.out}: cannot create the run folder ({error})", file=sys.stderr)
         return 2
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    children = plan_children(args, run, out, endpoint, sim)
     print(f"dcmotor up: run '{run}' in {out}; {why}")
-    watch, stopped_by = supervise(args, run, endpoint, children)
-    print(f"dcmotor up: stopping ({stopped_by}) ...", flush=True)
-    for name in ("actor", "sims", "learner", "cart"):
-        for child in children:
-            if child.name.split(":")[0] == name:
-                child.stop()
+    with Partition(args.partition, who=prog) as partition:
+        children = plan_children(args, run, out, endpoint, sim, partition)
+        stopped_by = "an error"
+        try:
+            watch, stopped_by = supervise(args, run, endpoint, children, partition)
+        finally:
+            print(f"dcmotor up: stopping ({stopped_by}) ...", flush=True)
+            for name in ("actor", "sims", "learner", "cart"):
+                for child in children:
+                    if child.name.split(":")[0] == name:
+                        child.stop()
+    if partition.restored:
+        print(f"dcmotor up: put back: {'; '.join(partition.restored)}", flush=True)
     summary = closing_lines(args, run, out, watch, sim, why, children)
     print(summary)
     latest = Path(args.out) / "latest"
@@ -160,7 +184,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def plan_children(args, run: str, out: Path, endpoint: str, sim: str) -> list[Child]:
+def plan_children(args, run: str, out: Path, endpoint: str, sim: str, partition: Partition) -> list[Child]:
     dcmotor = [sys.executable, "-m", "deploy.cli"]
     net = ["--run", run]
     parts = out / "rerun"
@@ -171,23 +195,26 @@ def plan_children(args, run: str, out: Path, endpoint: str, sim: str) -> list[Ch
 
     children = [Child("learner", [*dcmotor, "learner", *net, "--listen", endpoint, "--state-dir", str(out / "learner"),
                                   *rerun("learner"), *(["--set", *args.learner_set] if args.learner_set else [])],
-                      out / "logs" / "learner.log")]
+                      out / "logs" / "learner.log", label="learner (and its fit)")]
     if not args.port:
         children.append(Child("cart", [*dcmotor, "virtual-cart", "--seed", str(args.seed), "--realtime",
-                                       "--record", str(out / "virtual_cart.jsonl")], out / "logs" / "virtual_cart.log"))
+                                       "--record", str(out / "virtual_cart.jsonl")], out / "logs" / "virtual_cart.log",
+                              side="control", label="virtual cart"))
+    placement = format_list(partition.control) if partition.split.split else "off"  # the split decided here
     children.append(Child("actor", [*dcmotor, "actor", "--port", args.port or "{port}", *net, "--connect", endpoint,
                                     "--state-dir", str(out / "cart-0"), "--seed", str(args.seed), *rerun("cart-0"),
-                                    *(["--episodes", str(args.episodes)] if args.episodes else [])],
-                          out / "logs" / "actor.log"))
+                                    "--partition", placement, *(["--episodes", str(args.episodes)] if args.episodes else [])],
+                          out / "logs" / "actor.log", side=None))
     for index in range(args.sims):
         actor = f"sim-up-{index}"
         children.append(Child(f"sims:{index}", [*dcmotor, "sim-actor", "--id", actor, "--sim", sim, "--wheels",
                                                 str(args.wheels), *net, "--connect", endpoint, "--seed", str(args.seed + 1 + index),
-                                                "--state-dir", str(out / actor), *rerun(actor)], out / "logs" / f"{actor}.log"))
+                                                "--state-dir", str(out / actor), *rerun(actor)], out / "logs" / f"{actor}.log",
+                              label="sim actors"))
     return children
 
 
-def supervise(args, run: str, endpoint: str, children: list[Child]) -> tuple[Watch, str]:
+def supervise(args, run: str, endpoint: str, children: list[Child], partition: Partition) -> tuple[Watch, str]:
     """Start everything, follow the heartbeats with a progress bar, return why it stopped."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -202,16 +229,17 @@ def supervise(args, run: str, endpoint: str, children: list[Child]) -> tuple[Wat
     with transport.open_session(config, "watcher of dcmotor up") as session:
         statuses = session.declare_subscriber(f"{keys.base}/**/status", zenoh.handlers.FifoChannel(1024))
         snapshots = session.declare_subscriber(keys.snapshot, zenoh.handlers.RingChannel(1))
-        next(c for c in children if c.name == "learner").start()
+        next(c for c in children if c.name == "learner").start(partition)
         cart = next((c for c in children if c.name == "cart"), None)
         if cart is not None:
-            cart.start()
+            cart.start(partition)
             port = _read_port(cart)
             actor = next(c for c in children if c.name == "actor")
             actor.command = [port if part == "{port}" else part for part in actor.command]
         for child in children:
             if child.process is None:
-                child.start()
+                child.start(partition)
+        announce_partition(partition)
         total = args.episodes if args.episodes else args.minutes * 60
         with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[figures]}"),
                       TimeElapsedColumn(), refresh_per_second=2) as progress:
@@ -237,6 +265,18 @@ def supervise(args, run: str, endpoint: str, children: list[Child]) -> tuple[Wat
         _drain(statuses, snapshots, watch)
     signal.signal(signal.SIGINT, signal.default_int_handler)  # a second Ctrl-C cuts the summary short
     return watch, reason
+
+
+def announce_partition(partition: Partition) -> None:
+    """The one line: where each process runs, what was set, what could not be and how to grant it
+    (this process, its Zenoh session and the Rerun merge at the end go to the rest too)."""
+    partition.place_self("rest", "this process")
+    if partition.split.split:
+        partition.placed["control"].insert(0, "the control loop")
+        partition.placed["rest"].append("the courier")
+    if not realtime_permitted():
+        partition.refused.append(GRANT_FIFO)
+    print(partition.line(), flush=True)
 
 
 def _read_port(cart: Child, timeout_s: float = 20.0) -> str:

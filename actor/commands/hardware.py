@@ -14,6 +14,7 @@ from pathlib import Path
 
 from actor.commands.running import check_common, common_options, log_off_the_loop, run_actor
 from actor.loop import LoopSettings
+from actor.partition import Partition, check_request
 from actor.realtime import DEFAULT_PRIORITY
 from protocol import transport
 from protocol.commandline import Parser, fail, whole
@@ -31,6 +32,10 @@ def build_parser() -> Parser:
     parser.add_argument("--id", default="cart-0", help="actor id, cart-... (default cart-0)")
     parser.add_argument("--priority", type=whole(), default=DEFAULT_PRIORITY,
                         help=f"SCHED_FIFO priority of the loop (0: none; default {DEFAULT_PRIORITY})")
+    parser.add_argument("--partition", default="auto", metavar="auto|off|CPUS",
+                        help="the control loop on a core of its own, its courier on the others, and (as root) the "
+                             "kernel's unbound workqueue, which delivers the serial bytes, on the loop's core; all put "
+                             "back at exit (default auto: the highest-numbered CPU; off: none; or a CPU list)")
     common_options(parser)
     return parser
 
@@ -42,9 +47,11 @@ def check(args: argparse.Namespace) -> None:
         if not args.id.startswith("cart-"):
             raise ValueError(f"--id {args.id!r}: a hardware actor's id starts with 'cart-'")
         check_common(args)
+        check_request(args.partition)
     except (ValueError, transport.TransportError) as error:
         fail(PROG, error)
-    if not Path(args.port).exists():
+    path = args.port[len("unix://"):] if args.port.startswith("unix://") else args.port
+    if "://" not in path and not Path(path).exists():
         fail(PROG, f"--port {args.port}: no such serial device")
 
 
@@ -57,8 +64,9 @@ def main(argv: list[str]) -> int:
 
     env = CartEnvironment(SerialCart(args.port), TaskSettings())
     try:
-        return run_actor(args, args.id, "cart", env, LoopSettings(pace="free", block_when_full=False), args.seed,
-                         courier_in_thread=False, priority=args.priority)
+        with Partition(args.partition, who=PROG, port=args.port) as partition:
+            return run_actor(args, args.id, "cart", env, LoopSettings(pace="free", block_when_full=False), args.seed,
+                             courier_in_thread=False, priority=args.priority, partition=partition)
     finally:
         env.stop()
 

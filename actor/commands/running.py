@@ -24,7 +24,8 @@ from typing import TYPE_CHECKING
 
 from actor.courier import CourierIdentity, CourierLaunch, CourierSettings, preset
 from actor.loop import ActorLoop, LoopSettings
-from actor.realtime import enter_realtime, freeze_gc
+from actor.partition import Partition
+from actor.realtime import GRANT_FIFO, enter_realtime, freeze_gc
 from actor.ring import LOOP_PID, STOPPED, SharedBlock
 from protocol import telemetry, transport
 from protocol.commandline import default_state_dir, fail, number, settings_from, settings_options, stop_event, whole
@@ -91,12 +92,14 @@ def log_off_the_loop(level: str, fmt: str) -> None:
 
 
 def run_actor(args: argparse.Namespace, actor: str, simulator: str, env: SimEnvironment | CartEnvironment,
-              settings: LoopSettings, seed: int | None, courier_in_thread: bool, priority: int = 0) -> int:
+              settings: LoopSettings, seed: int | None, courier_in_thread: bool, priority: int = 0,
+              partition: Partition | None = None) -> int:
     """Run one actor until ``--episodes``, ``--seconds`` or a signal; its exit status.
 
     A sim actor's courier is a thread (``courier_in_thread``); the hardware actor's a process of its
-    own, and its loop then enters real-time scheduling (``priority`` > 0), freezes the collector and
-    connects to the device last: from there on every 20 ms status must be answered."""
+    own, placed on the ``partition``'s other CPUs, and its loop then moves to the control core,
+    enters real-time scheduling (``priority`` > 0), freezes the collector and connects to the
+    device last: from there on every 20 ms status must be answered."""
     launch = courier_launch(args, actor, simulator, gathers=settings.pace != "realtime" and simulator != "cart")
     stop = stop_event(args.seconds)
     if courier_in_thread:
@@ -105,15 +108,24 @@ def run_actor(args: argparse.Namespace, actor: str, simulator: str, env: SimEnvi
         shm = Path("/dev/shm") if Path("/dev/shm").is_dir() else Path(tempfile.gettempdir())
         block = SharedBlock(RING_ROWS, shm / f"dcmotor-{args.run}-{actor}-{os.getpid()}.ring")
     block.header[LOOP_PID] = os.getpid()
-    courier = CourierThread(block, launch, stop) if courier_in_thread else CourierProcess(block, launch)
+    courier = CourierThread(block, launch, stop) if courier_in_thread else CourierProcess(block, launch, partition)
     loop = ActorLoop(env, block, TaskSettings(), settings, seed=seed)
     if not courier_in_thread:
         from actor.driver import CartError
 
         loop.on_episode_boundary = courier.revive
         sys.setswitchinterval(0.0005)  # should the log listener hold the GIL, the loop gets it back fast
+        if partition is not None:
+            partition.place_self("control", "control loop")
         if priority > 0:
-            log.info("control loop: %s", enter_realtime(priority))
+            done = enter_realtime(priority)
+            log.info("control loop: %s", done)
+            if partition is not None and done.startswith("SCHED_FIFO"):
+                partition.done.append(f"{done.split(',')[0]} for the loop")
+            elif partition is not None:
+                partition.refused.append(GRANT_FIFO)
+        if partition is not None:
+            log.info("%s", partition.line())
         freeze_gc()
         try:  # last: from here on every 20 ms status must be answered
             env.connect()
@@ -167,15 +179,23 @@ class CourierProcess:
     failed = False
     """A courier process that exits is started again (``revive``), never a reason to stop the loop."""
 
-    def __init__(self, block: SharedBlock, launch: CourierLaunch):
+    def __init__(self, block: SharedBlock, launch: CourierLaunch, partition: Partition | None = None):
         self.command = [sys.executable, "-m", "actor.courier", str(block.path), str(block.capacity), launch.encode()]
-        self.process = subprocess.Popen(self.command)
+        self.partition = partition
+        self.process = self._start()
+
+    def _start(self) -> subprocess.Popen:
+        """The courier, on the partition's other CPUs (off the control loop's)."""
+        process = subprocess.Popen(self.command)
+        if self.partition is not None:
+            self.partition.place(process.pid, "rest", "courier")
+        return process
 
     def revive(self) -> None:
         """Between episodes: a courier that died is started again (the ring kept its rows)."""
         if self.process.poll() is not None:
             log.error("the courier exited with status %s; starting it again", self.process.returncode)
-            self.process = subprocess.Popen(self.command)
+            self.process = self._start()
 
     def join(self) -> None:
         try:

@@ -3,6 +3,7 @@ and ``dcmotor up``, the main job, end to end."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -83,3 +84,26 @@ def test_dcmotor_up_runs_the_whole_system_and_says_what_it_learned(tmp_path):
 
     commands = [r for r in read_records(run / "virtual_cart.jsonl") if r["event"] == "command"]
     assert commands[-1]["byte"] in (0x00, 0x80)  # every child stopped, the motor at 0
+
+
+def partition_line(out: str) -> str:
+    return next(line for line in out.splitlines() if line.startswith("dcmotor up: ") and
+                ("the control loop" in line or "CPUs not partitioned" in line))
+
+
+@pytest.mark.slow
+def test_dcmotor_up_says_where_it_put_each_process_and_puts_the_system_back(tmp_path):
+    """One line says where each process runs and what could not be set; the workqueue is as it was
+    afterwards (on a machine that refuses the split the line says why, and the run goes on)."""
+    workqueue = Path("/sys/devices/virtual/workqueue/cpumask")
+    before = workqueue.read_text() if workqueue.exists() else None
+    result = dcmotor("up", "--minutes", "0.25", "--sims", "1", "--out", str(tmp_path), timeout=240)
+    assert result.returncode == 0, result.stderr[-3000:]
+    line = partition_line(result.stdout)
+    if "CPUs not partitioned" not in line:
+        assert "the control loop, virtual cart on CPU" in line and "learner (and its fit), sim actors" in line, line
+    if os.geteuid() != 0:
+        assert "could not: " in line and "SCHED_FIFO" in line, line
+    assert before is None or workqueue.read_text() == before
+    bad = dcmotor("up", "--partition", "1-x", "--out", str(tmp_path), timeout=60)
+    assert bad.returncode == 2 and "--partition" in bad.stderr and "Traceback" not in bad.stderr

@@ -1,0 +1,53 @@
+"""``python -m actor.partition.guard``: puts the system settings back, whatever becomes of the
+process that changed them.
+
+The partitioning process starts it (in a session of its own, ignoring SIGINT, SIGTERM and
+SIGHUP, so that neither Ctrl-C nor a kill of its process group reaches it) and tells it, on its
+stdin, each change before it makes it (one JSON line ``{"change": {...}}``). Asked to
+(``{"undo": true}``) it undoes them, newest first, answers one line per change
+(``{"result": "..."}``) and ``{"done": true}``, and exits. Should its stdin close first (that
+process crashed, or was killed with SIGKILL), it undoes them all the same.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+
+from actor.partition.system import Change, undo
+
+
+def main() -> int:
+    for name in ("SIGINT", "SIGTERM", "SIGHUP"):
+        signal.signal(getattr(signal, name), signal.SIG_IGN)
+    changes: list[Change] = []
+    asked = False
+    for line in sys.stdin:
+        try:
+            message = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if "change" in message:
+            changes.append(Change(**message["change"]))
+        elif message.get("undo"):
+            asked = True
+            break
+    results = [undo(change) for change in reversed(changes)]
+    out = sys.stdout if asked else sys.stderr
+    try:
+        for result in results:
+            if asked:
+                out.write(json.dumps({"result": result}) + "\n")
+            else:
+                out.write(f"dcmotor partition guard: the process that partitioned the CPUs is gone; {result}\n")
+        if asked:
+            out.write(json.dumps({"done": True}) + "\n")
+        out.flush()
+    except OSError:
+        pass  # nobody is listening: the settings are back all the same
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,168 @@
+"""The CPU partition (``actor.partition``): the split, the system settings it makes and puts back
+(also when the process that made them is killed), and what it says where the machine refuses.
+
+Tests that change system settings need root and skip, saying so, elsewhere; each puts back what
+it found, whatever happens. The non-root cases run as ``nobody`` (setpriv)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from actor.partition import CpuListError, Partition, choose, format_list, parse_list
+from actor.partition.cpus import from_mask, online, to_mask
+from actor.partition.system import WORKQUEUE_CPUMASK
+
+ROOT = Path(__file__).resolve().parents[2]
+USABLE = frozenset(os.sched_getaffinity(0))
+needs_two = pytest.mark.skipif(len(USABLE) < 2, reason="one usable CPU: nothing to split")
+
+
+def _may_set_workqueue() -> bool:
+    return os.geteuid() == 0 and WORKQUEUE_CPUMASK.exists() and os.access(WORKQUEUE_CPUMASK, os.W_OK)
+
+
+needs_root = pytest.mark.skipif(not _may_set_workqueue(), reason="needs root and /sys/devices/virtual/workqueue/cpumask")
+
+
+@pytest.fixture
+def workqueue_kept():
+    """The workqueue's mask as it was, put back after the test whatever it did."""
+    before = WORKQUEUE_CPUMASK.read_text().strip() if WORKQUEUE_CPUMASK.exists() else None
+    yield before
+    if before is not None and WORKQUEUE_CPUMASK.read_text().strip() != before:
+        WORKQUEUE_CPUMASK.write_text(before + "\n")
+
+
+def test_cpu_lists_and_masks_read_and_write_as_the_kernel_does():
+    assert parse_list("0-2,5") == {0, 1, 2, 5}
+    assert format_list({0, 1, 2, 5, 7, 8}) == "0-2,5,7-8"
+    assert to_mask({0, 1}) == "3" and to_mask(set(range(40))) == "ff,ffffffff"
+    assert from_mask("ff,ffffffff") == set(range(40)) and from_mask("00000003") == {0, 1}
+    for bad in ("", "a", "3-1", "-1", "1,,2"):
+        with pytest.raises(CpuListError):
+            parse_list(bad)
+
+
+def test_the_split_gives_the_loop_the_highest_cpu_and_says_why_where_there_is_none():
+    two, four = frozenset({0, 1}), frozenset({0, 1, 2, 3})
+    assert (choose("auto", two).control, choose("auto", two).rest) == ({1}, {0})
+    assert (choose("2-3", four).control, choose("2-3", four).rest) == ({2, 3}, {0, 1})
+    one = choose("auto", frozenset({0}))
+    assert not one.split and "too few to partition" in one.why
+    assert not choose("off", two).split and "off" in choose("off", two).why
+    assert not choose("0-1", two).split and "no CPU for the rest" in choose("0-1", two).why
+    missing = choose(str(max(online()) + 7), two)
+    assert not missing.split and "does not exist here" in missing.why
+    with pytest.raises(CpuListError):
+        choose("x", two)
+
+
+@needs_two
+def test_processes_are_placed_and_this_one_put_back():
+    with Partition("auto", who="test", system_settings=False) as partition:
+        child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+        try:
+            partition.place(child.pid, "rest", "sleeper")
+            partition.place_self("control", "this test")
+            assert os.sched_getaffinity(child.pid) == partition.rest
+            assert os.sched_getaffinity(0) == partition.control
+            line = partition.line()
+        finally:
+            child.kill()
+            child.wait()
+    assert os.sched_getaffinity(0) == USABLE
+    assert f"sleeper on CPU {format_list(partition.rest)}" in line and "this test on CPU" in line
+
+
+@needs_two
+@needs_root
+def test_as_root_the_workqueue_and_cpusets_are_set_and_put_back(workqueue_kept):
+    with Partition("auto", who="test") as partition:
+        assert from_mask(WORKQUEUE_CPUMASK.read_text()) == partition.control
+        assert set(partition.cpusets) == {"control", "rest"} and all(Path(p).is_dir() for p in partition.cpusets.values())
+        child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+        try:
+            partition.place(child.pid, "control", "sleeper")
+            assert str(child.pid) in (Path(partition.cpusets["control"]) / "cgroup.procs").read_text().split()
+            assert os.sched_getaffinity(child.pid) == partition.control
+        finally:
+            child.kill()
+            child.wait()
+        assert "the unbound workqueue (serial bytes) on CPU" in partition.line()
+    assert WORKQUEUE_CPUMASK.read_text().strip() == workqueue_kept
+    assert not any(Path(p).exists() for p in partition.cpusets.values())
+    assert any("back to" in text for text in partition.restored)
+
+
+HOLDER = """
+import sys, time
+sys.path.insert(0, {root!r})
+from actor.partition import Partition
+partition = Partition("auto", who="holder").__enter__()
+print(partition.line(), flush=True)
+time.sleep(60)
+"""
+
+
+@needs_two
+@needs_root
+def test_the_settings_are_put_back_when_the_process_that_made_them_is_killed(workqueue_kept):
+    holder = subprocess.Popen([sys.executable, "-c", HOLDER.format(root=str(ROOT))], stdout=subprocess.PIPE, text=True,
+                              start_new_session=True)
+    try:
+        line = holder.stdout.readline()
+        assert "set: the unbound workqueue" in line, line
+        assert from_mask(WORKQUEUE_CPUMASK.read_text()) != from_mask(workqueue_kept)
+        os.killpg(holder.pid, signal.SIGKILL)  # its whole process group: the guard is in a session of its own
+        holder.wait()
+        deadline = time.monotonic() + 10
+        while WORKQUEUE_CPUMASK.read_text().strip() != workqueue_kept and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert WORKQUEUE_CPUMASK.read_text().strip() == workqueue_kept
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and any(Path("/sys/fs/cgroup/cpuset").glob(f"dcmotor-{holder.pid}-*")):
+            time.sleep(0.05)
+        assert not list(Path("/sys/fs/cgroup/cpuset").glob(f"dcmotor-{holder.pid}-*"))
+    finally:
+        if holder.poll() is None:
+            holder.kill()
+            holder.wait()
+
+
+AS_NOBODY = """
+import os, sys
+sys.path.insert(0, {root!r})
+from actor.partition import Partition
+with Partition("auto", who="nobody") as partition:
+    partition.place_self("rest", "this process")
+    partition.place(1, "rest", "init")
+    print(partition.line())
+    print(sorted(os.sched_getaffinity(0)))
+"""
+
+
+SYSTEM_PYTHON = "/usr/bin/python3"
+"""An interpreter that ``nobody`` may run (the partition needs only the standard library)."""
+
+
+@needs_two
+@pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("setpriv") or not os.access(SYSTEM_PYTHON, os.X_OK),
+                    reason="needs root to become nobody (setpriv), and /usr/bin/python3")
+def test_without_root_it_places_its_own_processes_and_says_what_it_could_not(workqueue_kept):
+    result = subprocess.run(["setpriv", "--reuid=nobody", "--regid=nogroup", "--clear-groups", SYSTEM_PYTHON, "-c",
+                             AS_NOBODY.format(root=str(ROOT))], capture_output=True, text=True, timeout=60, cwd="/")
+    assert result.returncode == 0, result.stderr
+    line, cpus = result.stdout.splitlines()
+    assert "this process on CPU" in line
+    assert "could not: the unbound workqueue" in line and "needs root" in line, line
+    assert "placing the init: affinity of process 1" in line, line  # a process not its own: refused, said, not raised
+    assert eval(cpus) == sorted(choose("auto", USABLE).rest)
+    assert WORKQUEUE_CPUMASK.read_text().strip() == workqueue_kept

@@ -15,7 +15,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 import zenoh
@@ -23,6 +23,9 @@ import zenoh
 from protocol import wire
 from protocol.keys import RunKeys
 from protocol.recordlog import RecordLog
+
+if TYPE_CHECKING:
+    from actor.partition import Partition
 
 
 def veth_namespace(namespace: str, host_if: str, guest_if: str, host_ip: str, guest_ip: str, prefix: int = 24) -> None:
@@ -71,16 +74,21 @@ def received(subscriber, count: int = 1, timeout_s: float = 5.0) -> list:
 class Processes:
     """Started roles, each with its log; ``stop_all`` ends them (SIGTERM, then SIGKILL)."""
 
-    def __init__(self, logs: Path):
+    def __init__(self, logs: Path, partition: "Partition | None" = None):
         self.logs = logs
+        self.partition = partition
+        """Where given, ``start(..., side=...)`` puts a process on the control core or the rest
+        (``actor.partition``), as ``dcmotor up`` does."""
         self.running: dict[str, subprocess.Popen] = {}
 
-    def start(self, name: str, *args: str, prefix: tuple[str, ...] = ()) -> subprocess.Popen:
+    def start(self, name: str, *args: str, prefix: tuple[str, ...] = (), side: str | None = None) -> subprocess.Popen:
         self.logs.mkdir(parents=True, exist_ok=True)
         handle = open(self.logs / f"{name}.log", "a")
         command = [*prefix, sys.executable, "-m", "deploy.cli", *args]
         process = subprocess.Popen(command, stdout=handle, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                    cwd=Path(__file__).resolve().parents[1], start_new_session=True)
+        if self.partition is not None and side is not None:
+            self.partition.place(process.pid, side, name.rstrip("0123456789-"))
         self.running[name] = process
         return process
 

@@ -1,5 +1,6 @@
 """The byte level of the cart's serial link: open a port, read whole bursts, write one byte.
 
+The port is a device path or a pyserial URL (``unix:///path``: the virtual cart's socket).
 pyserial's POSIX read() ignores ``inter_byte_timeout``, so bursts are framed here with select():
 the firmware writes each 4-byte status at once, and a silence of ``frame_gap_s`` ends a burst
 that is shorter. Every OS or pyserial failure becomes ``CartDisconnectedError``.
@@ -15,6 +16,9 @@ import serial
 from actor.driver.errors import CartDisconnectedError
 from protocol.firmware import STATUS_SIZE
 
+if "actor.driver" not in serial.protocol_handler_packages:
+    serial.protocol_handler_packages.append("actor.driver")  # unix:///path (actor.driver.protocol_unix)
+
 
 class SerialLink:
     """An open serial port to the cart, read in bursts."""
@@ -24,7 +28,8 @@ class SerialLink:
         self.frame_gap_s = frame_gap_s
         try:
             # timeout=0: reads return what is there; all waiting is done with select() below.
-            self._serial = serial.Serial(port, baudrate, timeout=0, write_timeout=0.1, exclusive=True)
+            # a device path, or a URL: unix:///path (the virtual cart's --socket), socket://host:port
+            self._serial = serial.serial_for_url(port, baudrate, timeout=0, write_timeout=0.1, exclusive=True)
             self._serial.reset_input_buffer()  # statuses sent before we listened are stale
         except (serial.SerialException, OSError, ValueError) as error:
             raise CartDisconnectedError(f"{port}: cannot open: {error}") from error

@@ -22,6 +22,9 @@ def build_parser() -> Parser:
     parser.add_argument("--realtime", type=whole(0, 99), nargs="?", const=60, default=0, metavar="PRIORITY",
                         help="run the device loop at SCHED_FIFO priority (default 60 when given): a microcontroller "
                              "is never descheduled, so the PC's load must not make the virtual one late")
+    parser.add_argument("--socket", metavar="PATH",
+                        help="serve on a UNIX socket at PATH instead of a pty (prints unix://PATH: the actor's --port); "
+                             "no kernel worker between device and PC, as with a microcontroller's UART")
     faults = parser.add_argument_group("injected faults")
     faults.add_argument("--drop-rate", type=number(0.0, 1.0), default=0.0, help="probability that a status byte is not sent")
     faults.add_argument("--corrupt-rate", type=number(0.0, 1.0), default=0.0, help="probability that a status byte gets a bit flipped")
@@ -49,11 +52,17 @@ def main(argv: list[str] | None = None) -> int:
                          stall_at_s=args.stall_at, unplug_at_s=args.unplug_at)
         cart = VirtualCart(params_path=args.params, effects_off=args.effects_off, seed=args.seed,
                            start_position=args.start_position, faults=plan, record_path=args.record,
-                           duration_s=args.duration, keep_records=False, realtime_priority=args.realtime)
+                           duration_s=args.duration, keep_records=False, realtime_priority=args.realtime,
+                           socket_path=args.socket)
     except (ParamsError, ValueError) as error:
         print(f"{parser.prog}: {error}", file=sys.stderr)
         return 2
-    print(cart.open(), flush=True)
+    try:
+        port = cart.open()
+    except ValueError as error:  # a --socket path that cannot be served
+        print(f"{parser.prog}: {error}", file=sys.stderr)
+        return 2
+    print(port, flush=True)
     sys.setswitchinterval(0.0005)  # the device loop gets the GIL back within 0.5 ms of the recorder's writes
 
     stop = stop_event()

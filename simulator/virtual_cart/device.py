@@ -25,6 +25,7 @@ from protocol.firmware import PERIOD_MS, TIMEOUT_MS
 from protocol.firmware_logic import REPLY_MS_MAX, FirmwareLogic
 from simulator.virtual_cart.faults import FaultInjector, FaultPlan
 from simulator.virtual_cart.record import Recorder
+from simulator.virtual_cart.socket_port import SocketPort
 
 MS = 1_000_000
 """Nanoseconds per millisecond."""
@@ -62,6 +63,7 @@ class VirtualCart:
         keep_records: bool = True,
         spin_s: float = DEFAULT_SPIN_S,
         realtime_priority: int = 0,
+        socket_path: str | os.PathLike | None = None,
     ) -> None:
         if duration_s is not None and duration_s <= 0:
             raise ValueError(f"--duration must be > 0 seconds, got {duration_s}")
@@ -87,6 +89,10 @@ class VirtualCart:
         self.realtime_priority = realtime_priority
         """SCHED_FIFO priority of the device loop's thread (0: normal): a microcontroller is never
         descheduled, so a loaded PC must not make the virtual one late."""
+        self.socket_path = socket_path
+        """Serve on a UNIX socket here instead of a pty (``socket_port``: no kernel worker between
+        the device and the PC, as with a microcontroller's UART); the port is then ``unix://PATH``."""
+        self._socket: SocketPort | None = None
         self.logic = FirmwareLogic()
         self._injector = FaultInjector(faults, seed)
         self._recorder = Recorder(record_path, keep=keep_records)
@@ -111,8 +117,12 @@ class VirtualCart:
         return list(self._recorder.records)
 
     def open(self) -> str:
-        """Create the pseudo-terminal (raw mode) and return its slave path."""
-        if self._master is None:
+        """Create the pseudo-terminal (raw mode) and return its slave path (or the socket, and
+        its ``unix://`` URL)."""
+        if self._master is None and self.socket_path is not None:
+            self._socket = SocketPort(self.socket_path)
+            self._master, self.port = self._socket.fd, self._socket.url
+        elif self._master is None:
             self._master, self._slave = os.openpty()
             # Raw: no echo, no line editing, no CR/LF mapping; every byte passes unchanged. The
             # slave fd stays open here so the master never sees EIO while no client is attached.
@@ -164,6 +174,9 @@ class VirtualCart:
         self.stop()
 
     def _close_port(self) -> None:
+        if self._socket is not None:  # it owns the descriptor the loop used
+            self._master, self._socket, port = None, None, self._socket
+            port.close()
         for name in ("_master", "_slave"):
             fd = getattr(self, name)
             setattr(self, name, None)
@@ -322,6 +335,8 @@ class VirtualCart:
                 written = os.write(self._master, data)
             except BlockingIOError:
                 written = 0  # nobody reads the port and its buffer is full: the bytes are lost
+            except (BrokenPipeError, ConnectionResetError):
+                written = len(data)  # a socket with no client: the bytes go nowhere, as a UART's do
             if written < len(data):
                 self._recorder.add("fault", kind="overflow", loop=loop, lost=len(data) - written)
         return sent_ns
@@ -347,12 +362,13 @@ class VirtualCart:
                 except BlockingIOError:
                     continue
                 except OSError as error:
-                    if error.errno == errno.EIO:  # no client has the port open: nothing to read
+                    if error.errno in (errno.EIO, errno.ECONNRESET):  # no client has the port open: nothing to read
                         time.sleep(0.001)
                         continue
                     raise
                 if data:
                     return data[0], now
+                time.sleep(0.001)  # a socket's client has gone (end of file) until the next connects
             if limit is not None and now >= limit:
                 if deadline_ns is not None and deadline_ns <= limit:
                     return None

@@ -17,7 +17,6 @@ an episode are correlated; episodes are the independent units):
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np

@@ -50,9 +50,10 @@ class SlotPolicy:
     t_wall: float
 
 
-def pack(snapshot: wire.Snapshot) -> bytes:
-    """The compact form of a snapshot that has passed every check (``wire.decode``, signature, version)."""
-    d = snapshot.directions
+def pack(snapshot: wire.Snapshot, source: str = "real") -> bytes:
+    """The compact form of a snapshot that has passed every check (``wire.decode``, signature, version),
+    with the directions an actor of ``source`` follows (``Snapshot.directions_for``)."""
+    d = snapshot.directions_for(source)
     parts = [_HEADER.pack(MAGIC, int(snapshot.version), float(snapshot.t_wall), float(d.epsilon), float(d.start_width),
                           wire.START_RULES.index(d.start_rule), len(snapshot.features), len(snapshot.layers), 0),
              np.array([FEATURES.index(name) for name in snapshot.features], "<u4").tobytes(),

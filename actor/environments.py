@@ -64,6 +64,22 @@ class SimEnvironment:
         self.env = GolfCartVecEnv(dynamics, n, task, seed=seed)
         self.n, self.task, self.simulator = n, task, simulator
         self._last_step = np.full(n, time.monotonic())
+        self._next_params = None  # a newer model of the cart, set by the courier's thread
+        self.model_version = 0
+
+    def use_model(self, model) -> str | None:
+        """Run a ``protocol.wire.Model`` from the next step on (the courier's thread calls this; the
+        swap happens in the loop's); None, or why it cannot be run (the model in use stays)."""
+        from simulator.plant import ParamsError, PlantDynamics, params_from_document
+
+        if not isinstance(self.env.dynamics, PlantDynamics):
+            return f"a model message for a {self.simulator} simulator, which runs no plant"
+        try:
+            params = params_from_document(model.params, f"model version {model.version}")
+        except ParamsError as error:
+            return str(error)
+        self._next_params = (params, model.version)
+        return None
 
     def states(self) -> np.ndarray:
         return np.column_stack([self.env.state, self.env.pending])
@@ -77,6 +93,13 @@ class SimEnvironment:
         return ~self.env.done
 
     def step(self, actions: np.ndarray) -> StepOutcome:
+        if self._next_params is not None:
+            (params, version), self._next_params = self._next_params, None
+            try:
+                self.env.dynamics.set_params(params)
+                self.model_version = version
+            except ValueError as error:  # another latency: the wheels' command buffers would not fit
+                log.warning("model version %d not run: %s", version, error)
         live = ~self.env.done
         _, cost, terminated, truncated, _ = self.env.step(actions)
         now = time.monotonic()

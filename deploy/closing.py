@@ -56,6 +56,14 @@ def closing_lines(args, run: str, out: Path, watch: Watch, sim: str, why: str, c
     else:
         lines.append("No snapshot came from the learner, so there is no policy to test (see logs/learner.log).")
     lines.append(f"Simulator: {why}.")
+    if summary.get("model_version"):
+        lines.append(f"The sims ran the learner's model of the cart up to version {summary['model_version']} (fitted on "
+                     f"the cart's latest {summary['model_rows']} transitions); predicting those 10 steps ahead it was "
+                     f"off by {summary['model_rollout_10']:.4f} rev (RMSE; the shipped plant "
+                     f"{summary['model_prior_rollout_10']:.4f}), 50 steps ahead {summary['model_rollout_50']:.4f} rev.")
+    elif sim == "model":
+        lines.append("The learner made no model of the cart in this run, so the sims ran the shipped plant"
+                     f"{': ' + summary['model_waiting'] if summary.get('model_waiting') else ''}.")
     recording = _merge(out)
     lines.append("Next:")
     if summary["greedy_success"] is not None:
@@ -79,7 +87,10 @@ def run_summary(args, out: Path, watch: Watch, sim: str, why: str) -> dict:
                "sims_model_note": why, "iterations": int(watch.learner.get("iteration", 0)),
                "stored_rows": int(watch.learner.get("stored_rows", 0)), "greedy_success": None,
                "greedy_steps_to_goal": None, "greedy_failures": None, "device": args.port,
-               "device_greedy_success": None, "device_greedy_starts": None, "device_steps_to_goal": None}
+               "device_greedy_success": None, "device_greedy_starts": None, "device_steps_to_goal": None,
+               **{k: watch.learner[k] for k in ("model_version", "model_rows", "model_rollout_10", "model_rollout_50",
+                                                "model_prior_rollout_10", "model_prior_rollout_50") if k in watch.learner},
+               "model_waiting": watch.learner_text or None}
     if watch.snapshot is None:
         return summary
     evaluation = _evaluate(watch.snapshot, out)

@@ -63,6 +63,8 @@ class Watch:
     learner: dict[str, float] = field(default_factory=dict)
     actors: dict[str, dict[str, float]] = field(default_factory=dict)
     snapshot: wire.Snapshot | None = None
+    learner_text: str = ""
+    """The learner's heartbeat text (why it has no model of the cart yet, where it has none)."""
 
 
 def supervise(args, run: str, endpoint: str, children: list[Child], partition: Partition) -> tuple[Watch, str]:
@@ -150,7 +152,7 @@ def _drain(statuses, snapshots, watch: Watch) -> None:
         except wire.WireError:
             continue
         if status.role == "learner":
-            watch.learner = status.values
+            watch.learner, watch.learner_text = status.values, status.text
         elif status.role == "actor":
             watch.actors[status.id] = status.values
     sample = snapshots.try_recv()

@@ -32,9 +32,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--episodes", type=int, default=None, help="stop after the cart has run this many episodes")
     parser.add_argument("--port", help="a real cart's serial device (default: start a virtual cart)")
     parser.add_argument("--sims", type=int, default=2, help="sim actor processes (default 2; 0 for none)")
-    parser.add_argument("--sim", choices=("auto", "knn", "physics"), default="auto",
-                        help="sim actors' simulator: auto = the 1-NN model of the recordings where they are present, "
-                             "else the physics plant")
+    parser.add_argument("--sim", choices=("model", "auto", "knn", "physics"), default="model",
+                        help="sim actors' simulator: model (default) = the learner's model of the cart, the shipped "
+                             "plant recalibrated on the cart's own rows as they arrive; knn = the paper's 1-NN model of "
+                             "the recordings; physics = the shipped plant; auto = knn where the recordings are, else "
+                             "physics")
     parser.add_argument("--wheels", type=int, default=4, help="wheels per sim actor (default 4)")
     parser.add_argument("--out", default="runs", help="folder for the run (default runs/)")
     parser.add_argument("--rerun-connect", metavar="URL", help="also stream to a live Rerun viewer")
@@ -113,6 +115,9 @@ def main(argv: list[str]) -> int:
 
 def choose_simulator(choice: str) -> tuple[str | None, str]:
     """The sim actors' simulator (decided by ``simulator.choice``) and the sentence that says why."""
+    if choice == simulator_choice.MODEL:
+        return choice, ("sim actors run the learner's model of the cart: the shipped physics plant, recalibrated on "
+                        "the cart's own rows as they arrive (motor gain and time constant)")
     try:
         decided = simulator_choice.choose_simulator(argparse.Namespace(sim=choice, data=None, params=None))
     except InputError:

@@ -7,6 +7,7 @@
 | ``dcmotor/<run>/actor/<id>/status``      | actor ``<id>``   | ``Status``                  |
 | ``dcmotor/<run>/learner/snapshot``       | the learner      | ``Snapshot`` (also a queryable: a get returns the newest) |
 | ``dcmotor/<run>/learner/ack/<id>``       | the learner      | ``Ack`` for actor ``<id>``  |
+| ``dcmotor/<run>/learner/model``          | the learner      | ``Model``: its model of the cart, for sim actors (also a queryable) |
 | ``dcmotor/<run>/learner/status``         | the learner      | ``Status``                  |
 | ``dcmotor/<run>/learner/status/<id>``    | the learner      | ``Status``: its figures about actor ``<id>`` |
 | ``dcmotor/<run>/alive/actor/<id>``       | liveliness token of actor ``<id>`` |    |
@@ -78,6 +79,11 @@ class RunKeys:
 
     def ack(self, actor: str = "*") -> str:
         return f"{self.base}/learner/ack/{_actor_part(actor)}"
+
+    @property
+    def model(self) -> str:
+        """The learner's model of the cart, for the sim actors (latest wins; queryable)."""
+        return f"{self.base}/learner/model"
 
     @property
     def learner_status(self) -> str:

@@ -53,6 +53,7 @@ from protocol.wire_schema import (  # noqa: F401
     OnWireDirections,
     OnWireEpisode,
     OnWireLayer,
+    OnWireModel,
     OnWireSnapshot,
     OnWireSnapshotBody,
     OnWireStatus,
@@ -137,9 +138,12 @@ class Snapshot:
     input_scale: tuple[float, ...]
     value_transform: str
     directions: Directions
+    """What the cart (a real actor) does next."""
     t_wall: float = field(default_factory=time.time)
     signature: bytes = b""
     """Ed25519 over the body's bytes (``protocol.signing``); empty: unsigned."""
+    sim_directions: Directions | None = None
+    """What simulator actors do next (None: ``directions``)."""
     body: bytes = field(default=b"", init=False, repr=False, compare=False)
     """The body's msgpack exactly as received (``decode``) or signed (``SnapshotSigner``); a changed
     copy (``dataclasses.replace``) has none and is encoded afresh, so it never carries old bytes."""
@@ -148,6 +152,26 @@ class Snapshot:
         """The greedy policy of this network (one lane)."""
         stacked = [(w[None], b[None, None]) for w, b in self.layers]
         return GreedyPolicy(stacked, np.asarray(self.input_scale, np.float32), self.features)
+
+    def directions_for(self, source: str) -> Directions:
+        """The directions an actor of ``source`` ('real' or 'sim') follows."""
+        return self.sim_directions if source == "sim" and self.sim_directions is not None else self.directions
+
+
+@dataclass(frozen=True)
+class Model:
+    """The learner's model of the cart: a physics-plant parameter document (``simulator.plant``'s
+    file format: ``format``, ``motor``, ``effects``) that sim actors run, with a version that only
+    grows and figures of how well it predicts the cart's latest rows."""
+
+    learner: str
+    version: int
+    params: dict
+    """``{"format": ..., "motor": {name: value}, "effects": {effect: {name: value, "enabled": bool}}}``."""
+    figures: dict[str, float] = field(default_factory=dict)
+    rows: int = 0
+    """The cart's transitions it was fitted on."""
+    t_wall: float = field(default_factory=time.time)
 
 
 @dataclass(frozen=True)
@@ -172,7 +196,7 @@ class Status:
     t_wall: float = field(default_factory=time.time)
 
 
-Message = Union[Transitions, Episode, Snapshot, Ack, Status]
+Message = Union[Transitions, Episode, Snapshot, Ack, Status, Model]
 
 
 # --- encoding -------------------------------------------------------------------------------------
@@ -206,13 +230,22 @@ def _to_wire(message: Message) -> OnWire:
     if isinstance(message, Ack):
         return OnWireAck(schema=SCHEMA, learner=message.learner, actor=message.actor, upto=int(message.upto),
                     ranges=[(int(lo), int(hi)) for lo, hi in message.ranges], t_wall=float(message.t_wall))
+    if isinstance(message, Model):
+        params = message.params
+        return OnWireModel(schema=SCHEMA, learner=message.learner, version=int(message.version),
+                           format=str(params.get("format", "")), motor={str(k): float(v) for k, v in params["motor"].items()},
+                           effects={str(e): {str(k): v if isinstance(v, bool) else float(v) for k, v in values.items()}
+                                    for e, values in params["effects"].items()},
+                           figures={str(k): float(v) for k, v in message.figures.items()}, rows=int(message.rows),
+                           t_wall=float(message.t_wall))
     if isinstance(message, Status):
         return OnWireStatus(schema=SCHEMA, role=message.role, id=message.id, t_wall=float(message.t_wall),
                        values={str(k): float(v) for k, v in message.values.items()}, text=message.text)
     raise TypeError(f"not a wire message: {type(message).__name__}")
 
 
-_KIND_OF = {Transitions: "transitions", Episode: "episode", Snapshot: "snapshot", Ack: "ack", Status: "status"}
+_KIND_OF = {Transitions: "transitions", Episode: "episode", Snapshot: "snapshot", Ack: "ack", Status: "status",
+            Model: "model"}
 
 
 def snapshot_body(snapshot: Snapshot) -> bytes:
@@ -220,12 +253,13 @@ def snapshot_body(snapshot: Snapshot) -> bytes:
     layers = [OnWireLayer(fan_in=int(np.shape(w)[0]), fan_out=int(np.shape(w)[1]),
                           weight=np.ascontiguousarray(w, "<f4").tobytes(), bias=np.ascontiguousarray(b, "<f4").tobytes())
               for w, b in snapshot.layers]
-    d = snapshot.directions
+    d, s = snapshot.directions, snapshot.sim_directions
     return ENCODER.encode(OnWireSnapshotBody(
         learner=snapshot.learner, version=int(snapshot.version), iteration=int(snapshot.iteration),
         dataset_rows=int(snapshot.dataset_rows), features=list(snapshot.features),
         input_scale=[float(v) for v in snapshot.input_scale], value_transform=snapshot.value_transform, layers=layers,
-        directions=OnWireDirections(float(d.epsilon), d.start_rule, float(d.start_width)), t_wall=float(snapshot.t_wall)))
+        directions=OnWireDirections(float(d.epsilon), d.start_rule, float(d.start_width)), t_wall=float(snapshot.t_wall),
+        sim_directions=None if s is None else OnWireDirections(float(s.epsilon), s.start_rule, float(s.start_width))))
 
 
 def with_body(snapshot: Snapshot, body: bytes) -> Snapshot:
@@ -270,12 +304,16 @@ def _from_wire(wire: OnWire | OnWireSnapshotBody, arrays: dict | None, signature
     if isinstance(wire, OnWireEpisode):
         return Episode(**{k: getattr(wire, k) for k in OnWireEpisode.__struct_fields__ if k != "schema"})
     if isinstance(wire, OnWireSnapshotBody):
-        d = wire.directions
+        d, s = wire.directions, wire.sim_directions
         return Snapshot(wire.learner, wire.version, wire.iteration, wire.dataset_rows, arrays["layers"],
                         tuple(wire.features), tuple(wire.input_scale), wire.value_transform,
-                        Directions(d.epsilon, d.start_rule, d.start_width), wire.t_wall, signature)
+                        Directions(d.epsilon, d.start_rule, d.start_width), wire.t_wall, signature,
+                        None if s is None else Directions(s.epsilon, s.start_rule, s.start_width))
     if isinstance(wire, OnWireAck):
         return Ack(wire.learner, wire.actor, wire.upto, tuple(tuple(r) for r in wire.ranges), wire.t_wall)
+    if isinstance(wire, OnWireModel):
+        params = {"format": wire.format, "motor": dict(wire.motor), "effects": {k: dict(v) for k, v in wire.effects.items()}}
+        return Model(wire.learner, wire.version, params, dict(wire.figures), wire.rows, wire.t_wall)
     assert isinstance(wire, OnWireStatus)
     return Status(wire.role, wire.id, dict(wire.values), wire.text, wire.t_wall)
 

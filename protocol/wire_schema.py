@@ -133,6 +133,8 @@ class OnWireSnapshotBody(msgspec.Struct, forbid_unknown_fields=True):
     layers: Annotated[list[OnWireLayer], msgspec.Meta(min_length=1, max_length=MAX_LAYERS)]
     directions: OnWireDirections
     t_wall: float
+    sim_directions: OnWireDirections | None = None
+    """What simulator actors do (None: the same as ``directions``, which the cart follows)."""
 
 
 class OnWireSnapshot(OnWire, tag="snapshot"):
@@ -158,6 +160,23 @@ class OnWireStatus(OnWire, tag="status"):
     text: Annotated[str, msgspec.Meta(max_length=512)] = ""
 
 
+Key = Annotated[str, msgspec.Meta(min_length=1, max_length=64)]
+
+
+class OnWireModel(OnWire, tag="model"):
+    """The learner's model of the cart: a physics-plant parameter document the sim actors run."""
+
+    learner: Name
+    version: Annotated[int, msgspec.Meta(ge=1)]
+    format: Annotated[str, msgspec.Meta(max_length=32)]
+    motor: Annotated[dict[Key, float], msgspec.Meta(max_length=32)]
+    effects: Annotated[dict[Key, Annotated[dict[Key, Union[bool, float]], msgspec.Meta(max_length=32)]],
+                       msgspec.Meta(max_length=64)]
+    figures: Annotated[dict[Key, float], msgspec.Meta(max_length=64)]
+    rows: NonNegative
+    t_wall: float
+
+
 class OnWireHeader(msgspec.Struct):
     """Read first, so that an unknown version is named as such rather than as a type error."""
 
@@ -165,11 +184,12 @@ class OnWireHeader(msgspec.Struct):
     kind: object = None
 
 
-DECODER = msgspec.msgpack.Decoder(Union[OnWireTransitions, OnWireEpisode, OnWireSnapshot, OnWireAck, OnWireStatus])
+DECODER = msgspec.msgpack.Decoder(Union[OnWireTransitions, OnWireEpisode, OnWireSnapshot, OnWireAck, OnWireStatus,
+                                          OnWireModel])
 HEADER_DECODER = msgspec.msgpack.Decoder(OnWireHeader)
 BODY_DECODER = msgspec.msgpack.Decoder(OnWireSnapshotBody)
 ENCODER = msgspec.msgpack.Encoder()
-KINDS = ("transitions", "episode", "snapshot", "ack", "status")
+KINDS = ("transitions", "episode", "snapshot", "ack", "status", "model")
 
 
 # name: (dtype, columns); each array has ``count`` rows
@@ -231,6 +251,9 @@ def check_values(wire: OnWire) -> dict[str, object] | None:
             raise InvalidFieldError("ack.ranges: each range must be [lo, hi) with upto <= lo < hi")
     elif isinstance(wire, OnWireStatus):
         _finite("status", wire.t_wall, *wire.values.values())
+    elif isinstance(wire, OnWireModel):
+        _finite("model", wire.t_wall, *wire.motor.values(), *wire.figures.values(),
+                *(float(v) for values in wire.effects.values() for v in values.values()))
     return None
 
 
@@ -261,10 +284,12 @@ def _check_snapshot(wire: OnWireSnapshotBody) -> Weights:
         raise InvalidFieldError("snapshot.input_scale: factors must be non-zero and at most 1e6")
     if wire.value_transform not in VALUE_TRANSFORMS:
         raise InvalidFieldError(f"snapshot.value_transform: {wire.value_transform!r} not one of {', '.join(VALUE_TRANSFORMS)}")
-    d = wire.directions
-    _finite("snapshot.directions", d.epsilon, d.start_width)
-    if not 0.0 <= d.epsilon <= 1.0 or not 0.0 <= d.start_width <= 1.0:
-        raise InvalidFieldError("snapshot.directions: epsilon and start_width must lie in [0, 1]")
+    for name, d in (("directions", wire.directions), ("sim_directions", wire.sim_directions)):
+        if d is None:
+            continue
+        _finite(f"snapshot.{name}", d.epsilon, d.start_width)
+        if not 0.0 <= d.epsilon <= 1.0 or not 0.0 <= d.start_width <= 1.0:
+            raise InvalidFieldError(f"snapshot.{name}: epsilon and start_width must lie in [0, 1]")
     _finite("snapshot.t_wall", wire.t_wall)
     layers = []
     for index, layer in enumerate(wire.layers):

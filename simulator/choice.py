@@ -29,6 +29,8 @@ from protocol.golfcart import DEFAULT_DATA_DIR, DataError, session_files
 from simulator.dynamics import Dynamics
 
 SIM_CHOICES = ("auto", "knn", "physics")
+MODEL = "model"
+"""A sim actor's simulator that follows the learner's model of the cart (``protocol.wire.Model``)."""
 
 
 def add_simulator_options(parser: argparse.ArgumentParser, recorded: bool = False, default: str | None = None) -> None:
@@ -36,9 +38,10 @@ def add_simulator_options(parser: argparse.ArgumentParser, recorded: bool = Fals
     ``default``: a command that runs one kind unless told otherwise (``dcmotor sim-actor``: physics)
     offers knn and physics only, that one by default."""
     if default is not None:
-        parser.add_argument("--sim", choices=SIM_CHOICES[1:], default=default,
-                            help=f"simulator: knn (the paper's 1-NN over recorded data) or physics (the identified "
-                                 f"plant) (default {default})")
+        parser.add_argument("--sim", choices=(*SIM_CHOICES[1:], MODEL), default=default,
+                            help=f"simulator: knn (the paper's 1-NN over recorded data), physics (the identified "
+                                 f"plant) or model (the learner's model of the cart: the plant of --params, or the "
+                                 f"shipped one, until the learner publishes its own) (default {default})")
     else:
         shown = ("the one the policy was trained on (recorded in the file), else auto" if recorded else "auto")
         parser.add_argument("--sim", choices=SIM_CHOICES, default=None,
@@ -76,6 +79,12 @@ def choose_simulator(args: argparse.Namespace, recorded: dict | None = None, sou
     ``recorded``: a policy file's simulator record, used when no option names one (``source``
     names the file); ``*_used_otherwise``: the command reads that option for something else too."""
     sim, data, params = args.sim, args.data, args.params
+    if sim == MODEL:
+        if data:
+            raise InputError("--data is the 1-NN simulator's recordings; --sim model runs a plant (drop it)")
+        return SimulatorChoice(MODEL, (), _params_file(params, "--params"),
+                               "the learner's model of the cart, starting from the shipped plant" if params is None
+                               else f"the learner's model of the cart, starting from {params}")
     if sim is None and recorded is not None and not data and not params:
         return _from_record(recorded, source)
     sim = sim or "auto"
@@ -153,5 +162,6 @@ def build_simulator(choice: SimulatorChoice, what: str = "", wheels: int = 1,
         except ParamsError as error:
             raise InputError(f"{what or '--params'}: {error}") from None
         dynamics = PlantDynamics(params, n=wheels, seed=seed)
-        description = f"physics plant ({choice.params or 'shipped parameters'})"
+        description = f"physics plant ({choice.params or 'shipped parameters'})" if choice.kind != MODEL else \
+            "the learner's model of the cart"
     return dynamics, f"{description}; {choice.why}" if choice.why else description

@@ -188,6 +188,13 @@ def _count(payload: bytes) -> int:
     return int(_COUNT.decode(payload).count)
 
 
+def cart_recording(batches: dict[str, list[wire.Transitions]], target: float = 0.0, name: str = "run"
+                   ) -> tuple[Recording | None, int, int]:
+    """(the Recording, cart rows given, rows dropped) of each cart actor's batches, laid out as
+    ``read_run`` does (for a reader that follows a dataset as it grows, e.g. a learner's modeller)."""
+    return _recording(batches, target, Path(name) / "dataset.log")
+
+
 def _recording(batches: dict[str, list[wire.Transitions]], target: float, file: Path
                ) -> tuple[Recording | None, int, int]:
     """(the Recording, cart rows stored, cart rows dropped) from each cart actor's batches."""

@@ -30,6 +30,7 @@ from actor.ring import LOOP_PID, STOPPED, SharedBlock
 from protocol import telemetry, transport
 from protocol.commandline import default_state_dir, fail, number, settings_from, settings_options, stop_event, whole
 from protocol.task import TaskSettings
+from simulator.choice import MODEL
 
 if TYPE_CHECKING:
     from actor.environments import CartEnvironment, SimEnvironment
@@ -108,7 +109,8 @@ def run_actor(args: argparse.Namespace, actor: str, simulator: str, env: SimEnvi
         shm = Path("/dev/shm") if Path("/dev/shm").is_dir() else Path(tempfile.gettempdir())
         block = SharedBlock(RING_ROWS, shm / f"dcmotor-{args.run}-{actor}-{os.getpid()}.ring")
     block.header[LOOP_PID] = os.getpid()
-    courier = CourierThread(block, launch, stop) if courier_in_thread else CourierProcess(block, launch, partition)
+    model_sink = env.use_model if simulator == MODEL else None  # a sim actor that runs the learner's model
+    courier = CourierThread(block, launch, stop, model_sink) if courier_in_thread else CourierProcess(block, launch, partition)
     loop = ActorLoop(env, block, TaskSettings(), settings, seed=seed)
     if not courier_in_thread:
         from actor.driver import CartError
@@ -150,14 +152,14 @@ class CourierThread:
     """A sim actor's courier, a thread of the actor's process; if it fails, the actor stops
     (with status 1, so that whoever started it can start it again: the journal keeps its data)."""
 
-    def __init__(self, block: SharedBlock, launch: CourierLaunch, stop: threading.Event):
+    def __init__(self, block: SharedBlock, launch: CourierLaunch, stop: threading.Event, model_sink=None):
         from actor.courier import run_courier
 
         self.failed = False
 
         def run() -> None:
             try:
-                run_courier(block, launch, stop.is_set)
+                run_courier(block, launch, stop.is_set, model_sink)
             except Exception:  # noqa: BLE001 - anything that ends the courier ends the actor, loudly
                 log.exception("the courier failed; stopping this actor")
                 self.failed = True

@@ -29,6 +29,7 @@ import zenoh
 
 from actor.courier.episodes import EpisodeBook
 from actor.courier.launch import CourierLaunch
+from actor.courier.models import ModelIntake, ModelSink
 from actor.courier.outbox import Outbox
 from actor.courier.publisher import Publisher, PutFailures, undeclare
 from actor.courier.settings import CourierIdentity, CourierSettings
@@ -45,7 +46,8 @@ class Courier:
     """One actor's network side."""
 
     def __init__(self, identity: CourierIdentity, settings: CourierSettings, block: SharedBlock, session: zenoh.Session,
-                 telemetry: Telemetry | None = None, task: TaskSettings = TaskSettings()):
+                 telemetry: Telemetry | None = None, task: TaskSettings = TaskSettings(),
+                 model_sink: ModelSink | None = None):
         self.identity, self.settings, self.block = identity, settings, block
         actor, keys = identity.actor, RunKeys(identity.run)
         self.reader = RingReader(block)
@@ -58,9 +60,11 @@ class Courier:
         self.episodes = EpisodeBook(actor, self.outbox.episode_base,
                                     Publisher(session, keys.episodes(actor), actor, self.failures), task)
         self.snapshots = SnapshotIntake(identity, session, PolicySlot(block), self.rejections)
+        self.models = None if model_sink is None else ModelIntake(identity.run, session, model_sink, self.rejections)
+        parts = [self.outbox.figures, self.episodes.figures, self.snapshots.figures, self._counts]
         self.heartbeat = Heartbeat(actor, identity.simulator, block,
                                    Publisher(session, keys.actor_status(actor), actor, self.failures),
-                                   [self.outbox.figures, self.episodes.figures, self.snapshots.figures, self._counts])
+                                   parts + ([self.models.figures] if self.models is not None else []))
         self.telemetry = TelemetryLog(actor, telemetry or Telemetry(identity.run))
         self._token = session.liveliness().declare_token(keys.alive_actor(actor))
         self._sync = SyncThread([self.outbox.journal.sync, self.snapshots.persist])
@@ -76,6 +80,8 @@ class Courier:
         self.heartbeat.note_switch()
         self._take_rows()
         self.snapshots.take()
+        if self.models is not None:
+            self.models.take()
         self.outbox.take_acks()
         now = time.monotonic()
         self.outbox.maybe_resend(now)
@@ -146,6 +152,8 @@ class Courier:
         undeclare(self._token)
         self.outbox.close()
         self.snapshots.close()
+        if self.models is not None:
+            self.models.close()
         self.heartbeat.publisher.undeclare()
         self.episodes.publisher.undeclare()
 
@@ -192,9 +200,11 @@ def alive(pid: int) -> bool:
     return True
 
 
-def run_courier(block: SharedBlock, launch: CourierLaunch, should_stop: Callable[[], bool]) -> None:
-    """Open the session and telemetry ``launch`` names, then run a Courier until told to stop."""
+def run_courier(block: SharedBlock, launch: CourierLaunch, should_stop: Callable[[], bool],
+                model_sink: ModelSink | None = None) -> None:
+    """Open the session and telemetry ``launch`` names, then run a Courier until told to stop
+    (``model_sink``: a sim actor that runs the learner's model of the cart)."""
     identity = launch.identity
     telemetry = Telemetry(identity.run, launch.rerun_save, launch.rerun_connect)
     with transport.open_session(transport.config_from_options(launch.network), f"session of {identity.actor}") as session:
-        Courier(identity, launch.settings, block, session, telemetry).run(should_stop)
+        Courier(identity, launch.settings, block, session, telemetry, model_sink=model_sink).run(should_stop)

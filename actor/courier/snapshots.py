@@ -23,7 +23,7 @@ from actor.courier.publisher import undeclare
 from actor.courier.settings import CourierIdentity
 from actor.ring import PolicySlot
 from protocol import wire
-from protocol.keys import RunKeys
+from protocol.keys import RunKeys, actor_source
 from protocol.recordlog import atomic_write
 from protocol.signing import SnapshotVerifier
 
@@ -36,6 +36,7 @@ class SnapshotIntake:
     def __init__(self, identity: CourierIdentity, session: zenoh.Session, slot: PolicySlot,
                  rejections: wire.Rejections):
         self.slot, self.rejections = slot, rejections
+        self.source = actor_source(identity.actor)
         self.verifier = SnapshotVerifier(identity.verify_key, identity.run) if identity.verify_key else None
         self.forwarded = self.forged = self.stale = 0
         self._version_file = identity.state_dir / "snapshot_version.json"
@@ -75,7 +76,7 @@ class SnapshotIntake:
             self.stale += 1
             return False  # an old or replayed one: the loop keeps the newer policy it has
         self.best_version = snapshot.version
-        self.slot.publish(compact.pack(snapshot))
+        self.slot.publish(compact.pack(snapshot, self.source))
         self.forwarded += 1
         return True
 

@@ -34,6 +34,7 @@ import zenoh
 
 from learner.service.checkpoint import CheckpointError
 from learner.service.ingest import Ingest
+from learner.service.modeller import ModellerConfig, ModelPublisher
 from learner.service.settings import LearnerSettings
 from learner.service.store import DatasetStore
 from learner.service.trainer import TrainerConfig, run_trainer
@@ -79,6 +80,9 @@ class LearnerService:
         except BaseException:
             self._close_intake()
             raise
+        self.models = ModelPublisher(session, self.keys, self.id, ModellerConfig(
+            str(self.state_dir), settings.model_prior, settings.model_every_s, settings.model_min_episodes,
+            settings.model_window_episodes))
 
     def _start_trainer(self) -> None:
         """Spawn the fit process and wait for it to say it is ready (or why it is not)."""
@@ -119,7 +123,7 @@ class LearnerService:
     def status_values(self) -> dict[str, float]:
         """The learner's own figures (a fixed set, whatever the number of actors)."""
         values = {"stored_rows": self.store.rows, "fit_restarts": self._trainer_starts - 1, "actors": len(self.store.held),
-                  **self.trainer_figures}
+                  **self.trainer_figures, **self.models.figures()}
         values.update(self.ingest.figures())
         return values
 
@@ -134,7 +138,8 @@ class LearnerService:
 
     def _publish_status(self) -> None:
         try:
-            self._pub_status.put(wire.encode(wire.Status("learner", self.id, self.status_values())))
+            self._pub_status.put(wire.encode(wire.Status("learner", self.id, self.status_values(),
+                                                         self.models.waiting()[:500])))
             for key, status in self.actor_statuses():
                 self.session.put(key, wire.encode(status), congestion_control=zenoh.CongestionControl.DROP)
         except (zenoh.ZError, wire.WireError) as error:
@@ -145,6 +150,7 @@ class LearnerService:
         try:
             while not should_stop():
                 self._take_from_trainer(0.05)
+                self.models.poll()
                 if not self._trainer.is_alive():
                     log.error("the fit process exited (status %s); starting it again", self._trainer.exitcode)
                     recent = [t for t in self._trainer_deaths if t > time.monotonic() - 300] + [time.monotonic()]
@@ -168,6 +174,7 @@ class LearnerService:
             self._take_from_trainer(0.1)
         if self._trainer.is_alive():
             self._trainer.kill()
+        self.models.close()
         self._close_intake()
 
     def _close_intake(self) -> None:

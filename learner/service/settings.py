@@ -32,6 +32,14 @@ class LearnerSettings:
     more: a flood of simulated rows never crowds the cart out."""
     validate_every_s: Annotated[float, Meta(gt=0)] = 2.0
     """Seconds between validation rounds of the population (``learner.service.choosing``)."""
+    model_prior: str | None = None
+    """The parameter file the learner's model of the cart starts from (None: the shipped plant)."""
+    model_every_s: Annotated[float, Meta(gt=0)] = 30.0
+    """Seconds between recalibrations of the model on the cart's latest episodes."""
+    model_min_episodes: Annotated[int, Meta(ge=1)] = 4
+    """New cart episodes a recalibration waits for."""
+    model_window_episodes: Annotated[int, Meta(ge=1)] = 20
+    """The cart's latest episodes a recalibration fits (the cart drifts: older ones count no more)."""
     cart_epsilon: Annotated[float, Meta(ge=0, le=1)] = 0.3
     """The cart's exploration at its first episode."""
     cart_epsilon_final: Annotated[float, Meta(ge=0, le=1)] = 0.05

@@ -27,17 +27,19 @@ import torch
 
 from learner.core.loop import member_seed
 from learner.core.nfq import NFQ
+from learner.core.schedules import epsilon, start_limit
 from learner.core.settings import from_network
 from learner.service.checkpoint import Checkpoint, CheckpointError, VersionCounter
 from learner.service.choosing import Chooser
 from learner.service.feed import Feed
+from learner.service.modeller import model_params, read_model
 from learner.service.settings import LearnerSettings
 from protocol import telemetry, wire
 from protocol.policy import QNetwork, Weights
 from protocol.recordlog import RecordLog
 from protocol.signing import KeyFileError, SnapshotSigner
 from protocol.task import TaskSettings
-from simulator.plant import PlantDynamics, load_params
+from simulator.plant import ParamsError, PlantDynamics, load_params
 
 log = logging.getLogger("dcmotor.learner")
 
@@ -74,8 +76,10 @@ class Trainer:
                        task, capacity=100_000)
         self.feed = Feed(self.nfq, self.settings)
         self.chooser = Chooser(self.nfq, self.settings.validate_every_s, task)
-        self.model = PlantDynamics(load_params())
-        """The learner's model of the cart, which the population is validated in (the shipped plant)."""
+        self.model = PlantDynamics(load_params(self.settings.model_prior))
+        """The learner's model of the cart, which the population is validated in (``learner.service.modeller``)."""
+        self.model_version = 0
+        self._model_checked = 0.0
         self.versions = VersionCounter(self.state_dir / "versions.json")
         self.signer = SnapshotSigner(config.signing_key, config.run) if config.signing_key else None
         sink_blueprint = telemetry.blueprint() if (config.rerun_save or config.rerun_connect) else None
@@ -138,6 +142,7 @@ class Trainer:
         self.iteration_s = time.perf_counter() - began
         self.drawn = self.feed.rows_by_kind() if not self.settings.nfq.fit_rows else self._drawn_by_kind()
         if self.nfq.lanes > 1 and self.chooser.due():
+            self._follow_model()
             began = time.perf_counter()
             self.chooser.consider(self.model)
             self.validation_s = time.perf_counter() - began
@@ -151,6 +156,16 @@ class Trainer:
         snapshot = replace(snapshot, version=self.version)
         return wire.encode(self.signer.sign(snapshot) if self.signer is not None else snapshot)
 
+    def _follow_model(self) -> None:
+        """Validate in the newest model of the cart the modeller wrote."""
+        document = read_model(self.state_dir)
+        if document is not None and int(document["version"]) > self.model_version:
+            try:
+                self.model = PlantDynamics(model_params(document))
+                self.model_version = int(document["version"])
+            except (ParamsError, KeyError) as error:
+                log.warning("model %s not used for validation: %s", document.get("version"), error)
+
     def _drawn_by_kind(self) -> dict[str, int]:
         """The rows of the last draw, per kind, scaled from the kinds' shares of the fit's weight."""
         held = self.feed.rows_by_kind()
@@ -159,18 +174,27 @@ class Trainer:
         return {kind: int(round(budget * rows / total)) if total else 0 for kind, rows in held.items()}
 
     def directions(self) -> wire.Directions:
-        """What actors do next: exploration falls with the cart's own episodes (from ``cart_epsilon``
+        """What the cart does next: exploration falls with its own episodes (from ``cart_epsilon``
         to ``cart_epsilon_final`` over ``cart_epsilon_episodes``), starts over the whole range."""
         s = self.settings
         progress = min(self.feed.episodes["real"] / max(s.cart_epsilon_episodes, 1), 1.0)
         epsilon = s.cart_epsilon + (s.cart_epsilon_final - s.cart_epsilon) * progress
         return wire.Directions(float(epsilon), "uniform", self.task.start_range)
 
+    def sim_directions(self) -> wire.Directions:
+        """What sim actors do next: NFQ's own schedules (exploration, start curriculum) over the sims'
+        episodes, as the paper's simulated runs follow them over theirs."""
+        s, episodes = self.settings.nfq, self.feed.episodes["sim"]
+        rule = "gaussian" if s.starts.startswith("gaussian_") else "uniform"
+        width = float(s.starts.split("_", 1)[1]) if rule == "gaussian" else start_limit(
+            s.starts, episodes, s.episodes, self.task.start_range, s.curriculum_full_at, s.curriculum_rate)
+        return wire.Directions(float(epsilon(s.exploration, episodes, s.episodes)), rule, min(width, 1.0))
+
     def snapshot(self) -> wire.Snapshot:
         nfq = self.nfq
         return wire.Snapshot(self.config.learner_id, max(self.version, 1), nfq.iterations, self.feed.stored_rows,
                              self.chooser.network(), tuple(nfq.features), tuple(float(v) for v in nfq.scale[0]),
-                             self.settings.nfq.value_transform, self.directions())
+                             self.settings.nfq.value_transform, self.directions(), sim_directions=self.sim_directions())
 
     def checkpoint(self) -> None:
         nfq = self.nfq

@@ -17,6 +17,7 @@ import numpy as np
 from protocol.golfcart import Recording
 from simulator.evaluation import PolicyLearner
 from simulator.gap.data import GapError, SplitSettings, episodes_of, split
+from simulator.gap.judge import bootstrap_ratio
 from simulator.gap.models import (
     BASE_EFFECTS,
     FitSettings,
@@ -27,7 +28,6 @@ from simulator.gap.models import (
     simulator_under_test,
     squared_errors,
 )
-from simulator.gap.judge import bootstrap_ratio
 from simulator.gap.select import Selection, SelectSettings, penalised, select
 from simulator.gap.shrink import PolicySettings, policy_gap, rmse_pair, shrink_intervals
 from simulator.gap.where import WhereSettings, session_label, where

@@ -12,8 +12,9 @@ from simulator.plant.effects import (
            ParamsError,
            PlantParams,
            load_params,
+           params_from_document,
 )
 from simulator.plant.plant import Plant, PlantDynamics
 
 __all__ = ["DEFAULT_PARAMS_FILE", "EFFECTS", "MOTOR_PARAMS", "ParamsError", "Plant", "PlantDynamics",
-           "PlantParams", "load_params"]
+           "PlantParams", "load_params", "params_from_document"]

@@ -199,10 +199,15 @@ def default_effects() -> dict[str, dict[str, Any]]:
 def load_params(path: str | os.PathLike | None = None) -> PlantParams:
     """Read a parameter file; ``None`` reads the package default identified from the real sessions."""
     path = Path(DEFAULT_PARAMS_FILE if path is None else path)
-    data = read_json(path, "plant parameter file", ParamsError)
+    return params_from_document(read_json(path, "plant parameter file", ParamsError), str(path))
+
+
+def params_from_document(data: Any, where: str = "parameter document") -> PlantParams:
+    """A parameter file's document (``PlantParams.to_dict``, e.g. from a ``model`` message), validated
+    as a file is; ``where`` names it in a ParamsError."""
     if isinstance(data, dict) and data.get("format") == OLD_FORMAT:
         data = upgrade_v1(data)
-    _validate(data, str(path))
+    _validate(data, where)
     return PlantParams(dict(data["motor"]), copy.deepcopy(data["effects"]), dict(data.get("notes", {})))
 
 

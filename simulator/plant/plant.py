@@ -115,6 +115,16 @@ class PlantDynamics(Dynamics):
         self._buffer = np.zeros((n, self._co.latency_steps + 2))
         self._remainder = np.zeros(n)  # true wheel position minus what the encoder last read
 
+    def set_params(self, params: PlantParams) -> None:
+        """Run ``params`` from the next step on, every wheel's hidden state kept (a recalibrated model
+        of the same wheel: the motor's values moved, its effects and latency the same). A model
+        whose latency differs would leave the command buffer wrong: it is a ValueError."""
+        coefficients = Coefficients.from_params(params)
+        if coefficients.latency_steps != self._co.latency_steps:
+            raise ValueError(f"PlantDynamics.set_params: latency of {coefficients.latency_steps} steps, the running "
+                             f"model has {self._co.latency_steps}; build a new PlantDynamics instead")
+        self.params, self._co = params, coefficients
+
     def _ensure_slots(self, index: np.ndarray) -> None:
         """Grow to hold slot ``max(index)``: an environment may step more wheels than ``n`` said."""
         needed = int(index.max()) + 1 if index.size else 0

@@ -203,3 +203,35 @@ def test_a_status_beyond_the_limits_never_leaves(values, words):
         wire.encode(wire.Status("learner", "learner-x", values))
     legal = {name[:64]: value for name, value in list(values.items())[:256]}
     assert wire.decode(wire.encode(wire.Status("learner", "learner-x", legal))).values == legal
+
+
+def model_message(version: int = 2, **motor) -> wire.Model:
+    from simulator.plant import load_params
+
+    document = load_params().to_dict()
+    document["motor"].update(motor)
+    return wire.Model("learner-t", version, {k: document[k] for k in ("format", "motor", "effects")},
+                      {"rollout_10": 0.01}, 1234)
+
+
+def test_a_model_of_the_cart_round_trips_with_its_plant_document():
+    model = model_message(speed_per_volt=3.5)
+    back = wire.decode(wire.encode(model), expect="model")
+    assert back.version == 2 and back.rows == 1234 and back.figures == {"rollout_10": 0.01}
+    assert back.params["motor"]["speed_per_volt"] == 3.5
+    assert back.params["effects"]["coulomb_friction"]["enabled"] is True
+    assert RunKeys("r").model == "dcmotor/r/learner/model"
+
+
+def test_a_model_with_a_non_finite_value_never_leaves():
+    with pytest.raises(wire.InvalidFieldError, match="model: not a finite number"):
+        wire.encode(model_message(speed_per_volt=math.inf))
+
+
+def test_sim_actors_follow_their_own_directions_and_the_cart_its_own():
+    base = snapshot()
+    both = wire.Snapshot(base.learner, base.version, base.iteration, base.dataset_rows, base.layers, base.features,
+                         base.input_scale, base.value_transform, wire.Directions(0.05), sim_directions=wire.Directions(0.4))
+    back = wire.decode(wire.encode(both), expect="snapshot")
+    assert back.directions_for("real").epsilon == 0.05 and back.directions_for("sim").epsilon == 0.4
+    assert wire.decode(wire.encode(base)).directions_for("sim") == base.directions  # none given: the same

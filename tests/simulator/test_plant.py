@@ -432,3 +432,27 @@ def test_the_previously_shipped_first_format_file_still_loads():
     plant = Plant(old, seed=0)
     plant.advance(0.8, 0.5)
     assert plant.position_rev > 0.01
+
+
+def test_a_recalibrated_model_runs_on_with_every_wheels_hidden_state():
+    """PlantDynamics.set_params: the motor's values change, the wheels' state and latency buffer stay."""
+    from protocol.task import TaskSettings
+    from simulator.env import GolfCartVecEnv
+
+    params = load_params().with_effects(off=["sensor_noise"])
+    twin_a, twin_b = PlantDynamics(params, n=1, seed=0), PlantDynamics(params, n=1, seed=0)
+    env_a, env_b = GolfCartVecEnv(twin_a, 1, TaskSettings(), seed=1), GolfCartVecEnv(twin_b, 1, TaskSettings(), seed=1)
+    env_a.reset(starts=np.array([0.3]))
+    env_b.reset(starts=np.array([0.3]))
+    for _ in range(9):  # ramping the command to -0.8: the wheel is moving
+        env_a.step(np.array([0]))
+        env_b.step(np.array([0]))
+    twin_b.set_params(params.with_values(motor={"speed_per_volt": 1.5 * params.motor["speed_per_volt"]}))
+    moves_a, moves_b = [], []
+    for _ in range(3):
+        moves_a.append(env_a.step(np.array([1]))[0][0, 1])
+        moves_b.append(env_b.step(np.array([1]))[0][0, 1])
+    assert moves_a[0] < -0.005 and abs(moves_b[0] - moves_a[0]) < 0.5 * abs(moves_a[0])  # on from the same state
+    assert abs(moves_b[-1]) > abs(moves_a[-1])  # and the stronger motor then moves the wheel faster
+    with pytest.raises(ValueError, match="latency"):
+        twin_b.set_params(params.with_effects(off=["latency"]))

@@ -92,7 +92,7 @@ class Selection:
 
     def due(self, episode: int) -> bool:
         s = self.runs[0]
-        return s.population > 1 and episode + 1 >= s.validate_from * s.episodes and (
+        return s.validate_every > 0 and episode + 1 >= s.validate_from * s.episodes and (
             (episode + 1) % s.validate_every == 0 or episode + 1 == s.episodes)
 
     def consider(self, learner: NFQ, dynamics: Dynamics, episode: int) -> None:

@@ -116,12 +116,12 @@ class NFQSettings:
     """Rows one fit uses at most: drawn anew at every iteration, in proportion to their weight, so
     that an iteration's cost stays bounded however many rows arrive (0: every row, the paper)."""
     population: Annotated[int, Meta(ge=1, le=64)] = 1
-    """Networks learned side by side from one seed (same data, their own initialisation and hint
-    rows); every ``validate_every`` episodes each is run greedily from validation starts of the
-    run's own (never the evaluation's), and the best network seen is the run's (1: the paper's
-    single network, its last)."""
-    validate_every: Annotated[int, Meta(ge=1)] = 10
-    """Episodes between validations of the population's networks."""
+    """Networks learned side by side from one seed (each its own initialisation, hint rows and
+    episodes); with ``validate_every`` the best any of them showed is the run's."""
+    validate_every: Annotated[int, Meta(ge=0)] = 0
+    """Every this many episodes each network is run greedily from validation starts of the run's own
+    (never the evaluation's) and the best seen so far kept as the run's network (0: no validation,
+    the run's network is its last: the paper)."""
     validate_from: Annotated[float, Meta(ge=0, le=1)] = 0.3
     """Fraction of the run before which no network is a candidate (early ones succeed by chance)."""
     validation_starts: Annotated[int, Meta(ge=1, le=10_000)] = 100
@@ -162,6 +162,9 @@ class NFQSettings:
                              f"reset_every={self.reset_every}, hint_percent={self.hint_percent}")
         if not 0 <= self.action_gap < 1:
             raise ValueError(f"NFQSettings.action_gap must lie in [0, 1), got {self.action_gap}")
+        if self.population > 1 and not self.validate_every:
+            raise ValueError(f"NFQSettings.population = {self.population} needs validate_every > 0 (which member's "
+                             f"network is the run's is decided by validation)")
         if not 0 < self.gamma <= 1:
             raise ValueError(f"NFQSettings.gamma must lie in (0, 1], got {self.gamma}")
 

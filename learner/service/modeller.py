@@ -30,9 +30,9 @@ import numpy as np
 
 from protocol import wire
 from protocol.recordlog import RecordLog, atomic_write
-from simulator.plant import PlantParams, load_params, params_from_document
-from simulator.plant.recalibrate import RecalibrationError, last_episodes, open_loop_rmse, recalibrate
-from simulator.run_data import cart_recording
+
+# the plant, its recalibration and numba are imported where a model is made or read, not here: the
+# learner process and its fit import this module and must start fast
 
 log = logging.getLogger("dcmotor.learner")
 
@@ -59,8 +59,10 @@ def read_model(state_dir: str | os.PathLike) -> dict | None:
         return None
 
 
-def model_params(document: dict) -> PlantParams:
-    """The plant of a ``model.json`` document."""
+def model_params(document: dict):
+    """The plant (``simulator.plant.PlantParams``) of a ``model.json`` document."""
+    from simulator.plant import params_from_document
+
     return params_from_document(document["params"], MODEL_FILE)
 
 
@@ -68,6 +70,8 @@ class Modeller:
     """Follows the dataset and makes the model (see the module doc)."""
 
     def __init__(self, config: ModellerConfig):
+        from simulator.plant import load_params
+
         self.config = config
         self.state_dir = Path(config.state_dir)
         self.prior = load_params(config.prior)
@@ -104,6 +108,9 @@ class Modeller:
 
     def refit(self) -> dict | None:
         """Recalibrate on the latest episodes; the model document written, or None (``waiting`` says why)."""
+        from simulator.plant.recalibrate import RecalibrationError, last_episodes, open_loop_rmse, recalibrate
+        from simulator.run_data import cart_recording
+
         self._last = time.monotonic()
         recording, _, _ = cart_recording(self.batches, name=str(self.state_dir))
         if recording is None:

@@ -39,7 +39,6 @@ from protocol.policy import QNetwork, Weights
 from protocol.recordlog import RecordLog
 from protocol.signing import KeyFileError, SnapshotSigner
 from protocol.task import TaskSettings
-from simulator.plant import ParamsError, PlantDynamics, load_params
 
 log = logging.getLogger("dcmotor.learner")
 
@@ -76,8 +75,9 @@ class Trainer:
                        task, capacity=100_000)
         self.feed = Feed(self.nfq, self.settings)
         self.chooser = Chooser(self.nfq, self.settings.validate_every_s, task)
-        self.model = PlantDynamics(load_params(self.settings.model_prior))
-        """The learner's model of the cart, which the population is validated in (``learner.service.modeller``)."""
+        self.model = None
+        """The learner's model of the cart, which the population is validated in (``learner.service.modeller``;
+        the prior plant until the modeller has made one); built at the first validation, off the start-up."""
         self.model_version = 0
         self._model_checked = 0.0
         self.versions = VersionCounter(self.state_dir / "versions.json")
@@ -141,7 +141,7 @@ class Trainer:
         self.report = self.nfq.iterate()
         self.iteration_s = time.perf_counter() - began
         self.drawn = self.feed.rows_by_kind() if not self.settings.nfq.fit_rows else self._drawn_by_kind()
-        if self.nfq.lanes > 1 and self.chooser.due():
+        if self.chooser.due():
             self._follow_model()
             began = time.perf_counter()
             self.chooser.consider(self.model)
@@ -157,7 +157,11 @@ class Trainer:
         return wire.encode(self.signer.sign(snapshot) if self.signer is not None else snapshot)
 
     def _follow_model(self) -> None:
-        """Validate in the newest model of the cart the modeller wrote."""
+        """Validate in the newest model of the cart the modeller wrote (the prior plant before it)."""
+        from simulator.plant import ParamsError, PlantDynamics, load_params
+
+        if self.model is None:
+            self.model = PlantDynamics(load_params(self.settings.model_prior))
         document = read_model(self.state_dir)
         if document is not None and int(document["version"]) > self.model_version:
             try:

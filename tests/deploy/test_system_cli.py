@@ -3,6 +3,8 @@ and ``dcmotor up``, the main job, end to end."""
 
 from __future__ import annotations
 
+import json
+
 import os
 import subprocess
 import sys
@@ -77,6 +79,11 @@ def test_dcmotor_up_runs_the_whole_system_and_says_what_it_learned(tmp_path):
     run = next(p for p in tmp_path.iterdir() if p.name.startswith("up-"))
     assert (tmp_path / "latest").resolve() == run.resolve()
     assert (run / "policy.json").exists()
+    summary = json.loads((run / "summary.json").read_text())
+    assert 0.0 <= summary["greedy_success"] <= 1.0 and summary["device_greedy_success"] is None
+    assert summary["device_greedy_starts"] is None and summary["sims_model"] == "model" and summary["minutes"] == 0.6
+    assert summary["cart_episodes"] >= 1 and summary["iterations"] >= 1
+    assert f"{round(summary['greedy_success'] * 100)} of them" in out
     entities = {str(c.entity_path) for c in RrdReader(run / "recording.rrd").stream()}
     assert {"/learner/loss", "/actor/cart-0/position", "/actor/cart-0/reply_ms", "/actor/sim-up-0/success"} <= entities
     assert any(e.startswith("/learner/q_function") for e in entities)
@@ -107,3 +114,27 @@ def test_dcmotor_up_says_where_it_put_each_process_and_puts_the_system_back(tmp_
     assert before is None or workqueue.read_text() == before
     bad = dcmotor("up", "--partition", "1-x", "--out", str(tmp_path), timeout=60)
     assert bad.returncode == 2 and "--partition" in bad.stderr and "Traceback" not in bad.stderr
+
+
+@pytest.mark.slow
+def test_evaluate_runs_a_policy_on_the_device_from_the_fixed_starts(tmp_path):
+    """``dcmotor evaluate POLICY --port``: the wheel driven to each start, the policy greedy, the same figures."""
+    from protocol.policy_file import save_policy
+    from tests.learner.test_cli import some_policy
+    from tests.system import Processes
+
+    policy = tmp_path / "policy.json"
+    save_policy(policy, some_policy(), (1.0, 1.0, 1.0))
+    processes = Processes(tmp_path / "logs")
+    try:
+        processes.start("cart", "virtual-cart", "--seed", "3")
+        result = dcmotor("evaluate", str(policy), "--port", processes.port_of("cart"), "--starts", "2", "--priority", "0",
+                         timeout=120)
+    finally:
+        processes.stop_all()
+    assert result.returncode == 0, result.stderr[-2000:]
+    figures = json.loads(result.stdout.strip().splitlines()[-1])
+    assert figures["starts"] == 2 and figures["lost"] is None and 0.0 <= figures["success_rate"] <= 1.0
+    assert figures["start_error"] < 0.05  # the wheel was driven to each start first
+    refused = dcmotor("evaluate", str(policy), "--port", "/nonexistent/tty", timeout=60)
+    assert refused.returncode == 2 and "--port /nonexistent/tty: no such serial device" in refused.stderr

@@ -1,7 +1,9 @@
 """``dcmotor up``: the whole system on one machine, as separate processes, on embedded defaults.
 
 A learner, a virtual cart (or a real one with ``--port``), the hardware actor on it and a few
-sim actors, all on loopback, each logging into the run's Rerun recording. A progress bar
+sim actors, all on loopback, each logging into the run's Rerun recording. Secure by default:
+it makes an Ed25519 key for the run (``<run>/keys``), the learner signs every snapshot with it
+and the actors act only on snapshots its public half verifies. A progress bar
 follows the run from the processes' heartbeats; it stops after ``--minutes`` or ``--episodes``
 (the cart's) or at Ctrl-C, stopping every child (the actor first, so the motor is at 0), then
 tests the final policy greedily from the 100 fixed starts, merges the recording, and says
@@ -119,6 +121,7 @@ def main(argv: list[str]) -> int:
         print(f"{prog}: --out {args.out}: cannot create the run folder ({error})", file=sys.stderr)
         return 2
     endpoint = f"tcp/127.0.0.1:{free_port()}"
+    make_run_keys(out)
     children = plan_children(args, run, out, endpoint, sim)
     print(f"dcmotor up: run '{run}' in {out}; {why}")
     watch, stopped_by = supervise(args, run, endpoint, children)
@@ -160,29 +163,48 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def make_run_keys(out: Path) -> tuple[Path, Path]:
+    """The run's snapshot-signing key and its public half, in ``out/keys`` (as ``dcmotor keys``
+    makes them for a deployment; the private one mode 0600)."""
+    from deploy.credentials import make_signing_key
+
+    folder = out / "keys"
+    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    private, public = make_signing_key()
+    signing, verify = folder / "snapshot-signing.key", folder / "snapshot-verify.pub"
+    signing.touch(mode=0o600)
+    signing.write_bytes(private)
+    verify.write_bytes(public)
+    return signing, verify
+
+
 def plan_children(args, run: str, out: Path, endpoint: str, sim: str) -> list[Child]:
+    """Every child's command; the learner signs with ``out/keys`` and the actors verify with it."""
     dcmotor = [sys.executable, "-m", "deploy.cli"]
+    signing, verify = out / "keys" / "snapshot-signing.key", out / "keys" / "snapshot-verify.pub"
     net = ["--run", run]
+    actor_net = [*net, "--verify-key", str(verify)]
     parts = out / "rerun"
 
     def rerun(name: str) -> list[str]:
         flags = ["--rerun-save", str(parts / f"{name}.rrd")]
         return flags + (["--rerun-connect", args.rerun_connect] if args.rerun_connect else [])
 
-    children = [Child("learner", [*dcmotor, "learner", *net, "--listen", endpoint, "--state-dir", str(out / "learner"),
+    children = [Child("learner", [*dcmotor, "learner", *net, "--signing-key", str(signing), "--listen", endpoint,
+                                  "--state-dir", str(out / "learner"),
                                   *rerun("learner"), *(["--set", *args.learner_set] if args.learner_set else [])],
                       out / "logs" / "learner.log")]
     if not args.port:
         children.append(Child("cart", [*dcmotor, "virtual-cart", "--seed", str(args.seed), "--realtime",
                                        "--record", str(out / "virtual_cart.jsonl")], out / "logs" / "virtual_cart.log"))
-    children.append(Child("actor", [*dcmotor, "actor", "--port", args.port or "{port}", *net, "--connect", endpoint,
+    children.append(Child("actor", [*dcmotor, "actor", "--port", args.port or "{port}", *actor_net, "--connect", endpoint,
                                     "--state-dir", str(out / "cart-0"), "--seed", str(args.seed), *rerun("cart-0"),
                                     *(["--episodes", str(args.episodes)] if args.episodes else [])],
                           out / "logs" / "actor.log"))
     for index in range(args.sims):
         actor = f"sim-up-{index}"
         children.append(Child(f"sims:{index}", [*dcmotor, "sim-actor", "--id", actor, "--sim", sim, "--wheels",
-                                                str(args.wheels), *net, "--connect", endpoint, "--seed", str(args.seed + 1 + index),
+                                                str(args.wheels), *actor_net, "--connect", endpoint, "--seed", str(args.seed + 1 + index),
                                                 "--state-dir", str(out / actor), *rerun(actor)], out / "logs" / f"{actor}.log"))
     return children
 
@@ -271,13 +293,17 @@ def _drain(statuses, snapshots, watch: Watch) -> None:
 
 
 def _figures(watch: Watch) -> str:
+    """The progress bar's text: what a person can read (counts and ages, not version stamps)."""
     cart = watch.actors.get("cart-0", {})
     sims = [v for k, v in watch.actors.items() if k.startswith("sim-")]
     loss = watch.learner.get("loss")
     loss_text = f"{loss:.4f}" if loss is not None else "-"
+    taken = int(cart.get("snapshots_taken", 0))
+    age = cart.get("snapshot_age_s")
+    age_text = f", newest {age:.1f} s old" if taken and age is not None else ""
     return (f"cart episodes {int(cart.get('episodes', 0))}, successes {int(cart.get('successes', 0))} | "
-            f"sim episodes {int(sum(s.get('episodes', 0) for s in sims))} | loss {loss_text} | "
-            f"snapshot v{int(watch.learner.get('version', 0))}")
+            f"sim episodes {int(sum(s.get('episodes', 0) for s in sims))} | learner iteration "
+            f"{int(watch.learner.get('iteration', 0))}, loss {loss_text} | cart took {taken} snapshots{age_text}")
 
 
 def closing_lines(args, run: str, out: Path, watch: Watch, sim: str, why: str, children: list[Child]) -> str:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 
 import zenoh
 
@@ -38,6 +39,7 @@ class SnapshotIntake:
         self.slot, self.rejections = slot, rejections
         self.verifier = SnapshotVerifier(identity.verify_key, identity.run) if identity.verify_key else None
         self.forwarded = self.forged = self.stale = 0
+        self._newest_made: float | None = None  # t_wall of the newest snapshot forwarded
         self._version_file = identity.state_dir / "snapshot_version.json"
         self._version_file.parent.mkdir(parents=True, exist_ok=True)
         self.best_version = self._read_best_version()  # a replay of an older one is refused after a restart too
@@ -75,6 +77,7 @@ class SnapshotIntake:
             self.stale += 1
             return False  # an old or replayed one: the loop keeps the newer policy it has
         self.best_version = snapshot.version
+        self._newest_made = snapshot.t_wall
         self.slot.publish(compact.pack(snapshot))
         self.forwarded += 1
         return True
@@ -95,7 +98,11 @@ class SnapshotIntake:
             self._best_written = self.best_version
 
     def figures(self) -> dict[str, float]:
-        return {"snapshots_forwarded": self.forwarded, "forged_snapshots": self.forged, "stale_snapshots": self.stale}
+        """Counts, and ``snapshot_age_s``: how long ago the learner made the newest one forwarded."""
+        figures = {"snapshots_forwarded": self.forwarded, "forged_snapshots": self.forged, "stale_snapshots": self.stale}
+        if self._newest_made is not None:
+            figures["snapshot_age_s"] = max(time.time() - self._newest_made, 0.0)
+        return figures
 
     def close(self) -> None:
         undeclare(self._subscriber)

@@ -7,9 +7,9 @@ parts with the loop's own from the ring's header:
 |--------------------------------------------------------------------------|----------------------------|
 | rows, late_steps, unacked_rows, next_seq, sent_batches, resent_batches    | ``Outbox.figures``         |
 | episodes, successes                                                      | ``EpisodeBook.figures``    |
-| snapshots_forwarded, forged_snapshots, stale_snapshots                   | ``SnapshotIntake.figures`` |
+| snapshots_forwarded, forged_snapshots, stale_snapshots, snapshot_age_s   | ``SnapshotIntake.figures`` |
 | put_errors, refused_messages                                             | the courier's counts        |
-| snapshot_in_use, refused_by_loop, ring_overruns                          | the ring's header (the loop) |
+| snapshot_in_use (a version), snapshots_taken (how many distinct snapshots the loop switched to), refused_by_loop, ring_overruns | the ring's header (the loop) |
 | reply_p99_ms, reply_max_ms (the cart's last 3000 replies, as the loop saw them) | the rows sent         |
 | snapshot_latency_p50_ms, _p99_ms, _max_ms (learner made it -> loop acts on it, last 30 s) | the ring's header |
 
@@ -65,8 +65,8 @@ class Heartbeat:
         values: dict[str, float] = {}
         for part in self.parts:
             values.update(part())
-        values.update(snapshot_in_use=int(header[IN_USE]), refused_by_loop=int(header[REFUSED]),
-                      ring_overruns=int(header[OVERRUNS]))
+        values.update(snapshot_in_use=int(header[IN_USE]), snapshots_taken=int(header[SWITCHES]),
+                      refused_by_loop=int(header[REFUSED]), ring_overruns=int(header[OVERRUNS]))
         values.update(self._latencies())
         return values
 

@@ -62,6 +62,8 @@ class LearnerService:
         self.trainer_figures: dict[str, float] = {}
         self._latest_payload: bytes | None = None
         self._trainer_starts = 0
+        self.snapshots_published = 0
+        """Snapshots this process published (a count; a snapshot's version is a clock-like number)."""
         self._trainer_deaths: list[float] = []
         self._pipe = self._trainer = None
         # intake first: actors' rows are stored and acknowledged while the fit process replays the dataset
@@ -111,6 +113,7 @@ class LearnerService:
                 self._latest_payload = detail
                 try:
                     self._pub_snapshot.put(detail)
+                    self.snapshots_published += 1
                 except zenoh.ZError as error:
                     log.warning("snapshot not published: %s", error)
             elif kind == "figures":
@@ -119,7 +122,7 @@ class LearnerService:
     def status_values(self) -> dict[str, float]:
         """The learner's own figures (a fixed set, whatever the number of actors)."""
         values = {"stored_rows": self.store.rows, "fit_restarts": self._trainer_starts - 1, "actors": len(self.store.held),
-                  **self.trainer_figures}
+                  "snapshots_published": self.snapshots_published, **self.trainer_figures}
         values.update(self.ingest.figures())
         return values
 

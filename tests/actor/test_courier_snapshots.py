@@ -48,7 +48,9 @@ def test_newer_valid_snapshots_go_to_the_slot_and_the_rest_are_counted(sessions,
     assert not intake.offer("k", b"\x00garbage")
     assert not intake.offer("k", wire.encode(wire.Status("actor", "x", {})))   # a status on the snapshot key
     assert in_slot(reader) is None
-    assert intake.figures() == {"snapshots_forwarded": 1, "forged_snapshots": 0, "stale_snapshots": 2}
+    figures = intake.figures()
+    age = figures.pop("snapshot_age_s")                                 # made at snapshot()'s default t_wall
+    assert figures == {"snapshots_forwarded": 1, "forged_snapshots": 0, "stale_snapshots": 2} and 0 <= age < 5
     assert intake.rejections.total == 2
     intake.persist()
     assert json.loads((tmp_path / "snapshot_version.json").read_text()) == {"version": 5}

@@ -27,8 +27,8 @@ def test_the_heartbeat_gathers_the_parts_and_the_loop_s_figures(sessions):
                           [lambda: {"rows": 10, "episodes": 2}, lambda: {"put_errors": 0}])
     settle()
     values = heartbeat.values()
-    assert values == {"rows": 10, "episodes": 2, "put_errors": 0, "snapshot_in_use": 42, "refused_by_loop": 1,
-                      "ring_overruns": 3}                               # no replies, no switches yet
+    assert values == {"rows": 10, "episodes": 2, "put_errors": 0, "snapshot_in_use": 42, "snapshots_taken": 0,
+                      "refused_by_loop": 1, "ring_overruns": 3}         # no replies, no switches yet
     heartbeat.note_replies(ring_rows(101))                              # 0.1 .. 1.0 ms
     for latency_us in (5_000, 15_000, 40_000):                          # three switches, each sampled once
         block.header[SWITCH_LATENCY_US] = latency_us
@@ -36,6 +36,7 @@ def test_the_heartbeat_gathers_the_parts_and_the_loop_s_figures(sessions):
         heartbeat.note_switch()
         heartbeat.note_switch()
     values = heartbeat.values()
+    assert values["snapshots_taken"] == 3 and values["snapshot_in_use"] == 42   # a count, and a version
     assert abs(values["reply_p99_ms"] - 0.991) < 1e-3 and abs(values["reply_max_ms"] - 1.0) < 1e-6
     assert (values["snapshot_latency_p50_ms"], values["snapshot_latency_max_ms"]) == (15.0, 40.0)
     assert 15.0 < values["snapshot_latency_p99_ms"] < 40.0

@@ -67,16 +67,20 @@ def one_run(args, out: Path, sims: int) -> dict:
                 latest = wire.decode(sample.payload.to_bytes(), expect="snapshot")
             watcher.poll()
             print(f"[{sims} sims] {time.monotonic() - began:5.0f} s  cart episodes {episodes}  successes {len(successes)}"
-                  f"  snapshot v{latest.version if latest else 0}", file=sys.stderr, flush=True)
+                  f"  learner iteration {watcher.get('learner', 'iteration'):.0f}"
+                  f"  cart took {watcher.get('cart-0', 'snapshots_taken'):.0f} snapshots", file=sys.stderr, flush=True)
         watcher.poll()
         learner = dict(watcher.status.get("learner", {}))
+        cart = dict(watcher.status.get("cart-0", {}))
         processes.stop("actor")
     finally:
         watcher.close()
         processes.stop_all()
     greedy = _greedy(latest) if latest is not None else None
     reached = successes[PAPER["successes"] - 1] if len(successes) >= PAPER["successes"] else None
-    return {"episodes": episodes, "successes": len(successes), "snapshots": int(learner.get("version", 0)),
+    return {"episodes": episodes, "successes": len(successes),
+            "snapshots": int(learner.get("snapshots_published", 0)),          # a count (a version is a clock)
+            "snapshots_taken_by_cart": int(cart.get("snapshots_taken", 0)),
             "learner_iterations": int(learner.get("iteration", 0)),
             "minutes_to_24_successes": round(reached["steps"] * 0.02 / 60, 2) if reached else None,
             "wall_minutes_to_24_successes": round(reached["wall_min"], 2) if reached else None,

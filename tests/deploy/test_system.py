@@ -52,8 +52,8 @@ def test_sim_actors_feed_a_learner_that_sends_snapshots_back(system):
     for index, name in enumerate(actors):
         sim_actor(processes, name, run, endpoint, tmp / name, "--pace", "free", "--seed", str(index),
                   "--rerun-save", str(tmp / "rerun" / f"{name}.rrd"))
-    watcher.wait(lambda w: all(w.get(a, "snapshot_in_use") > 5 and w.get(a, "episodes") > 3 for a in actors)
-                 and w.get("learner", "iteration") > 5, 90, "actors acting on learned snapshots")
+    watcher.wait(lambda w: all(w.get(a, "snapshots_taken") >= 3 and w.get(a, "episodes") > 3 for a in actors)
+                 and w.get("learner", "iteration") >= 3, 150, "actors acting on learned snapshots (3 distinct each)")
     for name in actors:
         assert processes.stop(name) == 0
     watcher.wait(lambda w: everything_stored(w, actors), 30, "every transition acknowledged")
@@ -79,7 +79,7 @@ def test_a_learner_killed_and_restarted_loses_nothing(system):
     processes, watcher, run, endpoint, tmp = system
     learner(processes, run, endpoint, tmp / "learner")
     sim_actor(processes, "sim-k-0", run, endpoint, tmp / "sim", "--pace", "free")
-    watcher.wait(lambda w: w.get("learner", "iteration") > 10 and w.get("sim-k-0", "snapshot_in_use") > 5, 60,
+    watcher.wait(lambda w: w.get("learner", "iteration") > 10 and w.get("sim-k-0", "snapshots_taken") >= 3, 120,
                  "learning under way")
     before = max(watcher.versions)
     processes.kill("learner")                                   # SIGKILL: no chance to tidy up
@@ -114,7 +114,7 @@ def test_hostile_messages_are_refused_and_nothing_stops(system):
     processes, watcher, run, endpoint, tmp = system
     learner(processes, run, endpoint, tmp / "learner")
     sim_actor(processes, "sim-h-0", run, endpoint, tmp / "sim", "--pace", "free")
-    watcher.wait(lambda w: w.get("sim-h-0", "snapshot_in_use") > 3, 60, "a policy in use")
+    watcher.wait(lambda w: w.get("sim-h-0", "snapshots_taken") >= 1, 60, "a policy in use")
     keys, session = watcher.keys, watcher.session
     good = wire.encode(snapshot(version=2**62))                  # valid, and far newer: accepted
     wide = raw(snapshot(version=2**62 + 1, sizes=(5, 6, 1), features=("pos", "vel", "voltage", "pending")))

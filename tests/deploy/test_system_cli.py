@@ -3,6 +3,8 @@ and ``dcmotor up``, the main job, end to end."""
 
 from __future__ import annotations
 
+import json
+import stat
 import subprocess
 import sys
 from pathlib import Path
@@ -83,3 +85,31 @@ def test_dcmotor_up_runs_the_whole_system_and_says_what_it_learned(tmp_path):
 
     commands = [r for r in read_records(run / "virtual_cart.jsonl") if r["event"] == "command"]
     assert commands[-1]["byte"] in (0x00, 0x80)  # every child stopped, the motor at 0
+    # secure by default: the learner signed with the run's key, and the cart acted on what verified
+    assert stat.S_IMODE((run / "keys" / "snapshot-signing.key").stat().st_mode) == 0o600
+    assert json.loads((run / "cart-0" / "snapshot_version.json").read_text())["version"] > 0
+
+
+def test_dcmotor_up_signs_its_snapshots_and_its_actors_verify_them(tmp_path):
+    from deploy.up import build_parser, make_run_keys, plan_children
+    from protocol.signing import SnapshotSigner, SnapshotVerifier
+    from tests.protocol.test_wire import snapshot
+
+    args = build_parser().parse_args(["--sims", "2"])
+    signing, verify = make_run_keys(tmp_path)
+    children = {c.name: c.command for c in plan_children(args, "up-x", tmp_path, "tcp/127.0.0.1:1", "physics")}
+    assert children["learner"][children["learner"].index("--signing-key") + 1] == str(signing)
+    for name in ("actor", "sims:0", "sims:1"):
+        assert children[name][children[name].index("--verify-key") + 1] == str(verify), name
+    assert stat.S_IMODE(signing.stat().st_mode) == 0o600
+    SnapshotVerifier(verify, "up-x").check(SnapshotSigner(signing, "up-x").sign(snapshot()))   # one key pair
+
+
+def test_the_progress_bar_says_iterations_and_snapshot_counts_not_version_stamps():
+    from deploy.up import Watch, _figures
+
+    watch = Watch(learner={"iteration": 12, "loss": 0.01, "version": 1797472516229},
+                  actors={"cart-0": {"episodes": 3, "successes": 1, "snapshots_taken": 7, "snapshot_age_s": 0.42}})
+    text = _figures(watch)
+    assert "learner iteration 12" in text and "cart took 7 snapshots, newest 0.4 s old" in text, text
+    assert "1797472516229" not in text and " v1" not in text

@@ -68,7 +68,7 @@ def test_actor_and_learner_reach_each_other_only_through_the_router(namespaces, 
                         "--state-dir", str(tmp_path / "sim"), "--verify-key", str(keys / "snapshot-verify.pub"),
                         prefix=("ip", "netns", "exec", actor_ns))
         watcher = Watcher(run, "tls/10.231.1.1:7447", zenoh_configs / "watcher.json5")
-        watcher.wait(lambda w: w.get("sim-ns-0", "snapshot_in_use") > 3 and w.get("learner", "iteration") > 3, 90,
+        watcher.wait(lambda w: w.get("sim-ns-0", "snapshots_taken") >= 3 and w.get("learner", "iteration") > 3, 90,
                      "snapshots crossing the router")
         assert processes.stop("sim-ns-0") == 0
         watcher.wait(lambda w: w.get("learner", "upto/sim-ns-0") == w.get("sim-ns-0", "next_seq") > 0, 30,

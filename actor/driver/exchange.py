@@ -178,7 +178,7 @@ class Exchange:
     def note_bad(self, reason: str | None, consecutive: int) -> None:
         self.bad_frames += 1
         log.warning("%s: discarded status: %s", self.port, reason)
-        if consecutive > self.max_bad_frames:
+        if consecutive >= self.max_bad_frames:  # the third in a row, by default
             self.fail(CartFrameError(f"{self.port}: {consecutive} bad statuses in a row; last: {reason}"))
 
     def raise_firmware_error(self, code: int, detail: str = "") -> NoReturn:

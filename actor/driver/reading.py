@@ -1,7 +1,7 @@
 """Which status to trust: reading until a clean, plausible status waits for its answer.
 
 Garbled or implausible statuses are answered with the last command (the firmware must not
-starve) and skipped, up to ``max_bad_frames`` in a row; then ``CartFrameError``. An error code
+starve) and skipped; the ``max_bad_frames``-th in a row (3) raises ``CartFrameError``. An error code
 is believed when two consecutive statuses carry it (one alone may be a flipped bit), or at once
 when the driver let the window pass and so knows 0x82 is coming. Before the link is known to be
 in step, clean statuses go to the probe (``actor.driver.in_step``).

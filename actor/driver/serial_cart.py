@@ -56,14 +56,15 @@ class SerialCart:
         wake_interval_s: at connect, silence after which one byte is sent: a firmware that timed
             out waits silently for a byte before it sends again.
         frame_gap_s: silence that ends a burst shorter than one status.
-        max_bad_frames: consecutive garbled/implausible statuses tolerated before CartFrameError.
+        max_bad_frames: this many garbled/implausible statuses in a row raise CartFrameError (the
+            ones before it are answered and skipped).
         """
         for name, value in (("read_timeout_s", read_timeout_s), ("connect_timeout_s", connect_timeout_s),
                             ("wake_interval_s", wake_interval_s), ("frame_gap_s", frame_gap_s)):
             if not value > 0:
                 raise ValueError(f"SerialCart: {name} must be > 0, got {value}")
-        if max_bad_frames < 0:
-            raise ValueError(f"SerialCart: max_bad_frames must be >= 0, got {max_bad_frames}")
+        if max_bad_frames < 1:
+            raise ValueError(f"SerialCart: max_bad_frames must be >= 1, got {max_bad_frames}")
         self.port, self.baudrate, self.max_bad_frames = port, baudrate, max_bad_frames
         self.read_timeout_s, self.connect_timeout_s = read_timeout_s, connect_timeout_s
         self.wake_interval_s, self.frame_gap_s = wake_interval_s, frame_gap_s
@@ -138,7 +139,7 @@ class SerialCart:
             if status is not None:
                 return status
             bad, exchange.bad_frames = bad + 1, exchange.bad_frames + 1
-            if bad > self.max_bad_frames:
+            if bad >= self.max_bad_frames:
                 exchange.fail(CartFrameError(f"{self.port}: {bad} garbled statuses during the handshake"))
             exchange.answer(STOP_COMMAND)
 

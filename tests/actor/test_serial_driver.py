@@ -317,3 +317,14 @@ def test_frame_tracker_unwraps_and_rejects_impossible_jumps() -> None:
     assert tracker.judge(StatusFrame(1000, 0, 0, None), period) is not None
     assert tracker.judge(StatusFrame(1010, 0, 0, None), 2 * period) is None
     assert tracker.accept(StatusFrame(1010, 0, 0, None), 2 * period, 0).counts == 1010
+
+
+def test_the_third_garbled_status_in_a_row_raises_as_the_readme_says(virtual_cart) -> None:
+    """README: "after 3 bad frames in a row it raises a named error" (it raised on the 4th)."""
+    device = virtual_cart(seed=1, faults=FaultPlan(drop_rate=0.75))   # statuses arrive as broken bursts
+    driver = SerialCart(device.port, connect_timeout_s=2.0)
+    with pytest.raises(CartFrameError, match="3 garbled statuses"):
+        driver.connect()
+    assert driver.bad_frames == 3
+    with pytest.raises(ValueError, match="max_bad_frames must be >= 1"):
+        SerialCart(device.port, max_bad_frames=0)

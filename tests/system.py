@@ -15,14 +15,27 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, NoReturn
 
 import numpy as np
+import pytest
 import zenoh
 
 from protocol import wire
 from protocol.keys import RunKeys
 from protocol.recordlog import RecordLog
+
+
+CI_VARIABLE = "DCMOTOR_CI"
+"""Set to 1 by ``.ci/run``: what CI must be able to run is never skipped there."""
+
+
+def cannot_run_here(reason: str) -> NoReturn:
+    """Skip, saying why; under CI (``DCMOTOR_CI=1``) fail instead: a test CI must run (root on
+    Linux makes network namespaces) is never skipped quietly there."""
+    if os.environ.get(CI_VARIABLE) == "1":
+        pytest.fail(f"{reason} ({CI_VARIABLE}=1: CI must run this test)", pytrace=False)
+    pytest.skip(reason)
 
 
 def veth_namespace(namespace: str, host_if: str, guest_if: str, host_ip: str, guest_ip: str, prefix: int = 24) -> None:

@@ -16,7 +16,7 @@ import uuid
 import numpy as np
 import pytest
 
-from tests.system import Processes, Watcher, stored_sequences, veth_namespace
+from tests.system import Processes, Watcher, cannot_run_here, stored_sequences, veth_namespace
 
 pytestmark = pytest.mark.slow
 
@@ -25,7 +25,7 @@ pytestmark = pytest.mark.slow
 def namespaces():
     """Two namespaces, 10.231.1.0/24 (actor) and 10.231.2.0/24 (learner), each on a veth to here."""
     if os.geteuid() != 0 or shutil.which("ip") is None:
-        pytest.skip("network namespaces need root and iproute2's 'ip' (CI runs as root)")
+        cannot_run_here("network namespaces need root and iproute2's 'ip' (CI runs as root)")
     tag = uuid.uuid4().hex[:6]
     made: list[str] = []
     try:
@@ -36,7 +36,7 @@ def namespaces():
     except (subprocess.CalledProcessError, OSError) as error:
         for ns in made:
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
-        pytest.skip(f"cannot make network namespaces here: {getattr(error, 'stderr', error)}")
+        cannot_run_here(f"cannot make network namespaces here: {getattr(error, 'stderr', error)}")
     yield made
     for ns in made:  # deleting a namespace deletes its end of the veth, and so the pair
         subprocess.run(["ip", "netns", "del", ns], capture_output=True, timeout=10)

@@ -210,6 +210,17 @@ class Watcher:
         self.session.close()
 
 
+def journalled_rows(journal: Path) -> int:
+    """Rows an actor has numbered and kept in its journal on disk (read while it runs), 0 if none."""
+    rows = 0
+    for segment in sorted(journal.glob("journal-*.log")):
+        with RecordLog(segment, read_only=True) as log:
+            for payload in log.records():
+                batch = wire.decode(payload, expect="transitions")
+                rows = max(rows, batch.first_seq + batch.count)
+    return rows
+
+
 def stored_sequences(dataset: Path) -> dict[str, np.ndarray]:
     """Every sequence number the learner's dataset holds, per actor, in stored order."""
     seqs: dict[str, list[np.ndarray]] = {}

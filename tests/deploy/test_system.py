@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from protocol import wire
-from tests.system import Processes, Watcher, free_endpoint, stored_sequences
+from tests.system import Processes, Watcher, free_endpoint, journalled_rows, stored_sequences
 from tests.protocol.test_wire import pack_snapshot, raw, snapshot
 
 pytestmark = pytest.mark.slow
@@ -100,14 +100,25 @@ def test_a_learner_killed_and_restarted_loses_nothing(system):
 
 
 def test_an_actor_acts_without_a_learner_and_catches_up(system):
+    """Rows made while no learner exists are kept, and once one comes every row the actor ever
+    made is in its dataset, once."""
     processes, watcher, run, endpoint, tmp = system
-    sim_actor(processes, "sim-w-0", run, endpoint, tmp / "sim", "--pace", "free", "--seconds", "60")
-    time.sleep(4)                                                 # no learner anywhere yet
+    sim_actor(processes, "sim-w-0", run, endpoint, tmp / "sim", "--pace", "free", "--seconds", "90")
+    deadline = time.monotonic() + 60      # no learner, so no heartbeat reaches us: the journal on disk tells
+    while journalled_rows(tmp / "sim" / "journal") < 2000 and time.monotonic() < deadline:
+        time.sleep(0.5)
+    made_alone = journalled_rows(tmp / "sim" / "journal")
+    assert made_alone >= 2000, "rows made and kept with no learner anywhere"
     learner(processes, run, endpoint, tmp / "learner")
-    watcher.wait(lambda w: w.get("sim-w-0", "episodes") > 5 and w.get("learner", "iteration") > 0, 60,
-                 "the learner up and the actor's status")
+    watcher.wait(lambda w: w.get("learner", "iteration") > 0 and w.get("learner", "upto/sim-w-0") >= made_alone,
+                 90, "the learner up, holding what was made before it came")
     assert processes.stop("sim-w-0") == 0
     watcher.wait(lambda w: everything_stored(w, ["sim-w-0"]), 40, "the backlog of the time without a learner")
+    sent = int(watcher.get("sim-w-0", "next_seq"))
+    assert processes.stop("learner") == 0
+    stored = stored_sequences(tmp / "learner" / "dataset.log")["sim-w-0"]
+    np.testing.assert_array_equal(np.sort(stored), np.arange(sent))   # the rows made alone among them, none twice
+    assert sent > made_alone
 
 
 def test_hostile_messages_are_refused_and_nothing_stops(system):
@@ -184,16 +195,27 @@ def test_the_hardware_actor_drives_a_virtual_cart_and_leaves_the_motor_at_zero(s
     assert "SCHED_FIFO" in processes.log("actor") or "not permitted" in processes.log("actor")
 
 
-def test_a_lost_device_is_survived_and_the_actor_stops_cleanly(system):
+def test_a_100_ms_device_stall_loses_the_device_commands_0_and_acting_resumes(system):
+    """README: no status within 100 ms is a lost device: the episode is aborted, the motor
+    commanded 0 (the device's own record: the first command it takes after the stall is 0) and
+    the actor reconnects and acts again."""
+    from simulator.virtual_cart import read_records
+
     processes, watcher, run, endpoint, tmp = system
-    port = start_virtual_cart(processes, tmp, "--stall-at", "4", "--stall-ms", "300")
+    port = start_virtual_cart(processes, tmp, "--stall-at", "10", "--stall-ms", "100")
     learner(processes, run, endpoint, tmp / "learner")
     processes.start("actor", "actor", "--port", port, "--run", run, "--connect", endpoint, "--state-dir", str(tmp / "cart"))
-    watcher.wait(lambda w: "device lost" in processes.log("actor") and w.get("cart-0", "rows") > 400, 60,
+    watcher.wait(lambda w: "device lost" in processes.log("actor") and w.get("cart-0", "rows") > 600, 90,
                  "the stall noticed and acting resumed")
     assert processes.running["actor"].poll() is None
     assert processes.stop("actor") == 0
     assert "recovering" in processes.log("actor")
+    processes.stop("cart")
+    records = read_records(tmp / "cart.jsonl")
+    stall = next(r for r in records if r["event"] == "fault" and r.get("kind") == "stall")
+    taken = [r for r in records if r["event"] == "command" and not r["discarded"] and r["t_ns"] > stall["t_ns"]]
+    assert taken and taken[0]["byte"] in (0x00, 0x80), taken[:3]      # 0, or the acknowledgement (which is 0)
+    assert any(r["byte"] not in (0x00, 0x80) for r in taken[1:]), "acting resumed after the stall"
 
 
 def test_a_learner_starts_from_recorded_data_before_any_actor(system, data_dir):

@@ -175,7 +175,7 @@ class Watcher:
                     self.refused += 1
                     continue
                 self.status[status.id] = status.values
-                if status.role == "actor":
+                if status.role == "actor" and "snapshot_in_use" in status.values:
                     self.in_use.setdefault(status.id, []).append(int(status.values["snapshot_in_use"]))
         while (sample := self._snapshots.try_recv()) is not None:
             try:

@@ -4,6 +4,7 @@ and ``dcmotor up``, the main job, end to end."""
 from __future__ import annotations
 
 import json
+import os
 import stat
 import subprocess
 import sys
@@ -97,7 +98,10 @@ def test_dcmotor_up_signs_its_snapshots_and_its_actors_verify_them(tmp_path):
 
     args = build_parser().parse_args(["--sims", "2"])
     signing, verify = make_run_keys(tmp_path)
-    children = {c.name: c.command for c in plan_children(args, "up-x", tmp_path, "tcp/127.0.0.1:1", "physics")}
+    from actor.partition import Partition
+
+    planned = plan_children(args, "up-x", tmp_path, "tcp/127.0.0.1:1", "physics", Partition("off", who="test"))
+    children = {c.name: c.command for c in planned}
     assert children["learner"][children["learner"].index("--signing-key") + 1] == str(signing)
     for name in ("actor", "sims:0", "sims:1"):
         assert children[name][children[name].index("--verify-key") + 1] == str(verify), name
@@ -106,10 +110,33 @@ def test_dcmotor_up_signs_its_snapshots_and_its_actors_verify_them(tmp_path):
 
 
 def test_the_progress_bar_says_iterations_and_snapshot_counts_not_version_stamps():
-    from deploy.up import Watch, _figures
+    from deploy.supervise import Watch, _figures
 
     watch = Watch(learner={"iteration": 12, "loss": 0.01, "version": 1797472516229},
                   actors={"cart-0": {"episodes": 3, "successes": 1, "snapshots_taken": 7, "snapshot_age_s": 0.42}})
     text = _figures(watch)
     assert "learner iteration 12" in text and "cart took 7 snapshots, newest 0.4 s old" in text, text
     assert "1797472516229" not in text and " v1" not in text
+
+
+def partition_line(out: str) -> str:
+    return next(line for line in out.splitlines() if line.startswith("dcmotor up: ") and
+                ("the control loop" in line or "CPUs not partitioned" in line))
+
+
+@pytest.mark.slow
+def test_dcmotor_up_says_where_it_put_each_process_and_puts_the_system_back(tmp_path):
+    """One line says where each process runs and what could not be set; the workqueue is as it was
+    afterwards (on a machine that refuses the split the line says why, and the run goes on)."""
+    workqueue = Path("/sys/devices/virtual/workqueue/cpumask")
+    before = workqueue.read_text() if workqueue.exists() else None
+    result = dcmotor("up", "--minutes", "0.25", "--sims", "1", "--out", str(tmp_path), timeout=240)
+    assert result.returncode == 0, result.stderr[-3000:]
+    line = partition_line(result.stdout)
+    if "CPUs not partitioned" not in line:
+        assert "the control loop, virtual cart on CPU" in line and "learner (and its fit), sim actors" in line, line
+    if os.geteuid() != 0:
+        assert "could not: " in line and "SCHED_FIFO" in line, line
+    assert before is None or workqueue.read_text() == before
+    bad = dcmotor("up", "--partition", "1-x", "--out", str(tmp_path), timeout=60)
+    assert bad.returncode == 2 and "--partition" in bad.stderr and "Traceback" not in bad.stderr

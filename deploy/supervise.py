@@ -164,10 +164,14 @@ def _drain(statuses, snapshots, watch: Watch) -> None:
 
 
 def _figures(watch: Watch) -> str:
+    """The progress bar's text: what a person can read (counts and ages, not version stamps)."""
     cart = watch.actors.get("cart-0", {})
     sims = [v for k, v in watch.actors.items() if k.startswith("sim-")]
     loss = watch.learner.get("loss")
     loss_text = f"{loss:.4f}" if loss is not None else "-"
+    taken = int(cart.get("snapshots_taken", 0))
+    age = cart.get("snapshot_age_s")
+    age_text = f", newest {age:.1f} s old" if taken and age is not None else ""
     return (f"cart episodes {int(cart.get('episodes', 0))}, successes {int(cart.get('successes', 0))} | "
-            f"sim episodes {int(sum(s.get('episodes', 0) for s in sims))} | loss {loss_text} | "
-            f"snapshot v{int(watch.learner.get('version', 0))}")
+            f"sim episodes {int(sum(s.get('episodes', 0) for s in sims))} | learner iteration "
+            f"{int(watch.learner.get('iteration', 0))}, loss {loss_text} | cart took {taken} snapshots{age_text}")

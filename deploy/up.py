@@ -1,7 +1,9 @@
 """``dcmotor up``: the whole system on one machine, as separate processes, on embedded defaults.
 
 A learner, a virtual cart (or a real one with ``--port``), the hardware actor on it and a few
-sim actors, all on loopback, each logging into the run's Rerun recording. A progress bar
+sim actors, all on loopback, each logging into the run's Rerun recording. Secure by default:
+it makes an Ed25519 key for the run (``<run>/keys``), the learner signs every snapshot with it
+and the actors act only on snapshots its public half verifies. A progress bar
 follows the run from the processes' heartbeats; it stops after ``--minutes`` or ``--episodes``
 (the cart's) or at Ctrl-C, stopping every child (the actor first, so the motor is at 0), then
 tests the final policy greedily from the 100 fixed starts, merges the recording, and says
@@ -87,6 +89,7 @@ def main(argv: list[str]) -> int:
         print(f"{prog}: --out {args.out}: cannot create the run folder ({error})", file=sys.stderr)
         return 2
     endpoint = f"tcp/127.0.0.1:{free_port()}"
+    make_run_keys(out)
     print(f"dcmotor up: run '{run}' in {out}; {why}")
     with Partition(args.partition, who=prog) as partition:
         children = plan_children(args, run, out, endpoint, sim, partition)
@@ -137,16 +140,35 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def make_run_keys(out: Path) -> tuple[Path, Path]:
+    """The run's snapshot-signing key and its public half, in ``out/keys`` (as ``dcmotor keys``
+    makes them for a deployment; the private one mode 0600)."""
+    from deploy.credentials import make_signing_key
+
+    folder = out / "keys"
+    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    private, public = make_signing_key()
+    signing, verify = folder / "snapshot-signing.key", folder / "snapshot-verify.pub"
+    signing.touch(mode=0o600)
+    signing.write_bytes(private)
+    verify.write_bytes(public)
+    return signing, verify
+
+
 def plan_children(args, run: str, out: Path, endpoint: str, sim: str, partition: Partition) -> list[Child]:
+    """Every child's command; the learner signs with ``out/keys`` and the actors verify with it."""
     dcmotor = [sys.executable, "-m", "deploy.cli"]
+    signing, verify = out / "keys" / "snapshot-signing.key", out / "keys" / "snapshot-verify.pub"
     net = ["--run", run]
+    actor_net = [*net, "--verify-key", str(verify)]
     parts = out / "rerun"
 
     def rerun(name: str) -> list[str]:
         flags = ["--rerun-save", str(parts / f"{name}.rrd")]
         return flags + (["--rerun-connect", args.rerun_connect] if args.rerun_connect else [])
 
-    children = [Child("learner", [*dcmotor, "learner", *net, "--listen", endpoint, "--state-dir", str(out / "learner"),
+    children = [Child("learner", [*dcmotor, "learner", *net, "--signing-key", str(signing), "--listen", endpoint,
+                                  "--state-dir", str(out / "learner"),
                                   *rerun("learner"), *(["--set", *args.learner_set] if args.learner_set else [])],
                       out / "logs" / "learner.log", label="learner (and its fit)")]
     if not args.port:
@@ -154,14 +176,15 @@ def plan_children(args, run: str, out: Path, endpoint: str, sim: str, partition:
                                        "--record", str(out / "virtual_cart.jsonl")], out / "logs" / "virtual_cart.log",
                               side="control", label="virtual cart"))
     placement = format_list(partition.control) if partition.split.split else "off"  # the split decided here
-    children.append(Child("actor", [*dcmotor, "actor", "--port", args.port or "{port}", *net, "--connect", endpoint,
+    children.append(Child("actor", [*dcmotor, "actor", "--port", args.port or "{port}", *actor_net, "--connect", endpoint,
                                     "--state-dir", str(out / "cart-0"), "--seed", str(args.seed), *rerun("cart-0"),
                                     "--partition", placement, *(["--episodes", str(args.episodes)] if args.episodes else [])],
                           out / "logs" / "actor.log", side=None))
     for index in range(args.sims):
         actor = f"sim-up-{index}"
         children.append(Child(f"sims:{index}", [*dcmotor, "sim-actor", "--id", actor, "--sim", sim, "--wheels",
-                                                str(args.wheels), *net, "--connect", endpoint, "--seed", str(args.seed + 1 + index),
+                                                str(args.wheels), *actor_net, "--connect", endpoint,
+                                                "--seed", str(args.seed + 1 + index),
                                                 "--state-dir", str(out / actor), *rerun(actor)], out / "logs" / f"{actor}.log",
                               label="sim actors"))
     return children

@@ -15,9 +15,10 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING, Callable, NoReturn
 
 import numpy as np
+import pytest
 import zenoh
 
 from protocol import wire
@@ -26,6 +27,18 @@ from protocol.recordlog import RecordLog
 
 if TYPE_CHECKING:
     from actor.partition import Partition
+
+
+CI_VARIABLE = "DCMOTOR_CI"
+"""Set to 1 by ``.ci/run``: what CI must be able to run is never skipped there."""
+
+
+def cannot_run_here(reason: str) -> NoReturn:
+    """Skip, saying why; under CI (``DCMOTOR_CI=1``) fail instead: a test CI must run (root on
+    Linux makes network namespaces) is never skipped quietly there."""
+    if os.environ.get(CI_VARIABLE) == "1":
+        pytest.fail(f"{reason} ({CI_VARIABLE}=1: CI must run this test)", pytrace=False)
+    pytest.skip(reason)
 
 
 def veth_namespace(namespace: str, host_if: str, guest_if: str, host_ip: str, guest_ip: str, prefix: int = 24) -> None:
@@ -170,7 +183,7 @@ class Watcher:
                     self.refused += 1
                     continue
                 self.status[status.id] = status.values
-                if status.role == "actor":
+                if status.role == "actor" and "snapshot_in_use" in status.values:
                     self.in_use.setdefault(status.id, []).append(int(status.values["snapshot_in_use"]))
         while (sample := self._snapshots.try_recv()) is not None:
             try:
@@ -203,6 +216,17 @@ class Watcher:
 
     def close(self) -> None:
         self.session.close()
+
+
+def journalled_rows(journal: Path) -> int:
+    """Rows an actor has numbered and kept in its journal on disk (read while it runs), 0 if none."""
+    rows = 0
+    for segment in sorted(journal.glob("journal-*.log")):
+        with RecordLog(segment, read_only=True) as log:
+            for payload in log.records():
+                batch = wire.decode(payload, expect="transitions")
+                rows = max(rows, batch.first_seq + batch.count)
+    return rows
 
 
 def stored_sequences(dataset: Path) -> dict[str, np.ndarray]:

@@ -17,8 +17,8 @@ from actor.ring import RingReader
 from protocol import wire
 from protocol.keys import RunKeys
 from tests.actor.courier_parts import RUN, block_with, decoded, identity, ring_rows, settle
-from tests.system import received
 from tests.protocol.test_wire import transitions
+from tests.system import received
 
 KEYS = RunKeys(RUN)
 

@@ -17,7 +17,8 @@ Per run, from the cart's heartbeat and episode summaries:
 | ``steps_by_minute``        | the same snapshots' mean steps to goal                               |
 | ``minutes_to_24_successes``| minutes of interaction until the cart's 24th successful episode ended (the paper's hardware run: 24 of 150 in 10 min 35 s) |
 | ``iterations_per_minute``  | the learner's NFQ iterations per wall-clock minute                   |
-| ``snapshots_taken``        | distinct snapshots the cart acted on (a count, not a version)        |
+| ``snapshots_taken``        | distinct snapshots the cart acted on (its loop's own count, a count, not a version) |
+| ``snapshots_published``    | snapshots the learner published (a count)                             |
 
 The last line is one JSON object: the keys above for the cart alone, the same with ``_with_sim``,
 and both runs in full.
@@ -108,7 +109,10 @@ def one_run(args, out: Path, sims: int) -> dict:
             "steps_by_minute": {str(m): greedy[m]["mean_steps_to_goal"] if m in greedy else None for m in checkpoints},
             "minutes_to_24_successes": round(reached, 2) if reached is not None else None,
             "iterations_per_minute": round(float(learner.get("iteration", 0)) / wall_minutes, 1),
-            "snapshots_taken": len(in_use_versions), "episodes": episodes, "successes": len(successes),
+            # the loop's own count; the versions seen in heartbeats (one a second) are a lower bound
+            "snapshots_taken": int(cart.get("snapshots_taken", len(in_use_versions))),
+            "snapshots_published": int(learner.get("snapshots_published", 0)),
+            "episodes": episodes, "successes": len(successes),
             "interaction_minutes": round(minutes, 2), "wall_minutes": round(wall_minutes, 2),
             "learner_iterations": int(learner.get("iteration", 0)), "learner": learner}
 

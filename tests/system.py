@@ -108,11 +108,12 @@ class Processes:
             raise AssertionError(f"{name} did not stop within {timeout_s} s of SIGTERM:\n{self.log(name)[-2000:]}")
 
     def port_of(self, name: str, timeout_s: float = 20.0) -> str:
-        """The pty path a ``dcmotor virtual-cart`` process prints first; AssertionError if it does not."""
+        """The port a ``dcmotor virtual-cart`` process prints first (a pty's path, or ``unix://PATH``
+        with ``--socket``); AssertionError if it does not."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             first = self.log(name).splitlines()[:1]
-            if first and first[0].startswith("/dev/"):
+            if first and first[0].startswith(("/dev/", "unix://")):
                 return first[0].strip()
             time.sleep(0.05)
         raise AssertionError(f"the virtual cart printed no port: {self.log(name)}")

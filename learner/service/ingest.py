@@ -12,6 +12,7 @@ The fit process follows the dataset file on its own.
 from __future__ import annotations
 
 import logging
+import sys
 import threading
 import time
 from collections import deque
@@ -30,30 +31,60 @@ URGENT = (zenoh.Priority.REAL_TIME, zenoh.Priority.INTERACTIVE_HIGH, zenoh.Prior
 """Zenoh priorities whose batches the receiver takes first (actor.courier: the cart and paced actors)."""
 QUEUE_LIMIT = 8192
 """Batches waiting per queue at most; more are dropped unacknowledged, and their actors send them again."""
+CHANNEL_SIZE = 65_536
+"""Samples Zenoh holds for the receiver (far more than flow control lets the actors have in flight)."""
+IDLE_S = 0.0005
+"""The receiver's nap when nothing waits (the most a batch waits to be looked at)."""
+SWITCH_INTERVAL_S = 0.001
+"""The learner process's GIL switch interval: a thread that wants the GIL (the snapshot's
+publisher, the committer) gets it within 1 ms of a busy receiver, not Python's default 5."""
 
 
 class Latencies:
-    """Latencies in ms per actor over the last ``window_s``, for percentiles in the status."""
+    """Latencies in ms per actor over the last ``window_s``, for percentiles in the status.
 
-    def __init__(self, window_s: float = 60.0, size: int = 50_000):
+    Each actor's are kept in two numpy rings (when, how long) of ``size`` entries, written a batch
+    at a time (``PER_BATCH`` rows of it at most) and summarised with one mask, so that neither
+    costs Python work per row: the
+    receiver, which extends them, and the status, which summarises them, must not hold the GIL
+    for long (a deque of tuples did, for 0.4 s per heartbeat with 9 actors, and the intake
+    waited behind it)."""
+
+    PER_BATCH = 64
+    """Rows of one batch kept at most, evenly spaced with its first and last (the oldest and the
+    newest step): the cart's batches hold a row or two and are kept whole; a simulator's
+    thousand-row batches are sampled, their rows' latencies being one sorted run."""
+
+    def __init__(self, window_s: float = 60.0, size: int = 8192):
         self.window_s, self.size = window_s, size
-        self.values: dict[str, deque[tuple[float, float]]] = {}
-        self._lock = threading.Lock()  # filled by one thread, read by another
+        self._rings: dict[str, list] = {}   # actor -> [times, values, next index, filled]
+        self._lock = threading.Lock()       # filled by one thread, read by another
 
     def extend(self, actor: str, values) -> None:
+        values = np.atleast_1d(np.asarray(values, dtype=np.float64))
+        if len(values) > self.PER_BATCH:
+            values = values[np.linspace(0, len(values) - 1, self.PER_BATCH).round().astype(np.intp)]
+        values = values[-self.size:]
         now = time.monotonic()
         with self._lock:
-            recent = self.values.setdefault(actor, deque(maxlen=self.size))
-            recent.extend((now, float(v)) for v in values)
+            ring = self._rings.get(actor)
+            if ring is None:
+                ring = self._rings[actor] = [np.zeros(self.size), np.zeros(self.size), 0, 0]
+            times, kept, at, _ = ring
+            first = min(len(values), self.size - at)
+            kept[at:at + first], times[at:at + first] = values[:first], now
+            rest = len(values) - first
+            kept[:rest], times[:rest] = values[first:], now
+            ring[2] = (at + len(values)) % self.size
+            ring[3] = min(ring[3] + len(values), self.size)
 
     def summary(self, name: str, per_actor: bool = True) -> dict[str, float]:
         """p50/p99/max over every actor, and p99 per actor (``<name>_p99_ms/<actor>``)."""
         since = time.monotonic() - self.window_s
         figures, everything = {}, []
         with self._lock:
-            copies = {actor: list(recent) for actor, recent in list(self.values.items())[:50]}
-        for actor, recent in copies.items():
-            values = np.array([v for t, v in recent if t >= since])
+            recent = {actor: ring[1][:ring[3]][ring[0][:ring[3]] >= since] for actor, ring in list(self._rings.items())[:50]}
+        for actor, values in recent.items():
             if values.size:
                 if per_actor:
                     figures[f"{name}_p99_ms/{actor}"] = percentiles(values, (99,))["p99"]
@@ -77,20 +108,25 @@ class Ingest:
         self.durable_latency = Latencies(latency_window_s)
         """A row's step at its actor -> durable in the dataset, and so acknowledged."""
         self.commit_time = Latencies(latency_window_s)
-        # Two queues: batches sent at a high priority (the cart's, anything paced at 50 Hz) are
-        # taken before the bulk of free-running simulators', however much of that is waiting.
+        # Samples wait in Zenoh's own channel (its threads never take the GIL, so no link waits
+        # behind another's Python callback); the receiver sorts them into two queues: batches sent
+        # at a high priority (the cart's, anything paced at 50 Hz) are taken before the bulk of
+        # free-running simulators', however much of that is waiting.
         self._urgent: deque[zenoh.Sample] = deque()
         self._bulk: deque[zenoh.Sample] = deque()
         self.overflowed = 0
-        self._sub_transitions = session.declare_subscriber(keys.transitions(), self._on_sample)
+        self._sub_transitions = session.declare_subscriber(keys.transitions(), zenoh.handlers.FifoChannel(CHANNEL_SIZE))
         self._lock = threading.Lock()       # store.add and the committer's view of it
         self._appended: list[wire.Transitions] = []
         self._dirty: set[str] = set()
         self._stop = threading.Event()
+        self._switch_interval = sys.getswitchinterval()
         self._threads = [threading.Thread(target=self._receive_loop, name="receiver", daemon=True),
                          threading.Thread(target=self._commit_loop, name="committer", daemon=True)]
 
     def start(self) -> None:
+        self._switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         for thread in self._threads:
             thread.start()
 
@@ -100,6 +136,7 @@ class Ingest:
             if thread.is_alive():
                 thread.join(timeout=5)
         self._commit()  # whatever came last is durable and acknowledged too
+        sys.setswitchinterval(self._switch_interval)
         try:
             self._sub_transitions.undeclare()  # (episode summaries are for watchers: the rows carry the ends)
         except zenoh.ZError:
@@ -107,19 +144,23 @@ class Ingest:
 
     # -- the receiver ----------------------------------------------------------------------
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        """On a Zenoh thread: only sort the sample into its queue (the receiver does the work)."""
-        queue = self._urgent if sample.priority in URGENT else self._bulk
-        if len(queue) >= QUEUE_LIMIT:  # a flood beyond flow control: dropped unacknowledged, so sent again
-            self.overflowed += 1
-            return
-        queue.append(sample)
+    def _sort_arrivals(self) -> None:
+        """Every sample waiting in Zenoh's channel into its queue (a few microseconds each)."""
+        while (sample := self._sub_transitions.try_recv()) is not None:
+            queue = self._urgent if sample.priority in URGENT else self._bulk
+            if len(queue) >= QUEUE_LIMIT:  # a flood beyond flow control: dropped unacknowledged, so sent again
+                self.overflowed += 1
+                continue
+            queue.append(sample)
 
     def _receive_loop(self) -> None:
+        """Take the urgent batches first: between any two bulk batches, whatever came meanwhile is
+        sorted, so that an urgent one waits for one bulk batch at most."""
         while not self._stop.is_set():
+            self._sort_arrivals()
             queue = self._urgent or self._bulk
             if not queue:
-                time.sleep(0.001)
+                time.sleep(IDLE_S)
                 continue
             self._accept(queue.popleft())
 

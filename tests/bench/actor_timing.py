@@ -1,14 +1,18 @@
 """The hardware actor's deadline under load, as the device sees it.
 
-    python tests/bench/actor_timing.py [--minutes M] [--sims N] [--no-realtime-cart]
+    python tests/bench/actor_timing.py [--minutes M] [--sims N] [--transport pty|socket] [--partition auto|off|CPUS]
 
 A virtual cart (real-time priority: it stands in for a microcontroller, which is never
-descheduled) on a pty, the hardware actor on it, a learner refitting flat out and N
-free-running sim actors (default 4), all separate processes on this machine, for M minutes
-(default 10). Figures come from the virtual cart's own record of every status it sent and
+descheduled) on a pty (or a UNIX socket: ``--transport socket``), the hardware actor on it, a
+learner refitting flat out and N free-running sim actors (default 4), all separate processes on
+this machine, for M minutes (default 10). The CPUs are partitioned as ``dcmotor up`` does it
+(``actor.partition``, by default): the virtual cart and the control loop on the last CPU (and,
+as root, the kernel's unbound workqueue), the learner, its fit and the sims on the others; put
+back at the end. Figures come from the virtual cart's own record of every status it sent and
 every command it received: reply times (status sent -> command received), replies that came
-after the firmware's 50 ms window, and the cart's own status period (its lateness, reported
-beside so that it is not charged to the actor). The last line is one JSON object.
+after the firmware's 50 ms window (``late_replies``: firmware timeouts), and the cart's own
+status period (its lateness, reported beside so that it is not charged to the actor). The last
+line is one JSON object (``partition``: what was set and what could not be).
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 import numpy as np  # noqa: E402
 
+from actor.partition import Partition, format_list  # noqa: E402
 from simulator.virtual_cart import read_records  # noqa: E402
 from tests.system import Processes, Watcher, free_endpoint  # noqa: E402
 
@@ -60,10 +65,14 @@ def main() -> int:
     parser.add_argument("--tune-kworkers", action="store_true",
                         help="raise the kernel's kworker/u* threads to SCHED_FIFO 70 for the run "
                              "(deploy/realtime/kworker-priority.sh; restored afterwards; needs root)")
+    parser.add_argument("--transport", choices=("pty", "socket"), default="pty",
+                        help="the virtual cart on a pty (the real driver's path, default) or a UNIX socket")
+    parser.add_argument("--partition", default="auto", help="auto (default), off, or the control loop's CPUs")
     parser.add_argument("--out", default="/tmp/dcmotor-actor-timing")
     args = parser.parse_args()
     out = Path(args.out) / time.strftime("%Y%m%d-%H%M%S")
-    processes = Processes(out / "logs")
+    partition = Partition(args.partition, who="actor_timing").__enter__()
+    processes = Processes(out / "logs", partition)
     endpoint, run = free_endpoint(), f"timing-{os.getpid()}"
     watcher = None
     tuner = None
@@ -71,17 +80,21 @@ def main() -> int:
     if args.tune_kworkers:
         tuner = subprocess.Popen([str(script), "--watch", "70"])
     try:
-        cart = ["virtual-cart", "--seed", "1", "--record", str(out / "cart.jsonl")]
-        processes.start("cart", *cart, *([] if args.no_realtime_cart else ["--realtime"]))
+        cart = ["virtual-cart", "--seed", "1", "--record", str(out / "cart.jsonl"),
+                *(["--socket", str(out / "cart.sock")] if args.transport == "socket" else [])]
+        processes.start("cart", *cart, *([] if args.no_realtime_cart else ["--realtime"]), side="control")
         port = processes.port_of("cart")
-        processes.start("learner", "learner", "--run", run, "--listen", endpoint, "--state-dir", str(out / "learner"))
+        processes.start("learner", "learner", "--run", run, "--listen", endpoint, "--state-dir", str(out / "learner"),
+                        side="rest")
         for index in range(args.sims):
             processes.start(f"sim-{index}", "sim-actor", "--run", run, "--connect", endpoint, "--id", f"sim-t-{index}",
                             "--sim", "physics", "--pace", "free", "--state-dir", str(out / f"sim-{index}"),
-                            "--seed", str(index))
+                            "--seed", str(index), side="rest")
         watcher = Watcher(run, endpoint)
+        placement = format_list(partition.control) if partition.split.split else "off"
         processes.start("actor", "actor", "--port", port, "--run", run, "--connect", endpoint,
-                        "--state-dir", str(out / "cart-0"))
+                        "--state-dir", str(out / "cart-0"), "--partition", placement)
+        partition.place_self("rest", "this benchmark")  # after the actor, which splits itself from all the CPUs
         began = time.monotonic()
         load = []
         while time.monotonic() - began < args.minutes * 60:
@@ -108,8 +121,14 @@ def main() -> int:
             tuner.terminate()
             tuner.wait()
             subprocess.run([str(script), "--restore"], check=False)
-    report = {"kworkers_raised": args.tune_kworkers, **device_figures(read_records(out / "cart.jsonl")), **figures, "minutes": args.minutes, "sims": args.sims,
-              "realtime_cart": not args.no_realtime_cart, "actor_log_warnings": processes.log("actor").count("WARNING")}
+        line = partition.line()
+        partition.restore()
+    actor_line = next((entry.split(" INFO ", 1)[1] for entry in processes.log("actor").splitlines()
+                       if " INFO dcmotor actor: " in entry), None)
+    report = {"transport": args.transport, "root": os.geteuid() == 0, "kworkers_raised": args.tune_kworkers,
+              **device_figures(read_records(out / "cart.jsonl")), **figures, "minutes": args.minutes, "sims": args.sims,
+              "realtime_cart": not args.no_realtime_cart, "actor_log_warnings": processes.log("actor").count("WARNING"),
+              "partition": line, "actor_partition": actor_line, "put_back": partition.restored}
     print(json.dumps(report))
     return 0
 

@@ -1,12 +1,14 @@
 """A fault soak: the whole system under a schedule of faults, and whether it kept its promises.
 
-    sudo python tests/bench/chaos.py [--minutes M] [--sims N]
+    sudo python tests/bench/chaos.py [--minutes M] [--sims N] [--partition auto|off|CPUS]
 
 On one machine, as separate processes: a virtual cart (real-time priority, dropping and
 corrupting a byte now and then), the hardware actor on it (through a symlink, so that an
 unplugged cart can be plugged in again), a learner in a network namespace of its own joined to
 this one by a veth pair, N sim actors (default 4), a router that everything goes through, and a
-stream of hostile messages on every key. Snapshots are signed and the actors verify them.
+stream of hostile messages on every key. Snapshots are signed and the actors verify them. The
+CPUs are partitioned as ``dcmotor up`` does it (``actor.partition``): the cart and the control
+loop on the last CPU with the kernel's unbound workqueue, everything else on the others.
 Over M minutes (default 10) the schedule kills the learner with SIGKILL three times, kills the
 router for 10 s, cuts the learner's link for 10 s, kills a sim actor, stalls the cart for 100 ms
 and unplugs it for 3 s. At the end the actors are stopped and drained, and:
@@ -40,6 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 import msgpack  # noqa: E402
 import numpy as np  # noqa: E402
 
+from actor.partition import Partition, format_list  # noqa: E402
 from protocol import wire  # noqa: E402
 from protocol.keys import RunKeys  # noqa: E402
 from simulator.virtual_cart import read_records  # noqa: E402
@@ -119,6 +122,7 @@ def main() -> int:
     parser.add_argument("--tune-kworkers", action="store_true",
                         help="raise the kernel's kworker/u* threads to SCHED_FIFO 70 for the run (serial bytes pass "
                              "through them: deploy/realtime/kworker-priority.sh; restored afterwards)")
+    parser.add_argument("--partition", default="auto", help="auto (default), off, or the control loop's CPUs")
     args = parser.parse_args()
     if os.geteuid() != 0:
         print(json.dumps({"skipped": "needs root for the learner's network namespace"}))
@@ -133,7 +137,8 @@ def main() -> int:
     make_namespace()
     script = Path(__file__).resolve().parents[2] / "deploy" / "realtime" / "kworker-priority.sh"
     tuner = subprocess.Popen([str(script), "--watch", "70"]) if args.tune_kworkers else None
-    processes = Processes(out / "logs")
+    partition = Partition(args.partition, who="chaos").__enter__()  # as dcmotor up does; put back in the finally
+    processes = Processes(out / "logs", partition)
     router_port = free_endpoint().rsplit(":", 1)[1]
     local, for_learner = f"tcp/127.0.0.1:{router_port}", f"tcp/{HOST_IP}:{router_port}"
     client = str(Path(__file__).resolve().parents[2] / "deploy" / "zenoh" / "insecure" / "client.json5")
@@ -147,7 +152,8 @@ def main() -> int:
 
     def start(name: str, *command: str, **kw):
         expected_exits.pop(name, None)
-        return processes.start(name, *command, **kw)
+        side = "control" if name.startswith("cart") else None if name == "actor" else "rest"  # the actor places itself
+        return processes.start(name, *command, side=side, **kw)
 
     def start_router():
         start("router", "router", "--zenoh-config", str(Path(client).with_name("router.json5")), "--listen", local, for_learner)
@@ -204,9 +210,10 @@ def main() -> int:
         start_cart(0, stall_at=0.6 * total, unplug_at=0.7 * total)
         start("actor", "actor", "--port", str(link), "--run", run, "--zenoh-config", client, "--connect", local,
               "--state-dir", str(out / "cart-0"), "--verify-key", str(keys / "snapshot-verify.pub"),
-              "--drain-seconds", "180")
+              "--drain-seconds", "180", "--partition", format_list(partition.control) if partition.split.split else "off")
         for index in range(args.sims):
             start_sim(index)
+        partition.place_self("rest", "this benchmark")
         watcher = Watcher(run, local)
         keys_of = RunKeys(run)
         rng = np.random.default_rng(0)
@@ -297,6 +304,8 @@ def main() -> int:
             tuner.terminate()
             tuner.wait()
             subprocess.run([str(script), "--restore"], check=False)
+        partition_line = partition.line()
+        partition.restore()
     stored = stored_sequences(out / "learner" / "dataset.log")
     lost = duplicates = 0
     for actor, count in sent.items():
@@ -312,7 +321,7 @@ def main() -> int:
         "hostile_messages": hostile_sent, "hostile_rejected": int(sum(refused.values())),
         "hostile_acted_on": int(hostile_in_use) + max(int(sum(len(np.unique(s)) for s in stored.values())) - sum(sent.values()), 0),
         "hostile_rejected_by": refused, "forged_snapshots_refused": int(forged),
-        "minutes": args.minutes, "sims": args.sims, "sent_by_actor": sent,
+        "minutes": args.minutes, "sims": args.sims, "sent_by_actor": sent, "partition": partition_line,
     }
     print(json.dumps(report))
     return 0

@@ -50,20 +50,33 @@ class EpisodeBook:
         self._aborted_seen = 0
 
     def follow(self, rows: np.ndarray, first_seq: int) -> None:
-        """The rows of one batch (the loop's episode numbers), numbered from ``first_seq``."""
-        for i, row in enumerate(rows):
-            local = int(row["episode"])
+        """The rows of one batch (the loop's episode numbers), numbered from ``first_seq``.
+
+        Whole columns at a time, with Python work per episode, not per row: a free-running
+        simulator's batch holds a thousand rows of a dozen episodes, and its courier shares the
+        GIL with the loop that makes them."""
+        if len(rows) == 0:
+            return
+        locals_, first, inverse = np.unique(rows["episode"], return_index=True, return_inverse=True)
+        steps = np.bincount(inverse, minlength=len(locals_))
+        costs = np.bincount(inverse, weights=rows["cost"], minlength=len(locals_))
+        last = np.zeros(len(locals_), dtype=np.intp)
+        np.maximum.at(last, inverse, np.arange(len(rows)))
+        for k in np.argsort(first, kind="stable"):  # in the order the episodes appear
+            local, i = int(locals_[k]), int(first[k])
             episode = self.open.get(local)
             if episode is None:
+                row = rows[i]
                 episode = self.open[local] = OpenEpisode(first_seq + i, float(row["state"][0]),
                                                          float(row["start_requested"]), float(row["epsilon"]))
-            episode.steps += 1
-            episode.cost += float(row["cost"])
-            episode.policy_version = int(row["policy_version"])
-            if row["end"]:
-                success = bool(row["end"] == wire.END_CODES["time_limit"]
-                               and is_goal(row["next_state"][0], row["next_state"][1], self.task))
-                self.finish(local, wire.END_NAMES[int(row["end"])], success)
+            episode.steps += int(steps[k])
+            episode.cost += float(costs[k])
+            episode.policy_version = int(rows["policy_version"][last[k]])
+        for i in np.flatnonzero(rows["end"]):  # each episode that ended, in the order they ended
+            row = rows[i]
+            success = bool(row["end"] == wire.END_CODES["time_limit"]
+                           and is_goal(row["next_state"][0], row["next_state"][1], self.task))
+            self.finish(int(row["episode"]), wire.END_NAMES[int(row["end"])], success)
 
     def close_aborted(self, aborted: int) -> None:
         """Every open episode below ``aborted`` (the ring's ``ABORTED`` word) ends as 'aborted'."""

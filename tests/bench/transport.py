@@ -1,16 +1,19 @@
 """The wire under load: latencies both ways, ingest rate, and every sequence number accounted for.
 
-    python tests/bench/transport.py [--seconds S] [--sims N] [--wheels W]
+    python tests/bench/transport.py [--seconds S] [--sims N] [--wheels W] [--partition auto|off|CPUS]
 
-A learner, N free-running sim actors (default 8, W wheels each: they make the load) and one
-sim actor paced at 50 Hz like the cart (``sim-rt-0``: its latencies are the ones that matter
-for the cart), all separate processes over Zenoh on loopback, for S seconds (default 90, the
-first 20 a warm-up; latencies are the learner's over its last 30 s). Then the actors stop, and the learner must hold every sequence number
-each of them sent, once. Figures:
+A learner, N free-running sim actors (default 8, W wheels each: they make the load), the
+hardware actor on a virtual cart (``cart-0``: its latencies are the ones that matter) and one
+sim actor paced at 50 Hz (``sim-rt-0``, reported beside), all separate processes over Zenoh on
+loopback, for S seconds (default 90, the first 20 a warm-up; latencies are the learner's over
+its last 30 s). The CPUs are partitioned as ``dcmotor up`` does it (``actor.partition``): the
+cart and its control loop on the last CPU, everything else on the others. Then the actors stop,
+and the learner must hold every sequence number each of them sent, once. Figures:
 
 - transition latency: a row's step -> in the learner's dataset (appended; the fit reads it), ms;
 - durable latency: a row's step -> the dataset made durable (fdatasync), when it is acknowledged, ms;
-- snapshot latency: a snapshot published -> the first step acting on it, at an actor, ms;
+- snapshot latency: a snapshot published -> the first step acting on it, at an actor, ms (the
+  cart's steps are 20 ms apart, so up to 20 ms of it is waiting for the next step);
 - ingest: transitions stored per second over the measured part, all actors together.
 
 The last line is one JSON object.
@@ -29,6 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 import numpy as np  # noqa: E402
 
+from actor.partition import Partition, format_list  # noqa: E402
 from tests.system import Processes, Watcher, free_endpoint, stored_sequences  # noqa: E402
 
 WARM_UP_S = 20.0
@@ -41,22 +45,29 @@ def main() -> int:
     parser.add_argument("--wheels", type=int, default=16)
     parser.add_argument("--out", default="/tmp/dcmotor-transport")
     parser.add_argument("--learner-set", nargs="*", default=[], metavar="KEY=VALUE", help="NFQSettings for the learner")
+    parser.add_argument("--partition", default="auto", help="auto (default), off, or the control loop's CPUs")
     args = parser.parse_args()
     out = Path(args.out) / time.strftime("%Y%m%d-%H%M%S")
-    processes = Processes(out / "logs")
+    partition = Partition(args.partition, who="transport").__enter__()
+    processes = Processes(out / "logs", partition)
     endpoint, run = free_endpoint(), f"transport-{os.getpid()}"
     actors = [f"sim-load-{i}" for i in range(args.sims)]
     watcher = Watcher(run, endpoint)
     try:
         processes.start("learner", "learner", "--run", run, "--listen", endpoint, "--state-dir", str(out / "learner"),
-                        *(["--set", *args.learner_set] if args.learner_set else []))
+                        *(["--set", *args.learner_set] if args.learner_set else []), side="rest")
         watcher.wait(lambda w: "learner" in w.status, 60, "the learner up")
+        processes.start("cart", "virtual-cart", "--seed", "1", "--realtime", side="control")
+        port = processes.port_of("cart")
+        processes.start("actor", "actor", "--port", port, "--run", run, "--connect", endpoint, "--state-dir", str(out / "cart-0"),
+                        "--partition", format_list(partition.control) if partition.split.split else "off")
         for index, actor in enumerate(actors):
             processes.start(actor, "sim-actor", "--run", run, "--connect", endpoint, "--id", actor, "--sim", "physics",
                             "--wheels", str(args.wheels), "--pace", "free", "--state-dir", str(out / actor),
-                            "--seed", str(index))
+                            "--seed", str(index), side="rest")
         processes.start("sim-rt-0", "sim-actor", "--run", run, "--connect", endpoint, "--id", "sim-rt-0", "--sim", "physics",
-                        "--pace", "realtime", "--nice", "0", "--state-dir", str(out / "sim-rt-0"))
+                        "--pace", "realtime", "--nice", "0", "--state-dir", str(out / "sim-rt-0"), side="rest")
+        partition.place_self("rest", "this benchmark")
         time.sleep(WARM_UP_S)
         watcher.poll()
         stored_before, began = watcher.get("learner", "stored_rows"), time.monotonic()
@@ -69,16 +80,19 @@ def main() -> int:
         rate = (watcher.get("learner", "stored_rows") - stored_before) / (time.monotonic() - began)
         learner = dict(watcher.status.get("learner", {}))
         rt = dict(watcher.status.get("sim-rt-0", {}))
+        cart = dict(watcher.status.get("cart-0", {}))
         load = {a: dict(watcher.status.get(a, {})) for a in actors}
-        everyone = actors + ["sim-rt-0"]
+        everyone = actors + ["sim-rt-0", "cart-0"]
         for actor in everyone:
-            processes.stop(actor)
+            processes.stop("actor" if actor == "cart-0" else actor)
         drained = watcher.wait_all_stored(everyone, 120)
         sent = {a: int(watcher.get(a, "next_seq")) for a in everyone}
         processes.stop("learner")
     finally:
         watcher.close()
         processes.stop_all()
+        partition_line = partition.line()
+        partition.restore()
     stored = stored_sequences(out / "learner" / "dataset.log")
     lost = duplicates = 0
     for actor, count in sent.items():
@@ -87,19 +101,21 @@ def main() -> int:
         duplicates += len(seqs) - len(unique)
         lost += count - int(np.isin(np.arange(count), unique).sum())
     report = {
-        "transition_latency_p99_ms": _round(learner.get("transition_latency_p99_ms/sim-rt-0")),
+        "transition_latency_p99_ms": _round(learner.get("transition_latency_p99_ms/cart-0")),
+        "snapshot_latency_p99_ms": _round(cart.get("snapshot_latency_p99_ms")),
+        "snapshot_latency_max_ms": _round(cart.get("snapshot_latency_max_ms")),
+        "durable_latency_p99_ms": _round(learner.get("durable_latency_p99_ms/cart-0")),
+        "transition_latency_p99_ms_paced_sim": _round(learner.get("transition_latency_p99_ms/sim-rt-0")),
+        "snapshot_latency_p99_ms_paced_sim": _round(rt.get("snapshot_latency_p99_ms")),
         "transition_latency_p99_ms_all_actors": _round(learner.get("transition_latency_p99_ms")),
         "transition_latency_max_ms_all_actors": _round(learner.get("transition_latency_max_ms")),
-        "snapshot_latency_p99_ms": _round(rt.get("snapshot_latency_p99_ms")),
-        "snapshot_latency_max_ms": _round(rt.get("snapshot_latency_max_ms")),
         "snapshot_latency_p99_ms_load_actors": _round(max((load[a].get("snapshot_latency_p99_ms", 0) for a in actors),
                                                           default=None)),
-        "durable_latency_p99_ms": _round(learner.get("durable_latency_p99_ms/sim-rt-0")),
         "commit_p99_ms": _round(learner.get("commit_p99_ms")), "commit_max_ms": _round(learner.get("commit_max_ms")),
         "ingest_per_s": round(rate), "sent": sum(sent.values()), "received": int(sum(len(np.unique(v)) for v in stored.values())),
         "lost": lost, "duplicates_stored": duplicates, "drained": drained,
         "duplicates_dropped_by_learner": int(learner.get("duplicates", 0)), "learner_iterations": int(learner.get("iteration", 0)),
-        "sims": args.sims, "wheels": args.wheels, "seconds": args.seconds,
+        "sims": args.sims, "wheels": args.wheels, "seconds": args.seconds, "partition": partition_line,
     }
     print(json.dumps(report))
     return 0

@@ -77,6 +77,8 @@ class Partition:
         self.split = Split(frozenset(), allowed(), "not decided yet")
         self.done: list[str] = []
         """What was set, in words."""
+        self.found: list[str] = []
+        """What was so already (set by someone else: not put back)."""
         self.refused: list[str] = []
         """What could not be set, in words, with how to grant it."""
         self.restored: list[str] = []
@@ -115,7 +117,7 @@ class Partition:
             self.refused.append(f"the unbound workqueue: {error}")
             return
         if change is None:
-            self.done.append(f"the unbound workqueue (serial bytes) on {where} already")
+            self.found.append(f"the unbound workqueue (serial bytes) on {where}")
         elif self._make(change, f"the unbound workqueue on {where} ({GRANT_ROOT.replace('CPU', _list(self.control))})"):
             self.done.append(f"the unbound workqueue (serial bytes) on {where}")
 
@@ -154,12 +156,16 @@ class Partition:
             return True
         except Refused as error:
             self.refused.append(f"{what}: {error}")
+            try:
+                self._tell_guard(change, "refused")
+            except OSError:
+                pass  # a guard gone finds the setting as it was, and leaves it
             return False
         except OSError as error:
             self.refused.append(f"{what}: the guard process could not be started ({error})")
             return False
 
-    def _tell_guard(self, change: Change) -> None:
+    def _tell_guard(self, change: Change, what: str = "change") -> None:
         if self._guard is None:
             self._guard = subprocess.Popen([sys.executable, "-m", "actor.partition.guard"], stdin=subprocess.PIPE,
                                            stdout=subprocess.PIPE, text=True, cwd=ROOT, start_new_session=True)
@@ -168,7 +174,7 @@ class Partition:
                     set_affinity(self._guard.pid, self.rest)
                 except Refused:
                     pass
-        self._guard.stdin.write(json.dumps({"change": change.as_dict()}) + "\n")
+        self._guard.stdin.write(json.dumps({what: change.as_dict()}) + "\n")
         self._guard.stdin.flush()
 
     # -- placing processes -----------------------------------------------------------------
@@ -208,6 +214,8 @@ class Partition:
             parts.append("CPUs not partitioned")
         if self.done:
             parts.append("set: " + ", ".join(self.done) + " (put back at exit)")
+        if self.found:
+            parts.append("found so already: " + ", ".join(self.found))
         if self.refused:
             parts.append("could not: " + "; ".join(self.refused))
         return f"{self.who}: " + "; ".join(parts)

@@ -3,7 +3,8 @@ process that changed them.
 
 The partitioning process starts it (in a session of its own, ignoring SIGINT, SIGTERM and
 SIGHUP, so that neither Ctrl-C nor a kill of its process group reaches it) and tells it, on its
-stdin, each change before it makes it (one JSON line ``{"change": {...}}``). Asked to
+stdin, each change before it makes it (one JSON line ``{"change": {...}}``), and each the machine
+refused (``{"refused": {...}}``: nothing to undo). Asked to
 (``{"undo": true}``) it undoes them, newest first, answers one line per change
 (``{"result": "..."}``) and ``{"done": true}``, and exits. Should its stdin close first (that
 process crashed, or was killed with SIGKILL), it undoes them all the same.
@@ -30,6 +31,9 @@ def main() -> int:
             continue
         if "change" in message:
             changes.append(Change(**message["change"]))
+        elif "refused" in message:  # the machine refused it: nothing to undo
+            refused = Change(**message["refused"])
+            changes = [change for change in changes if change != refused]
         elif message.get("undo"):
             asked = True
             break

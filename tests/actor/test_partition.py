@@ -33,6 +33,14 @@ needs_root = pytest.mark.skipif(not _may_set_workqueue(), reason="needs root and
 
 
 @pytest.fixture
+def workqueue_elsewhere():
+    """Skip where the workqueue is on the control CPU already (a partitioned machine, or a run of
+    the system beside the test): there is nothing to set and put back."""
+    if from_mask(WORKQUEUE_CPUMASK.read_text()) == choose("auto", USABLE).control:
+        pytest.skip("the unbound workqueue is on the control CPU already (partitioned by someone else)")
+
+
+@pytest.fixture
 def workqueue_kept():
     """The workqueue's mask as it was, put back after the test whatever it did."""
     before = WORKQUEUE_CPUMASK.read_text().strip() if WORKQUEUE_CPUMASK.exists() else None
@@ -84,7 +92,7 @@ def test_processes_are_placed_and_this_one_put_back():
 
 @needs_two
 @needs_root
-def test_as_root_the_workqueue_and_cpusets_are_set_and_put_back(workqueue_kept):
+def test_as_root_the_workqueue_and_cpusets_are_set_and_put_back(workqueue_kept, workqueue_elsewhere):
     with Partition("auto", who="test") as partition:
         assert from_mask(WORKQUEUE_CPUMASK.read_text()) == partition.control
         assert set(partition.cpusets) == {"control", "rest"} and all(Path(p).is_dir() for p in partition.cpusets.values())
@@ -114,7 +122,7 @@ time.sleep(60)
 
 @needs_two
 @needs_root
-def test_the_settings_are_put_back_when_the_process_that_made_them_is_killed(workqueue_kept):
+def test_the_settings_are_put_back_when_the_process_that_made_them_is_killed(workqueue_kept, workqueue_elsewhere):
     holder = subprocess.Popen([sys.executable, "-c", HOLDER.format(root=str(ROOT))], stdout=subprocess.PIPE, text=True,
                               start_new_session=True)
     try:
@@ -146,6 +154,7 @@ with Partition("auto", who="nobody") as partition:
     partition.place(1, "rest", "init")
     print(partition.line())
     print(sorted(os.sched_getaffinity(0)))
+assert not partition.restored, partition.restored
 """
 
 
@@ -162,7 +171,28 @@ def test_without_root_it_places_its_own_processes_and_says_what_it_could_not(wor
     assert result.returncode == 0, result.stderr
     line, cpus = result.stdout.splitlines()
     assert "this process on CPU" in line
-    assert "could not: the unbound workqueue" in line and "needs root" in line, line
+    if from_mask(workqueue_kept) == choose("auto", USABLE).control:  # partitioned by someone else already
+        assert "found so already: the unbound workqueue" in line, line
+    else:
+        assert "could not: the unbound workqueue" in line and "needs root" in line, line
     assert "placing the init: affinity of process 1" in line, line  # a process not its own: refused, said, not raised
     assert eval(cpus) == sorted(choose("auto", USABLE).rest)
     assert WORKQUEUE_CPUMASK.read_text().strip() == workqueue_kept
+    assert "put back" not in result.stdout and not result.stderr  # nothing was changed: nothing to undo
+
+
+def test_the_actor_runs_without_a_partition_it_cannot_have_and_says_why(tmp_path):
+    """A CPU list that does not exist here: one line saying so, and the actor drives the cart."""
+    from simulator.virtual_cart import VirtualCart
+
+    missing = str(max(online()) + 7)
+    with VirtualCart(seed=3) as cart:
+        result = subprocess.run([sys.executable, "-m", "deploy.cli", "actor", "--port", cart.port, "--run", "nocpu",
+                                 "--connect", "tcp/127.0.0.1:9", "--state-dir", str(tmp_path), "--seconds", "3",
+                                 "--drain-seconds", "0.1", "--partition", missing],
+                                capture_output=True, text=True, timeout=90, cwd=ROOT)
+        commands = [r for r in cart.records if r["event"] == "command" and not r["discarded"]]
+    assert result.returncode == 0, result.stderr[-2000:]
+    line = next(entry for entry in result.stderr.splitlines() if "dcmotor actor: " in entry)
+    assert "CPUs not partitioned" in line and f"CPU {missing} does not exist here" in line, line
+    assert len(commands) > 50  # it drove the cart all the same

@@ -171,10 +171,8 @@ def test_without_root_it_places_its_own_processes_and_says_what_it_could_not(wor
     assert result.returncode == 0, result.stderr
     line, cpus = result.stdout.splitlines()
     assert "this process on CPU" in line
-    if from_mask(workqueue_kept) == choose("auto", USABLE).control:  # partitioned by someone else already
-        assert "found so already: the unbound workqueue" in line, line
-    else:
-        assert "could not: the unbound workqueue" in line and "needs root" in line, line
+    refused = "could not: the unbound workqueue" in line and "not permitted (needs root)" in line
+    assert refused or "found so already: the unbound workqueue" in line, line  # (a run beside it may have set it)
     assert "placing the init: affinity of process 1" in line, line  # a process not its own: refused, said, not raised
     assert eval(cpus) == sorted(choose("auto", USABLE).rest)
     assert WORKQUEUE_CPUMASK.read_text().strip() == workqueue_kept

@@ -258,5 +258,8 @@ TUNED: dict = {
     "input_scale": (1.0, 1.0, 1.0, 1.0),
     # the Q values that decide the breakaway differ by less than the 91-parameter fit's error
     "hidden": (16, 16),
+    # the greedy policy swings from iteration to iteration (0.46 to 1.0 on validation starts within 50
+    # episodes): the run's network is the best it showed on starts of its own (RESULTS.md)
+    "validate_every": 10,
 }
 """What the ``tuned`` preset changes from the paper's settings (each change's share: README ablation)."""

@@ -46,7 +46,7 @@ def test_the_carts_batches_are_stored_before_a_flood_of_simulator_batches_alread
     with RecordLog(tmp_path / "dataset.log", read_only=True) as log:
         order = [wire.decode(payload).actor for payload in log.records()]
     assert order[0] == "cart-0" and order.count("sim-flood-0") == flood
-    assert ingest.figures()["transition_latency_p99_ms/cart-0"] >= 0
+    assert ingest.actor_figures()["cart-0"]["transition_latency_p99_ms"] >= 0
 
 
 def test_latencies_keep_a_cart_batch_whole_and_sample_a_simulator_batch_with_its_extremes():

@@ -112,9 +112,9 @@ class NFQSettings:
     ``pending`` is the command already sent: with the actuation delay, the state without it is not Markov."""
     hidden: tuple[int, ...] = ()
     """Hidden layer widths (at most 16 each); empty: those of ``parameters``' paper shape."""
-    fit_rows: Annotated[int, Meta(ge=0)] = 0
+    fit_rows: Annotated[int, Meta(ge=256)] | None = None
     """Rows one fit uses at most: drawn anew at every iteration, in proportion to their weight, so
-    that an iteration's cost stays bounded however many rows arrive (0: every row, the paper)."""
+    that an iteration's cost stays bounded however many rows arrive (None: every row, the paper)."""
     population: Annotated[int, Meta(ge=1, le=64)] = 1
     """Networks learned side by side from one seed (each its own initialisation, hint rows and
     episodes); with ``validate_every`` the best any of them showed is the run's."""

@@ -16,7 +16,7 @@ from pathlib import Path
 from learner.core.settings import PRESETS, NFQSettings, parse_overrides
 from learner.service.checkpoint import CheckpointError
 from learner.service.process import LearnerService
-from learner.service.settings import LearnerSettings
+from learner.service.settings import LearnerSettings, online
 from protocol import telemetry, transport
 from protocol.commandline import (
     Parser,
@@ -29,10 +29,13 @@ from protocol.commandline import (
 )
 from protocol.golfcart import DataError, load_transitions, session_files
 from protocol.signing import SnapshotSigner
+from simulator.plant import ParamsError, load_params
 
 log = logging.getLogger("dcmotor.learner")
 
-FEEDING = ("sim_weight", "sim_weight_halflife", "sim_window")
+FEEDING = ("sim_weight", "sim_weight_halflife", "sim_window", "real_share")
+CART = ("cart_epsilon", "cart_epsilon_final", "cart_epsilon_episodes", "validate_every_s", "model_every_s",
+        "model_min_episodes", "model_window_episodes")
 """``LearnerSettings`` fields a user sets from the command line."""
 
 
@@ -46,6 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--preset", choices=PRESETS, default="tuned", help="NFQ settings to start from (default tuned)")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="NFQSettings fields, e.g. gamma=0.98")
     settings_options(parser, LearnerSettings, FEEDING, "what the fit keeps")
+    settings_options(parser, LearnerSettings, CART, "the cart, the published network and the model of the cart")
+    parser.add_argument("--model-params", metavar="FILE", default=None,
+                        help="the plant parameter file the model of the cart starts from (default: the shipped one)")
     parser.add_argument("--signing-key", metavar="FILE", help="sign every snapshot with this Ed25519 key (dcmotor keys: "
                                                             "snapshot-signing.key); actors with --verify-key need it")
     parser.add_argument("--seconds", type=number(0, above=True), help="stop after this long")
@@ -62,14 +68,18 @@ def main(argv: list[str]) -> int:
     prog = parser.prog
     logging.basicConfig(level=args.log_level, format="%(asctime)s learner %(levelname)s %(message)s")
     try:
-        settings = settings_from(args, LearnerSettings, nfq=parse_overrides(args.set, NFQSettings.preset(args.preset)))
+        given = {pair.split("=", 1)[0].strip() for pair in args.set}
+        nfq = online(parse_overrides(args.set, NFQSettings.preset(args.preset)), given)
+        if args.model_params:
+            load_params(args.model_params)  # a bad file is refused here, naming it
+        settings = settings_from(args, LearnerSettings, nfq=nfq, model_prior=args.model_params)
         config = transport.config_from_options(args, listens_by_default=True)
         data = [str(p) for p in session_files(args.data)] if args.data else None
         if data:
             load_transitions(data)  # refused here, with the file named, rather than in the fit process
         if args.signing_key:
             SnapshotSigner(args.signing_key, args.run)
-    except (ValueError, DataError, transport.TransportError) as error:
+    except (ValueError, DataError, ParamsError, transport.TransportError) as error:
         print(f"{prog}: {error}", file=sys.stderr)
         return 2
     sys.setswitchinterval(0.001)  # the receiver and the committer take turns quickly

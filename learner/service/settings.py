@@ -13,6 +13,17 @@ from msgspec import Meta
 
 from learner.core.settings import NFQSettings
 
+ONLINE = {"reset_every": 0, "fit_rows": 20_000}
+"""What the learner process changes in a preset (unless ``--set`` says otherwise): no resets, whose
+clock (episodes received) races with many sims and whose fresh network the population's
+validation would not publish anyway; and a bounded fit, so that an iteration stays well under a
+second however many rows the sims send."""
+
+
+def online(nfq: NFQSettings, given: set[str] = frozenset()) -> NFQSettings:
+    """``nfq`` with ``ONLINE`` applied where the user did not set the field (``given``)."""
+    return nfq.replace(**{k: v for k, v in ONLINE.items() if k not in given})
+
 
 @dataclass(frozen=True)
 class LearnerSettings:

@@ -140,7 +140,7 @@ class Trainer:
         began = time.perf_counter()
         self.report = self.nfq.iterate()
         self.iteration_s = time.perf_counter() - began
-        self.drawn = self.feed.rows_by_kind() if not self.settings.nfq.fit_rows else self._drawn_by_kind()
+        self.drawn = self.feed.rows_by_kind() if self.settings.nfq.fit_rows is None else self._drawn_by_kind()
         if self.chooser.due():
             self._follow_model()
             began = time.perf_counter()

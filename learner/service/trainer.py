@@ -88,6 +88,8 @@ class Trainer:
         self.report = None
         self.iteration_s = 0.0
         self.validation_s = 0.0
+        self._rate_mark = (time.monotonic(), 0)
+        self.iterations_per_s = 0.0
         self.drawn = {"real": 0, "sim": 0, "hint": 0}
         """Rows the last fit used, per kind (all of them, or its draw of ``fit_rows``)."""
         if config.data:
@@ -206,13 +208,20 @@ class Trainer:
                    nfq.iterations, int(nfq.episodes[0]), self.version, nfq.settings[0].parameters
                    ).save(self.state_dir / "checkpoint.npz")
 
+    def iteration_rate(self) -> float:
+        """NFQ iterations per second since the last time this was asked (the status's interval)."""
+        now, iterations = time.monotonic(), self.nfq.iterations
+        then, before = self._rate_mark
+        self._rate_mark = (now, iterations)
+        return (iterations - before) / (now - then) if now > then else 0.0
+
     def figures(self) -> dict[str, float]:
         report, feed = self.report, self.feed
         values = {"iteration": self.nfq.iterations, "version": self.version, "fit_rows": int(self.nfq.patterns.rows[0]),
                   "episodes": int(self.nfq.episodes[0]), "cart_episodes": feed.episodes["real"],
                   "sim_episodes": feed.episodes["sim"], "iteration_s": self.iteration_s,
-                  "validation_s": self.validation_s, "epsilon": self.directions().epsilon, "real_rows": feed.real_rows,
-                  "fit_stored_rows": feed.stored_rows, "lanes": self.nfq.lanes,
+                  "validation_s": self.validation_s, "iterations_per_s": self.iterations_per_s, "epsilon": self.directions().epsilon, "real_rows": feed.real_rows,
+                  "fit_stored_rows": feed.stored_rows, "lanes": self.nfq.lanes, "model_version": self.model_version,
                   **{f"drawn_rows/{kind}": rows for kind, rows in self.drawn.items()}, **self.chooser.figures()}
         if report is not None:
             values.update(loss=float(report.loss.min()), epochs=int(report.epochs.max()))
@@ -224,8 +233,8 @@ class Trainer:
             return
         when = {"iteration": self.nfq.iterations, "wall": time.time()}
         figures = self.figures()
-        for name in ("loss", "epochs", "iteration_s", "validation_s", "validation_success", "validation_steps",
-                     "epsilon", "chosen_lane"):
+        for name in ("loss", "epochs", "iteration_s", "iterations_per_s", "validation_s", "validation_success",
+                     "validation_steps", "epsilon", "chosen_lane", "model_version"):
             if name in figures:
                 t.scalar(f"learner/{name}", figures[name], **when)
         t.scalar("learner/snapshot_version", self.version, **when)
@@ -291,6 +300,7 @@ def run_trainer(connection: Connection, config: TrainerConfig) -> None:
             if payload is not None:
                 connection.send(("snapshot", payload))
             if now - last_figures >= s.status_every_s:
+                trainer.iterations_per_s = trainer.iteration_rate()
                 connection.send(("figures", trainer.figures()))
                 trainer.log_telemetry(maps=now - last_map >= s.map_every_s)
                 last_map = now if now - last_map >= s.map_every_s else last_map

@@ -20,6 +20,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -135,6 +136,9 @@ class CartEnvironment:
         self._steps = 0
         self.late_steps = 0
         self.statuses = 0
+        self.between_steps: Callable[[], object] | None = None
+        """Called after each status answered between episodes (repositioning, settling): the loop
+        takes a new snapshot there (``ActorLoop.poll_snapshot``), not only at the next step."""
 
     # -- the exchange --------------------------------------------------------------------
 
@@ -184,6 +188,8 @@ class CartEnvironment:
         except CartError as error:
             raise DeviceLost(str(error)) from error
         sent_ns = time.perf_counter_ns()
+        if not in_episode and self.between_steps is not None:
+            self.between_steps()  # answered already: the status's window is not what it spends
         period_ms = (reading.received_ns - self._received_ns) / 1e6
         self.statuses += 1
         self._position, self._received_ns = position, reading.received_ns

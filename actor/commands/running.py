@@ -114,6 +114,7 @@ def run_actor(args: argparse.Namespace, actor: str, simulator: str, env: SimEnvi
         from actor.driver import CartError
 
         loop.on_episode_boundary = courier.revive
+        env.between_steps = loop.poll_snapshot  # a snapshot that comes while the wheel is repositioned
         sys.setswitchinterval(0.0005)  # should the log listener hold the GIL, the loop gets it back fast
         if partition is not None:
             partition.place_self("control", "control loop")

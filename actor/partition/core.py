@@ -92,7 +92,6 @@ class Partition:
     def __enter__(self) -> "Partition":
         self.split = choose(self.request, allowed())
         if not self.split.split:
-            self.refused.append(self.split.why)
             return self
         if self.system_settings:
             self._workqueue()
@@ -211,7 +210,7 @@ class Partition:
                 if self.placed[side]:
                     parts.append(f"{', '.join(self.placed[side])} on {describe(cpus)}")
         else:
-            parts.append("CPUs not partitioned")
+            parts.append(f"CPUs not partitioned ({self.split.why}); the system runs without it")
         if self.done:
             parts.append("set: " + ", ".join(self.done) + " (put back at exit)")
         if self.found:

@@ -103,7 +103,7 @@ def choose(request: str, usable: frozenset[int]) -> Split:
     """
     request = request.strip()
     if request == "off":
-        return Split(frozenset(), usable, "partitioning is off (--partition off)")
+        return Split(frozenset(), usable, "--partition off")
     if len(usable) < 2:
         return Split(frozenset(), usable, f"only {describe(usable)} to run on: too few to partition")
     if request == "auto":
@@ -113,8 +113,8 @@ def choose(request: str, usable: frozenset[int]) -> Split:
         missing = control - usable
         if missing:
             where = "does not exist here" if missing - online() else "is not one this process may use"
-            return Split(frozenset(), usable, f"--partition {request}: {describe(missing)} {where} "
-                                              f"(usable: {describe(usable)})")
+            return Split(frozenset(), usable, f"--partition {request}: {describe(missing)} {where}, "
+                                              f"usable: {describe(usable)}")
         if control == usable:
             return Split(frozenset(), usable, f"--partition {request}: that leaves no CPU for the rest")
     return Split(control, usable - control)

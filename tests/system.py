@@ -15,9 +15,10 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING, Callable, NoReturn
 
 import numpy as np
+import pytest
 import zenoh
 
 from protocol import wire
@@ -26,6 +27,18 @@ from protocol.recordlog import RecordLog
 
 if TYPE_CHECKING:
     from actor.partition import Partition
+
+
+CI_VARIABLE = "DCMOTOR_CI"
+"""Set to 1 by ``.ci/run``: what CI must be able to run is never skipped there."""
+
+
+def cannot_run_here(reason: str) -> NoReturn:
+    """Skip, saying why; under CI (``DCMOTOR_CI=1``) fail instead: a test CI must run (root on
+    Linux makes network namespaces) is never skipped quietly there."""
+    if os.environ.get(CI_VARIABLE) == "1":
+        pytest.fail(f"{reason} ({CI_VARIABLE}=1: CI must run this test)", pytrace=False)
+    pytest.skip(reason)
 
 
 def veth_namespace(namespace: str, host_if: str, guest_if: str, host_ip: str, guest_ip: str, prefix: int = 24) -> None:
@@ -135,7 +148,8 @@ class Processes:
 
 
 class Watcher:
-    """A session that keeps the newest heartbeat per role and every snapshot version seen."""
+    """A session that keeps the newest heartbeat per role and every snapshot version seen; the
+    learner's heartbeats about each actor (``learner/status/<id>``) join its own as ``<name>/<id>``."""
 
     def __init__(self, run: str, endpoint: str, config_file: Path | None = None):
         if config_file is not None:  # e.g. the watcher role of a secured deployment (dcmotor keys)
@@ -146,7 +160,7 @@ class Watcher:
             self.session = loopback_session(connect=[endpoint])
         self.keys = RunKeys(run)
         self._statuses = [self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(4096))
-                          for key in (self.keys.actor_status(), self.keys.learner_status)]
+                          for key in (self.keys.actor_status(), self.keys.learner_status, self.keys.learner_status_of())]
         self._snapshots = self.session.declare_subscriber(self.keys.snapshot, zenoh.handlers.FifoChannel(4096))
         self.status: dict[str, dict[str, float]] = {}
         self.versions: list[int] = []
@@ -161,11 +175,16 @@ class Watcher:
                 except wire.WireError:
                     self.refused += 1  # a hostile message on a status key: a watcher shrugs too
                     continue
-                if self.keys.actor_of(str(sample.key_expr)) not in (None, status.id):
+                about = self.keys.actor_of(str(sample.key_expr))
+                if status.role == "learner":
+                    values = status.values if about is None else {f"{k}/{about}": v for k, v in status.values.items()}
+                    self.status.setdefault("learner", {}).update(values)
+                    continue
+                if about not in (None, status.id):
                     self.refused += 1
                     continue
-                self.status[status.id if status.role == "actor" else "learner"] = status.values
-                if status.role == "actor":
+                self.status[status.id] = status.values
+                if status.role == "actor" and "snapshot_in_use" in status.values:
                     self.in_use.setdefault(status.id, []).append(int(status.values["snapshot_in_use"]))
         while (sample := self._snapshots.try_recv()) is not None:
             try:
@@ -198,6 +217,17 @@ class Watcher:
 
     def close(self) -> None:
         self.session.close()
+
+
+def journalled_rows(journal: Path) -> int:
+    """Rows an actor has numbered and kept in its journal on disk (read while it runs), 0 if none."""
+    rows = 0
+    for segment in sorted(journal.glob("journal-*.log")):
+        with RecordLog(segment, read_only=True) as log:
+            for payload in log.records():
+                batch = wire.decode(payload, expect="transitions")
+                rows = max(rows, batch.first_seq + batch.count)
+    return rows
 
 
 def stored_sequences(dataset: Path) -> dict[str, np.ndarray]:

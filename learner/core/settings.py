@@ -112,6 +112,20 @@ class NFQSettings:
     ``pending`` is the command already sent: with the actuation delay, the state without it is not Markov."""
     hidden: tuple[int, ...] = ()
     """Hidden layer widths (at most 16 each); empty: those of ``parameters``' paper shape."""
+    fit_rows: Annotated[int, Meta(ge=256)] | None = None
+    """Rows one fit uses at most: drawn anew at every iteration, in proportion to their weight, so
+    that an iteration's cost stays bounded however many rows arrive (None: every row, the paper)."""
+    population: Annotated[int, Meta(ge=1, le=64)] = 1
+    """Networks learned side by side from one seed (each its own initialisation, hint rows and
+    episodes); with ``validate_every`` the best any of them showed is the run's."""
+    validate_every: Annotated[int, Meta(ge=0)] = 0
+    """Every this many episodes each network is run greedily from validation starts of the run's own
+    (never the evaluation's) and the best seen so far kept as the run's network (0: no validation,
+    the run's network is its last: the paper)."""
+    validate_from: Annotated[float, Meta(ge=0, le=1)] = 0.3
+    """Fraction of the run before which no network is a candidate (early ones succeed by chance)."""
+    validation_starts: Annotated[int, Meta(ge=1, le=10_000)] = 100
+    """Starts of a validation, uniform over the start range, drawn from the run's own seed."""
     seed: Annotated[int, Meta(ge=0)] = 0
     """Seeds network initialisation, start positions, exploration and hint rows."""
 
@@ -148,6 +162,9 @@ class NFQSettings:
                              f"reset_every={self.reset_every}, hint_percent={self.hint_percent}")
         if not 0 <= self.action_gap < 1:
             raise ValueError(f"NFQSettings.action_gap must lie in [0, 1), got {self.action_gap}")
+        if self.population > 1 and not self.validate_every:
+            raise ValueError(f"NFQSettings.population = {self.population} needs validate_every > 0 (which member's "
+                             f"network is the run's is decided by validation)")
         if not 0 < self.gamma <= 1:
             raise ValueError(f"NFQSettings.gamma must lie in (0, 1], got {self.gamma}")
 
@@ -241,5 +258,8 @@ TUNED: dict = {
     "input_scale": (1.0, 1.0, 1.0, 1.0),
     # the Q values that decide the breakaway differ by less than the 91-parameter fit's error
     "hidden": (16, 16),
+    # the greedy policy swings from iteration to iteration (0.46 to 1.0 on validation starts within 50
+    # episodes): the run's network is the best it showed on starts of its own (RESULTS.md)
+    "validate_every": 10,
 }
 """What the ``tuned`` preset changes from the paper's settings (each change's share: README ablation)."""

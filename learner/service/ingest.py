@@ -220,7 +220,18 @@ class Ingest:
     def figures(self) -> dict[str, float]:
         values = {"duplicates": self.store.duplicates, "refused_messages": self.rejections.total,
                   "queued_urgent": len(self._urgent), "queued_bulk": len(self._bulk), "overflowed": self.overflowed}
-        values.update(self.transition_latency.summary("transition_latency"))
-        values.update(self.durable_latency.summary("durable_latency"))
+        values.update(self.transition_latency.summary("transition_latency", per_actor=False))
+        values.update(self.durable_latency.summary("durable_latency", per_actor=False))
         values.update(self.commit_time.summary("commit", per_actor=False))
         return values
+
+    def actor_figures(self) -> dict[str, dict[str, float]]:
+        """Per actor, for the learner's status about it: ``transition_latency_p99_ms`` and
+        ``durable_latency_p99_ms`` (``figures`` holds only what does not grow with the actors)."""
+        figures: dict[str, dict[str, float]] = {}
+        for latencies, name in ((self.transition_latency, "transition_latency"), (self.durable_latency, "durable_latency")):
+            for key, value in latencies.summary(name).items():
+                figure, _, actor = key.partition("/")
+                if actor:
+                    figures.setdefault(actor, {})[figure] = value
+        return figures

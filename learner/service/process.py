@@ -34,6 +34,7 @@ import zenoh
 
 from learner.service.checkpoint import CheckpointError
 from learner.service.ingest import Ingest
+from learner.service.modeller import ModellerConfig, ModelPublisher
 from learner.service.settings import LearnerSettings
 from learner.service.store import DatasetStore
 from learner.service.trainer import TrainerConfig, run_trainer
@@ -62,6 +63,8 @@ class LearnerService:
         self.trainer_figures: dict[str, float] = {}
         self._latest_payload: bytes | None = None
         self._trainer_starts = 0
+        self.snapshots_published = 0
+        """Snapshots this process published (a count; a snapshot's version is a clock-like number)."""
         self._trainer_deaths: list[float] = []
         self._pipe = self._trainer = None
         # intake first: actors' rows are stored and acknowledged while the fit process replays the dataset
@@ -79,6 +82,9 @@ class LearnerService:
         except BaseException:
             self._close_intake()
             raise
+        self.models = ModelPublisher(session, self.keys, self.id, ModellerConfig(
+            str(self.state_dir), settings.model_prior, settings.model_every_s, settings.model_min_episodes,
+            settings.model_window_episodes))
 
     def _start_trainer(self) -> None:
         """Spawn the fit process and wait for it to say it is ready (or why it is not)."""
@@ -111,22 +117,34 @@ class LearnerService:
                 self._latest_payload = detail
                 try:
                     self._pub_snapshot.put(detail)
+                    self.snapshots_published += 1
                 except zenoh.ZError as error:
                     log.warning("snapshot not published: %s", error)
             elif kind == "figures":
                 self.trainer_figures = detail
 
     def status_values(self) -> dict[str, float]:
-        values = {"stored_rows": self.store.rows, "fit_restarts": self._trainer_starts - 1, **self.trainer_figures}
-        for actor, held in list(self.store.held.items())[:100]:
-            values[f"upto/{actor}"] = held.upto
-            values[f"held/{actor}"] = held.count
+        """The learner's own figures (a fixed set, whatever the number of actors)."""
+        values = {"stored_rows": self.store.rows, "fit_restarts": self._trainer_starts - 1, "actors": len(self.store.held),
+                  "snapshots_published": self.snapshots_published, **self.trainer_figures, **self.models.figures()}
         values.update(self.ingest.figures())
         return values
 
+    def actor_statuses(self) -> list[tuple[str, wire.Status]]:
+        """(key, heartbeat) about each actor it holds rows of, one key each (``learner/status/<id>``), so
+        that any number of actors, with ids of any legal length, fits: ``upto`` (every row below is
+        stored), ``held``, and the latency p99s of its rows."""
+        latencies = self.ingest.actor_figures()
+        return [(self.keys.learner_status_of(actor),
+                 wire.Status("learner", self.id, {"upto": held.upto, "held": held.count, **latencies.get(actor, {})}, actor))
+                for actor, held in list(self.store.held.items())]
+
     def _publish_status(self) -> None:
         try:
-            self._pub_status.put(wire.encode(wire.Status("learner", self.id, self.status_values())))
+            self._pub_status.put(wire.encode(wire.Status("learner", self.id, self.status_values(),
+                                                         self.models.waiting()[:500])))
+            for key, status in self.actor_statuses():
+                self.session.put(key, wire.encode(status), congestion_control=zenoh.CongestionControl.DROP)
         except (zenoh.ZError, wire.WireError) as error:
             log.warning("status not published: %s", error)
 
@@ -135,6 +153,7 @@ class LearnerService:
         try:
             while not should_stop():
                 self._take_from_trainer(0.05)
+                self.models.poll()
                 if not self._trainer.is_alive():
                     log.error("the fit process exited (status %s); starting it again", self._trainer.exitcode)
                     recent = [t for t in self._trainer_deaths if t > time.monotonic() - 300] + [time.monotonic()]
@@ -158,6 +177,7 @@ class LearnerService:
             self._take_from_trainer(0.1)
         if self._trainer.is_alive():
             self._trainer.kill()
+        self.models.close()
         self._close_intake()
 
     def _close_intake(self) -> None:

@@ -13,6 +13,17 @@ from msgspec import Meta
 
 from learner.core.settings import NFQSettings
 
+ONLINE = {"reset_every": 0, "fit_rows": 20_000}
+"""What the learner process changes in a preset (unless ``--set`` says otherwise): no resets, whose
+clock (episodes received) races with many sims and whose fresh network the population's
+validation would not publish anyway; and a bounded fit, so that an iteration stays well under a
+second however many rows the sims send."""
+
+
+def online(nfq: NFQSettings, given: set[str] = frozenset()) -> NFQSettings:
+    """``nfq`` with ``ONLINE`` applied where the user did not set the field (``given``)."""
+    return nfq.replace(**{k: v for k, v in ONLINE.items() if k not in given})
+
 
 @dataclass(frozen=True)
 class LearnerSettings:
@@ -27,6 +38,25 @@ class LearnerSettings:
     """Real transitions after which simulated rows weigh half as much again (0: never)."""
     sim_window: Annotated[int, Meta(ge=0)] = 200_000
     """Distinct simulated rows kept in the fit, the most recently seen (0: all)."""
+    real_share: Annotated[float, Meta(gt=0, le=1)] = 0.25
+    """Share of every fit's weight kept for the real (and hint) rows while simulated rows would take
+    more: a flood of simulated rows never crowds the cart out."""
+    validate_every_s: Annotated[float, Meta(gt=0)] = 2.0
+    """Seconds between validation rounds of the population (``learner.service.choosing``)."""
+    model_prior: str | None = None
+    """The parameter file the learner's model of the cart starts from (None: the shipped plant)."""
+    model_every_s: Annotated[float, Meta(gt=0)] = 30.0
+    """Seconds between recalibrations of the model on the cart's latest episodes."""
+    model_min_episodes: Annotated[int, Meta(ge=1)] = 4
+    """New cart episodes a recalibration waits for."""
+    model_window_episodes: Annotated[int, Meta(ge=1)] = 20
+    """The cart's latest episodes a recalibration fits (the cart drifts: older ones count no more)."""
+    cart_epsilon: Annotated[float, Meta(ge=0, le=1)] = 0.3
+    """The cart's exploration at its first episode."""
+    cart_epsilon_final: Annotated[float, Meta(ge=0, le=1)] = 0.05
+    """The cart's exploration after ``cart_epsilon_episodes`` of its own episodes."""
+    cart_epsilon_episodes: Annotated[int, Meta(ge=1)] = 20
+    """The cart's episodes over which its exploration falls (linearly) to ``cart_epsilon_final``."""
     commit_interval_s: float = 0.02
     """Group commit: the dataset is fsynced (then acknowledged) this often."""
     ack_every_s: float = 1.0

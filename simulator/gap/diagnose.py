@@ -17,6 +17,7 @@ import numpy as np
 from protocol.golfcart import Recording
 from simulator.evaluation import PolicyLearner
 from simulator.gap.data import GapError, SplitSettings, episodes_of, split
+from simulator.gap.judge import bootstrap_ratio
 from simulator.gap.models import (
     BASE_EFFECTS,
     FitSettings,
@@ -124,6 +125,7 @@ def assemble(sim: Model, reference: Model, selection: Selection, before_where: d
                         "params": trial.params_dict()})
     last = selection.rounds[-1]
     verdict = {"effects": selection.chosen, "tied_with": last.tied_with, "tie_reason": last.tie_reason,
+               "order": member_shares(selection, settings),
                "decision": _decision(selection), "dropped_again": selection.dropped,
                "params": {effect: effect_params(selection.final.params, effect) for effect in selection.chosen}}
     if last.undecided is not None:
@@ -145,13 +147,30 @@ def assemble(sim: Model, reference: Model, selection: Selection, before_where: d
         "ranking": ranking,
         "excluded": selection.excluded,
         "rounds": [{"base": r.before.name, "winner": r.winner.effect if r.winner else None, "tied_with": r.tied_with,
-                    "trials": {t.effect: {"improvement": t.improvement, "ci": list(t.ci), "status": t.status}
-                               for t in r.trials}} for r in selection.rounds],
+                    "decided_by": r.winner.notes if r.winner else [],
+                    "trials": {t.effect: {"improvement": t.improvement, "ci": list(t.ci), "status": t.status,
+                                          "share_of_whole": t.share_of_whole} for t in r.trials}}
+                   for r in selection.rounds],
         "verdict": verdict,
         "shrink": shrink,
         "shrink_ci": shrink_ci,
         "drift": drift,
     }
+
+
+def member_shares(selection: Selection, settings: DiagnosisSettings) -> list[dict]:
+    """The chosen effects in the order they were found, each with its share of the simulator's whole
+    held-out gap and of the gap that remained when it was added, both with 90 % intervals."""
+    whole = selection.rounds[0].before_errors
+    out = []
+    for r in selection.rounds:
+        if r.winner is None or r.winner.effect not in selection.chosen:
+            continue
+        share, low, high = bootstrap_ratio(r.winner.episode_errors, r.before_errors, settings.select, gap=whole)
+        out.append({"effect": r.winner.effect, "share_of_whole": share, "ci_of_whole": [low, high],
+                    "of_remaining": r.winner.improvement, "ci_of_remaining": list(r.winner.ci),
+                    "decided_by": r.winner.notes})
+    return out
 
 
 def effect_params(params: PlantParams, effect: str) -> dict:

@@ -3,7 +3,9 @@ and ``dcmotor up``, the main job, end to end."""
 
 from __future__ import annotations
 
+import json
 import os
+import stat
 import subprocess
 import sys
 from pathlib import Path
@@ -32,6 +34,12 @@ def bad_config(tmp_path) -> Path:
     (("learner", "--set", "gamma=2"), "gamma must lie in (0, 1]"),
     (("learner", "--data", "/nonexistent.npz"), "/nonexistent.npz: no such golf-cart session"),
     (("learner", "--threads", "0"), "--threads: must be >= 1"),
+    (("learner", "--set", "population=0"), "NFQSettings.population = 0: expected `int` >= 1"),
+    (("learner", "--set", "fit_rows=0"), "NFQSettings.fit_rows = 0: expected `int` >= 256"),
+    (("learner", "--set", "hidden=(16,40)"), "hidden widths must lie in 1..16"),
+    (("learner", "--set", "population=3", "validate_every=0"), "population = 3 needs validate_every > 0"),
+    (("learner", "--real-share", "0"), "--real-share: must be > 0"),
+    (("learner", "--model-params", "/nonexistent.json"), "/nonexistent.json"),
     (("actor", "--port", "/dev/nonexistent-cart"), "--port /dev/nonexistent-cart: no such serial device"),
     (("actor", "--port", "/dev/null", "--id", "sim-1"), "a hardware actor's id starts with 'cart-'"),
     (("actor", "--port", "/dev/null", "--run", "a b"), "run name 'a b'"),
@@ -89,6 +97,11 @@ def test_dcmotor_up_runs_the_whole_system_and_says_what_it_learned(tmp_path):
     run = next(p for p in tmp_path.iterdir() if p.name.startswith("up-"))
     assert (tmp_path / "latest").resolve() == run.resolve()
     assert (run / "policy.json").exists()
+    summary = json.loads((run / "summary.json").read_text())
+    assert 0.0 <= summary["greedy_success"] <= 1.0 and summary["device_greedy_success"] is None
+    assert summary["device_greedy_starts"] is None and summary["sims_model"] == "model" and summary["minutes"] == 0.6
+    assert summary["cart_episodes"] >= 1 and summary["iterations"] >= 1
+    assert f"{round(summary['greedy_success'] * 100)} of them" in out
     entities = {str(c.entity_path) for c in RrdReader(run / "recording.rrd").stream()}
     assert {"/learner/loss", "/actor/cart-0/position", "/actor/cart-0/reply_ms", "/actor/sim-up-0/success"} <= entities
     assert any(e.startswith("/learner/q_function") for e in entities)
@@ -96,3 +109,58 @@ def test_dcmotor_up_runs_the_whole_system_and_says_what_it_learned(tmp_path):
 
     commands = [r for r in read_records(run / "virtual_cart.jsonl") if r["event"] == "command"]
     assert commands[-1]["byte"] in (0x00, 0x80)  # every child stopped, the motor at 0
+    # secure by default: the learner signed with the run's key, and the cart acted on what verified
+    assert stat.S_IMODE((run / "keys" / "snapshot-signing.key").stat().st_mode) == 0o600
+    assert json.loads((run / "cart-0" / "snapshot_version.json").read_text())["version"] > 0
+
+
+def test_dcmotor_up_signs_its_snapshots_and_its_actors_verify_them(tmp_path):
+    from deploy.up import build_parser, make_run_keys, plan_children
+    from protocol.signing import SnapshotSigner, SnapshotVerifier
+    from tests.protocol.test_wire import snapshot
+
+    args = build_parser().parse_args(["--sims", "2"])
+    signing, verify = make_run_keys(tmp_path)
+    from actor.partition import Partition
+
+    planned = plan_children(args, "up-x", tmp_path, "tcp/127.0.0.1:1", "physics", Partition("off", who="test"))
+    children = {c.name: c.command for c in planned}
+    assert children["learner"][children["learner"].index("--signing-key") + 1] == str(signing)
+    for name in ("actor", "sims:0", "sims:1"):
+        assert children[name][children[name].index("--verify-key") + 1] == str(verify), name
+    assert stat.S_IMODE(signing.stat().st_mode) == 0o600
+    SnapshotVerifier(verify, "up-x").check(SnapshotSigner(signing, "up-x").sign(snapshot()))   # one key pair
+
+
+def test_the_progress_bar_says_iterations_and_snapshot_counts_not_version_stamps():
+    from deploy.supervise import Watch, _figures
+
+    watch = Watch(learner={"iteration": 12, "loss": 0.01, "version": 1797472516229},
+                  actors={"cart-0": {"episodes": 3, "successes": 1, "snapshots_taken": 7, "snapshot_age_s": 0.42}})
+    text = _figures(watch)
+    assert "learner iteration 12" in text and "cart took 7 snapshots, newest 0.4 s old" in text, text
+    assert "1797472516229" not in text and " v1" not in text
+
+
+@pytest.mark.slow
+def test_evaluate_runs_a_policy_on_the_device_from_the_fixed_starts(tmp_path):
+    """``dcmotor evaluate POLICY --port``: the wheel driven to each start, the policy greedy, the same figures."""
+    from protocol.policy_file import save_policy
+    from tests.learner.test_cli import some_policy
+    from tests.system import Processes
+
+    policy = tmp_path / "policy.json"
+    save_policy(policy, some_policy(), (1.0, 1.0, 1.0))
+    processes = Processes(tmp_path / "logs")
+    try:
+        processes.start("cart", "virtual-cart", "--seed", "3")
+        result = dcmotor("evaluate", str(policy), "--port", processes.port_of("cart"), "--starts", "2", "--priority", "0",
+                         timeout=120)
+    finally:
+        processes.stop_all()
+    assert result.returncode == 0, result.stderr[-2000:]
+    figures = json.loads(result.stdout.strip().splitlines()[-1])
+    assert figures["starts"] == 2 and figures["lost"] is None and 0.0 <= figures["success_rate"] <= 1.0
+    assert figures["start_error"] < 0.05  # the wheel was driven to each start first
+    refused = dcmotor("evaluate", str(policy), "--port", "/nonexistent/tty", timeout=60)
+    assert refused.returncode == 2 and "--port /nonexistent/tty: no such serial device" in refused.stderr

@@ -73,6 +73,10 @@ def vectors() -> list[tuple[str, bytes, dict]]:
     ack = wire.Ack("learner-c", ACTOR, 100, ((120, 130),), T_WALL)
     status = wire.Status("actor", ACTOR, {"next_seq": 3.0, "snapshot_in_use": 7.0}, "physics", T_WALL)
     about = wire.Status("learner", "learner-c", {"upto": 3.0, "held": 3.0}, ACTOR, T_WALL)
+    model = wire.Model("learner-c", 2, {"format": "dcmotor-plant/2", "motor": {"speed_per_volt": 4.5, "time_constant_s": 0.06},
+                                        "effects": {"latency": {"enabled": True, "steps": 1.0, "fraction": 0.0}}},
+                       {"rollout_10": 0.012, "prior_rollout_10": 0.02}, 2500, T_WALL)
+    model_map = raw(model)
     T, S, E, A = KEYS.transitions(ACTOR), KEYS.snapshot, KEYS.episodes(ACTOR), KEYS.ack(ACTOR)
 
     def with_batch(**fields) -> bytes:
@@ -103,6 +107,12 @@ def vectors() -> list[tuple[str, bytes, dict]]:
         ("status-actor.msgpack", wire.encode(status), KEYS.actor_status(ACTOR), ACCEPT, "an actor's heartbeat", {}),
         ("status-learner-about-actor.msgpack", wire.encode(about), KEYS.learner_status_of(ACTOR), ACCEPT,
          "the learner's heartbeat about one actor", {"upto": 3}),
+        ("model.msgpack", wire.encode(model), KEYS.model, ACCEPT, "the learner's model of the cart, version 2",
+         {"version": 2, "rows": 2500}),
+        ("model-infinite.msgpack", msgpack.packb(dict(model_map, motor={"speed_per_volt": float("inf")})), KEYS.model,
+         "InvalidFieldError", "a model with an infinite motor value", {}),
+        ("model-effect-not-a-map.msgpack", msgpack.packb(dict(model_map, effects={"latency": 1.0})), KEYS.model,
+         "MalformedMessageError", "an effect's values not a map", {}),
         # MessageTooLargeError
         ("too-large.msgpack", b"\x81" + b"\x00" * wire.MAX_MESSAGE_BYTES, T, "MessageTooLargeError",
          "8 MiB + 1 byte: refused before it is parsed", {}),

@@ -27,7 +27,7 @@ def kind_of_key(key: str) -> str:
     parts = key.split("/")
     if parts[2] == "actor":
         return {"transitions": "transitions", "episodes": "episode", "status": "status"}[parts[4]]
-    return {"snapshot": "snapshot", "ack": "ack", "status": "status"}[parts[3]]
+    return {"snapshot": "snapshot", "ack": "ack", "status": "status", "model": "model"}[parts[3]]
 
 
 def test_the_vectors_are_the_ones_the_generator_makes(tmp_path):

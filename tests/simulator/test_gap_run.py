@@ -51,7 +51,7 @@ def test_a_run_is_diagnosed_against_the_model_its_sims_used(tmp_path, capsys):
 
 @pytest.mark.parametrize("make, words", [
     ("empty", "holds no stored rows"),
-    ("schema", "schema version 7, this build reads 1"),
+    ("schema", f"schema version 7, this build reads {wire.SCHEMA}"),
     ("torn", "a torn tail"),
     ("few", "too few rows to decide"),
 ])

@@ -107,11 +107,11 @@ def test_a_dataset_of_another_schema_version_is_named(tmp_path):
     payload = bytearray(wire.encode(batch))
     key = payload.find(b"\xa6schema")  # the map's "schema" key; its value, 1, follows as one byte
     assert payload[key + 7] == wire.SCHEMA
-    payload[key + 7] = 2
+    payload[key + 7] = wire.SCHEMA + 1
     log = RecordLog(tmp_path / "old" / "dataset.log")
     log.append(bytes(payload))
     log.close()
-    with pytest.raises(SchemaVersionError, match="schema version 2, this build reads 1"):
+    with pytest.raises(SchemaVersionError, match=f"schema version {wire.SCHEMA + 1}, this build reads {wire.SCHEMA}"):
         read_run(tmp_path / "old")
 
 

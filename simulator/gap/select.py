@@ -31,7 +31,7 @@ from simulator.gap.judge import (  # noqa: F401  (SelectSettings, Trial, tied: p
     per_episode,
     tied,
 )
-from simulator.gap.lookalike import decide, tie_reason
+from simulator.gap.lookalike import decide, groups_of, tie_reason
 from simulator.gap.models import (
     FitSettings,
     Model,
@@ -182,7 +182,7 @@ def select(reference: Model, fit_episodes: Episodes, held: Starts, fit_settings:
     selection = Selection()
     current = reference
     whole = None
-    for _ in range(settings.max_effects):
+    while len(selection.chosen_so_far()) < settings.max_effects:
         names, excluded = candidates(current)
         selection.excluded.update(excluded)
         before = per_episode(combined(squared_errors(current, held)), held)
@@ -201,6 +201,14 @@ def select(reference: Model, fit_episodes: Episodes, held: Starts, fit_settings:
         undecided = None if winner else next((t for t in trials if t.status == "undecided"), None)
         if winner is not None and hold:
             winner = joint_refit(winner, fit_episodes, objective, held, fit_settings)
+        both = None
+        if ties and len(selection.chosen_so_far()) + 2 <= settings.max_effects:
+            both = joint_pair(winner, ties[0], fit_episodes, objective, held, fit_settings, settings, whole, log)
+        if both is not None:  # two effects that explain different starts: both are found, in this order
+            selection.rounds.append(Round(current, before, trials, winner, [], "", None))
+            selection.rounds.append(Round(winner.model, winner.episode_errors, [both], both, [], "", None))
+            current = both.model
+            continue
         selection.rounds.append(Round(current, before, trials, winner, [t.effect for t in ties], reason, undecided))
         if winner is None or ties:
             break  # a tie is not guessed past: the next round would build on a coin toss
@@ -208,6 +216,36 @@ def select(reference: Model, fit_episodes: Episodes, held: Starts, fit_settings:
     if len(selection.chosen) > 1:
         prune(selection, fit_episodes, objective, held, fit_settings, settings, whole, log)
     return selection
+
+
+def joint_pair(winner: Trial, other: Trial, fit_episodes: Episodes, objective: Objective, held: Starts,
+               fit_settings: FitSettings, settings: SelectSettings, whole: np.ndarray, log=print) -> Trial | None:
+    """Two tied effects that are no look-alikes of each other may each explain part of the gap (a pair
+    withheld): both added and refitted together, they are kept when the pair beats each alone
+    significantly (on the gap each leaves); the returned trial is ``other`` added to ``winner``."""
+    if groups_of(winner.effect, other.effect):
+        return None  # look-alikes tie because they explain the same starts: that is the answer
+    values = {k: v for k, v in other.model.params.effects[other.effect].items() if k != "enabled"}
+    start = winner.model.params.with_values(**{other.effect: values}).with_effects(on=[other.effect])
+    model = fit_model(f"{winner.model.name} + {other.effect}", start, fit_episodes, fit_settings,
+                      winner.model.observer_gain, objective)
+    errors = squared_errors(model, held)
+    pair = Trial(other.effect, model, per_episode(combined(errors), held), errors, free_count(other.effect))
+    against_other = Trial(winner.effect, model, pair.episode_errors, errors, free_count(winner.effect))
+    judge(pair, winner.episode_errors, settings, whole)
+    judge(against_other, other.episode_errors, settings, whole)
+    found = pair.status == "significant" and against_other.status == "significant"
+    log(f"gap: tied {winner.effect} and {other.effect} together: {100 * pair.improvement:+.1f}% "
+        f"[{100 * pair.ci[0]:+.1f}, {100 * pair.ci[1]:+.1f}] beyond {winner.effect} alone, "
+        f"{100 * against_other.improvement:+.1f}% [{100 * against_other.ci[0]:+.1f}, {100 * against_other.ci[1]:+.1f}] "
+        f"beyond {other.effect} alone: {'both found' if found else 'a tie'}")
+    if not found:
+        return None
+    note = (f"tied with {winner.effect} alone; together they close {100 * pair.improvement:.0f} % "
+            f"[{100 * pair.ci[0]:.0f}, {100 * pair.ci[1]:.0f}] of the gap {winner.effect} leaves and "
+            f"{100 * against_other.improvement:.0f} % of the gap {other.effect} leaves: both are missing")
+    pair.notes.append(note)
+    return pair
 
 
 def choose(trials: list[Trial], held: Starts, before: np.ndarray, settings: SelectSettings,

@@ -180,7 +180,7 @@ def run_case(case: Case, settings: SelftestSettings, network: QNetwork | None, l
     except GapError as error:  # the recording cannot support a diagnosis: that is the answer, and it is wrong
         log(f"selftest: {'+'.join(case.effects):<30} {case.policy:<6} -> cannot decide: {error}  wrong")
         return {"effects": list(case.effects), "policy": case.policy, "seed": case.seed, "engine": case.engine,
-                "decision": "cannot decide",
+                "visible": False, "decision": "cannot decide",
                 "reason": str(error), "named": [], "tied_with": [], "right": False, "shrink_rollout_50": 0.0,
                 "rollout_50": None, "parameter_error": {}, "seconds": round(time.time() - began, 1),
                 "transitions": len(real)}
@@ -260,6 +260,9 @@ def selftest_summary(results: list[dict]) -> dict:
         confusion.setdefault(f"{r['effects'][0]}" + ("/other" if r.get("engine") == "other" else ""),
                              Counter())[label] += 1
     detectable = [r for r in singles if r["effects"][0] not in UNDETECTABLE]
+    for r in results:  # a recording that cannot support a diagnosis at all (GapError) shows no effect either
+        if r["decision"] == "cannot decide" and "reason" in r:
+            r["visible"] = False
     visible = [r for r in detectable if r.get("visible", True)]
     shrinks = [r["shrink_rollout_50"] for r in detectable if r["right"]]
     errors = [v for r in results for v in r["parameter_error"].values()]
@@ -276,7 +279,8 @@ def selftest_summary(results: list[dict]) -> dict:
         "top1_visible_cases": len(visible),
         "top1_by_engine": {e: share([r for r in visible if r.get("engine", "library") == e])
                            for e in ("library", "other")},
-        "invisible_cases": [f"{r['effects'][0]}/{r['policy']}: footprint {r.get('footprint_rollout_50') or 0:.4f} rev"
+        "invisible_cases": [f"{r['effects'][0]}/{r['policy']}: " + (r["reason"] if "reason" in r else
+                                                                 f"footprint {r.get('footprint_rollout_50') or 0:.4f} rev")
                             for r in singles if not r.get("visible", True)],
         "pair_cases": len(pairs),
         "pair_accuracy": share(pairs),

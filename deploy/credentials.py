@@ -32,6 +32,8 @@ from protocol.commandline import Parser, output_dir
 from protocol.keys import check_actor, check_run
 
 VALID_DAYS = 825
+HANDSHAKE_TIMEOUT_MS = 30_000
+"""How long a session's handshake may take, opening (a client) or accepting (the router, a learner)."""
 
 
 def _private(path: Path, data: bytes) -> None:
@@ -171,6 +173,10 @@ def zenoh_config(role: str, directory: Path, mode: str, listen: list[str], conne
         "connect": {"endpoints": connect},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {
+            # the TLS and password handshake of a session on a busy machine may take seconds: a
+            # slow one is waited for (Zenoh's default is 10 s), and one that fails is tried again
+            # (protocol.transport.open_session)
+            "unicast": {"open_timeout": HANDSHAKE_TIMEOUT_MS, "accept_timeout": HANDSHAKE_TIMEOUT_MS},
             "link": {"tls": {
                 "root_ca_certificate": str(directory / "ca.pem"),
                 "listen_private_key": str(directory / f"{role}.key"),

@@ -14,13 +14,18 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
+import time
 from pathlib import Path
+from typing import Callable
 
 import msgspec
 import zenoh
 
 from protocol.keys import check_run
+
+log = logging.getLogger("dcmotor.transport")
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 DEFAULT_RUN = "default"
@@ -101,10 +106,53 @@ def config_from_options(args: argparse.Namespace | NetworkOptions, listens_by_de
     return config
 
 
-def open_session(config: zenoh.Config, what: str = "session") -> zenoh.Session:
-    """``zenoh.open`` with a message that says what could not be opened."""
+RETRY_FIRST_S, RETRY_MAX_S = 0.5, 8.0
+"""A session that cannot reach its endpoints is tried again after 0.5 s, then twice as long each
+time, never more than 8 s apart."""
+
+
+def open_session(config: zenoh.Config, what: str = "session", should_stop: Callable[[], bool] | None = None,
+                 patience_s: float | None = None) -> zenoh.Session:
+    """``zenoh.open``, tried again while its endpoints cannot be reached, with a log line saying why.
+
+    A Zenoh client makes one attempt (``connect/timeout_ms`` is 0 for clients, and the attempt is
+    bounded by ``transport/unicast/open_timeout``): a router or learner not up yet, or a TLS and
+    authentication handshake that does not finish in time on a busy machine, failed the role at
+    once. So this tries again, after ``RETRY_FIRST_S`` doubling up to ``RETRY_MAX_S``, until the
+    session opens, ``should_stop()`` (a stop signal) or ``patience_s`` (None: no limit) passes;
+    then TransportError says what could not be opened."""
+    began, attempt = time.monotonic(), 0
+    wait = RETRY_FIRST_S
+    while True:
+        attempt += 1
+        try:
+            return zenoh.open(config)
+        except zenoh.ZError as error:
+            endpoints = {k: config.get_json(f"{k}/endpoints") for k in ("listen", "connect")}
+            connect = _endpoint_list(endpoints["connect"])
+            reason = str(error).split(" at /", 1)[0].strip()
+            elapsed = time.monotonic() - began
+            unreachable = "Unable to connect" in reason
+            if not unreachable or (patience_s is not None and elapsed + wait > patience_s) or \
+                    (should_stop is not None and should_stop()):
+                raise TransportError(f"cannot open the Zenoh {what} (endpoints {endpoints}): {reason}"
+                                     + (f" (after {attempt} attempts in {elapsed:.0f} s)" if attempt > 1 else "")) from None
+            log.warning("%s: cannot reach %s yet (attempt %d, %.0f s so far): %s; trying again in %.1f s", what,
+                        connect, attempt, elapsed, reason, wait)
+        deadline = time.monotonic() + wait
+        while time.monotonic() < deadline:
+            if should_stop is not None and should_stop():
+                raise TransportError(f"cannot open the Zenoh {what}: stopped while waiting to reach {connect}")
+            time.sleep(min(0.1, max(deadline - time.monotonic(), 0.0)))
+        wait = min(wait * 2, RETRY_MAX_S)
+
+
+def _endpoint_list(endpoints_json: str) -> str:
+    """The connect endpoints of a config (JSON, a list or one per mode) as one line."""
     try:
-        return zenoh.open(config)
-    except zenoh.ZError as error:
-        endpoints = {k: config.get_json(f"{k}/endpoints") for k in ("listen", "connect")}
-        raise TransportError(f"cannot open the Zenoh {what} (endpoints {endpoints}): {error}") from None
+        endpoints = json.loads(endpoints_json)
+    except ValueError:
+        return endpoints_json
+    if isinstance(endpoints, dict):
+        endpoints = sorted({e for values in endpoints.values() for e in values})
+    return ", ".join(endpoints) if endpoints else "no endpoint"

@@ -196,5 +196,6 @@ def run_courier(block: SharedBlock, launch: CourierLaunch, should_stop: Callable
     """Open the session and telemetry ``launch`` names, then run a Courier until told to stop."""
     identity = launch.identity
     telemetry = Telemetry(identity.run, launch.rerun_save, launch.rerun_connect)
-    with transport.open_session(transport.config_from_options(launch.network), f"session of {identity.actor}") as session:
+    config = transport.config_from_options(launch.network)
+    with transport.open_session(config, f"session of {identity.actor}", should_stop=should_stop) as session:
         Courier(identity, launch.settings, block, session, telemetry).run(should_stop)

@@ -76,7 +76,7 @@ def main(argv: list[str]) -> int:
     state_dir = Path(args.state_dir) if args.state_dir else default_state_dir(args.run, "learner")
     stop = stop_event(args.seconds)
     try:
-        with transport.open_session(config, "learner session") as session:
+        with transport.open_session(config, "learner session", should_stop=stop.is_set) as session:
             service = LearnerService(settings, session, args.run, state_dir, data, args.rerun_save, args.rerun_connect,
                                      args.threads, args.signing_key)
             log.info("learner %s on run '%s', state in %s", service.id, args.run, state_dir)

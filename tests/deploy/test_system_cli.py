@@ -42,8 +42,6 @@ def bad_config(tmp_path) -> Path:
     (("sim-actor", "--params", "/nonexistent.json"), "--params"),
     (("sim-actor", "--sim", "knn", "--data", "/nonexistent"), "--sim knn"),
     (("router", "--listen", "nonsense"), "router"),
-    (("learner", "--zenoh-config", "deploy/zenoh/insecure/client.json5", "--connect", "tcp/127.0.0.1:9", "--state-dir", "{tmp}"),
-     "Unable to connect to any of [Single(tcp/127.0.0.1:9)]"),
     (("learner", "--signing-key", "/nonexistent.key"), "/nonexistent.key: no such snapshot-signing key file"),
     (("learner", "--signing-key", "{bad}", "--state-dir", "{tmp}"), "not a PEM private key"),
     (("sim-actor", "--verify-key", "{bad}", "--state-dir", "{tmp}"), "not a PEM public key"),
@@ -59,6 +57,30 @@ def test_bad_input_is_named_in_one_line(args, words, bad_config, tmp_path):
     assert result.returncode == 2, (result.stdout, result.stderr)
     assert words in result.stderr, result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_an_endpoint_nobody_answers_is_tried_again_with_a_log_line_saying_why_until_stopped(tmp_path):
+    """A client role (the learner through a router) whose router is not up: it does not exit at
+    once (Zenoh's clients make one attempt) but tries again, 0.5 s then twice as long each time,
+    saying why, and a SIGTERM stops it in order."""
+    import signal
+    import time
+
+    process = subprocess.Popen([sys.executable, "-m", "deploy.cli", "learner", "--zenoh-config",
+                                "deploy/zenoh/insecure/client.json5", "--connect", "tcp/127.0.0.1:9", "--state-dir",
+                                str(tmp_path)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        time.sleep(6)                                    # 0.5 + 1 + 2 s of waiting: at least three attempts
+        assert process.poll() is None, "it gave up"
+        process.send_signal(signal.SIGTERM)
+        out, _ = process.communicate(timeout=30)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    retries = [line for line in out.splitlines() if "learner session: cannot reach tcp/127.0.0.1:9 yet" in line]
+    assert len(retries) >= 3 and "Unable to connect to any of" in retries[0], out
+    assert "trying again in 0.5 s" in retries[0] and "trying again in 1.0 s" in retries[1], out
+    assert process.returncode == 2 and "stopped while waiting to reach" in out and "Traceback" not in out, out
 
 
 def test_a_port_that_does_not_speak_the_protocol_is_named(tmp_path):

@@ -81,3 +81,89 @@ def test_actor_and_learner_reach_each_other_only_through_the_router(namespaces, 
         if watcher is not None:
             watcher.close()
         processes.stop_all()
+
+
+BRIDGED = "10.231.9"
+"""The README's walk-through: the router .1, the learner .2 and the cart's PC .3 on one bridge
+(this namespace .254, for the watcher)."""
+
+
+@pytest.fixture
+def bridged():
+    """Three namespaces, router, learner and the cart's PC, on one bridge; deleted afterwards."""
+    if os.geteuid() != 0 or shutil.which("ip") is None:
+        cannot_run_here("network namespaces need root and iproute2's 'ip' (CI runs as root)")
+    tag = uuid.uuid4().hex[:6]
+    bridge, made = f"br{tag}", []
+
+    def ip(*args: str) -> None:
+        subprocess.run(["ip", *args], check=True, capture_output=True, text=True, timeout=10)
+
+    try:
+        ip("link", "add", bridge, "type", "bridge")
+        ip("addr", "add", f"{BRIDGED}.254/24", "dev", bridge)
+        ip("link", "set", bridge, "up")
+        for index, role in ((1, "r"), (2, "l"), (3, "c")):
+            ns = f"dcm{role}{tag}"
+            ip("netns", "add", ns)
+            made.append(ns)
+            ip("link", "add", f"vh{role}{tag}", "type", "veth", "peer", "name", f"vg{role}{tag}")
+            ip("link", "set", f"vg{role}{tag}", "netns", ns)
+            ip("link", "set", f"vh{role}{tag}", "master", bridge)
+            ip("link", "set", f"vh{role}{tag}", "up")
+            ip("-n", ns, "addr", "add", f"{BRIDGED}.{index}/24", "dev", f"vg{role}{tag}")
+            ip("-n", ns, "link", "set", f"vg{role}{tag}", "up")
+            ip("-n", ns, "link", "set", "lo", "up")
+    except (subprocess.CalledProcessError, OSError) as error:
+        for ns in made:
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+        subprocess.run(["ip", "link", "del", bridge], capture_output=True)
+        cannot_run_here(f"cannot make network namespaces here: {getattr(error, 'stderr', error)}")
+    yield dict(zip(("router", "learner", "cart_pc"), made))
+    for ns in made:
+        subprocess.run(["ip", "netns", "del", ns], capture_output=True, timeout=10)
+    subprocess.run(["ip", "link", "del", bridge], capture_output=True, timeout=10)
+
+
+def test_the_carts_pc_joins_the_secured_router_with_actor_and_sim_started_together_on_a_busy_machine(bridged, tmp_path):
+    """The README's two-machine walk-through in three namespaces, configs from ``dcmotor keys
+    --hosts`` the three addresses; two CPU-bound processes keep the machine busy, and the hardware
+    actor (on a virtual cart) and a sim actor start on the cart's PC at the same moment. Both
+    connect (a handshake that fails is tried again, saying why) and the learner stores both's rows."""
+    processes = Processes(tmp_path / "logs")
+    keys, run = tmp_path / "keys", "cart"
+    made = subprocess.run([sys.executable, "-m", "deploy.cli", "keys", "--out", str(keys), "--run", run, "--actors",
+                           "cart-0", "sim-lab-0", "--hosts", *(f"{BRIDGED}.{i}" for i in (1, 2, 3)),
+                           "--router", f"tcp/{BRIDGED}.1:7448"], capture_output=True, text=True, timeout=60)
+    assert made.returncode == 0, made.stderr
+    configs, verify = keys / "zenoh", ("--verify-key", str(keys / "snapshot-verify.pub"))
+    cart_pc = ("ip", "netns", "exec", bridged["cart_pc"])
+    busy: list[subprocess.Popen] = []
+    watcher = None
+    try:
+        processes.start("router", "router", "--zenoh-config", str(configs / "router.json5"),
+                        prefix=("ip", "netns", "exec", bridged["router"]))
+        processes.start("learner", "learner", "--run", run, "--zenoh-config", str(configs / "learner.json5"),
+                        "--state-dir", str(tmp_path / "learner"), "--signing-key", str(keys / "snapshot-signing.key"),
+                        prefix=("ip", "netns", "exec", bridged["learner"]))
+        processes.start("cart", "virtual-cart", "--seed", "4", "--realtime", prefix=cart_pc)
+        port = processes.port_of("cart")
+        busy = [subprocess.Popen([sys.executable, "-c", "while 1: pass"]) for _ in range(2)]
+        processes.start("cart-0", "actor", "--run", run, "--zenoh-config", str(configs / "cart-0.json5"), *verify,
+                        "--port", port, "--state-dir", str(tmp_path / "cart"), prefix=cart_pc)
+        processes.start("sim-lab-0", "sim-actor", "--run", run, "--zenoh-config", str(configs / "sim-lab-0.json5"),
+                        *verify, "--id", "sim-lab-0", "--sim", "physics", "--state-dir", str(tmp_path / "sim"),
+                        prefix=cart_pc)
+        watcher = Watcher(run, f"tls/{BRIDGED}.1:7448", configs / "watcher.json5")
+        actors = ("cart-0", "sim-lab-0")
+        watcher.wait(lambda w: all(w.get("learner", f"upto/{a}") > 0 and w.get(a, "snapshots_taken") >= 1 for a in actors),
+                     180, "both actors' rows stored and a snapshot taken by each, through the router")
+        for name in actors:
+            assert processes.running[name].poll() is None, processes.log(name)[-2000:]
+    finally:
+        for process in busy:
+            process.kill()
+            process.wait()
+        if watcher is not None:
+            watcher.close()
+        processes.stop_all()

@@ -12,7 +12,6 @@ on time.
 
 from __future__ import annotations
 
-import errno
 import os
 import select
 import threading
@@ -23,6 +22,7 @@ from typing import Any, Iterable
 
 from protocol.firmware import PERIOD_MS, TIMEOUT_MS
 from protocol.firmware_logic import REPLY_MS_MAX, FirmwareLogic
+from simulator.virtual_cart.arrivals import ArrivalReader
 from simulator.virtual_cart.faults import FaultInjector, FaultPlan
 from simulator.virtual_cart.record import Recorder
 from simulator.virtual_cart.socket_port import SocketPort
@@ -174,6 +174,9 @@ class VirtualCart:
         self.stop()
 
     def _close_port(self) -> None:
+        arrivals, self._arrivals = getattr(self, "_arrivals", None), None
+        if arrivals is not None:  # it reads the port: stopped before the port closes
+            arrivals.stop()
         if self._socket is not None:  # it owns the descriptor the loop used
             self._master, self._socket, port = None, None, self._socket
             port.close()
@@ -196,6 +199,8 @@ class VirtualCart:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.realtime_priority))
             except (PermissionError, OSError) as error:
                 self._recorder.add("warning", text=f"real-time priority not permitted: {error}")
+        self._arrivals = ArrivalReader(self._master, self.realtime_priority).start()
+        self._sent_ns = 0
         self._start_ns = time.perf_counter_ns()
         # A pulled cable does not wait for a loop top: the waits end at this instant too, the
         # silent wait for a PC after a timeout included (which may otherwise last for ever).
@@ -275,7 +280,8 @@ class VirtualCart:
                 elapsed_ms = (arrived_ns - sent_ns) // MS
                 logic.command_received(command, elapsed_ms)
                 self._recorder.add("command", arrived_ns, loop=loop, byte=command,
-                                   reply_ms=round((arrived_ns - sent_ns) / MS, 4), elapsed_ms=elapsed_ms, discarded=False)
+                                   reply_ms=round((arrived_ns - sent_ns) / MS, 4), elapsed_ms=elapsed_ms, discarded=False,
+                                   taken_ms=round((time.perf_counter_ns() - arrived_ns) / MS, 4))
                 next_top = top + PERIOD_MS * MS if elapsed_ms < PERIOD_MS else self._next_tick(arrived_ns)
                 next_top = self._skip_missed(next_top)
                 plant.advance(voltage, (next_top - plant_ns) / 1e9)
@@ -289,7 +295,8 @@ class VirtualCart:
                 elapsed_ms = (arrived_ns - sent_ns) // MS
                 logic.command_received(command, elapsed_ms)
                 self._recorder.add("command", arrived_ns, loop=loop, byte=command,
-                                   reply_ms=round((arrived_ns - sent_ns) / MS, 4), elapsed_ms=elapsed_ms, discarded=True)
+                                   reply_ms=round((arrived_ns - sent_ns) / MS, 4), elapsed_ms=elapsed_ms, discarded=True,
+                                   taken_ms=round((time.perf_counter_ns() - arrived_ns) / MS, 4))
                 next_top = self._next_tick(arrived_ns)
                 plant.advance(logic.voltage, (next_top - plant_ns) / 1e9)
             plant_ns, counts = next_top, plant.encoder_counts()
@@ -329,7 +336,7 @@ class VirtualCart:
             pass
 
     def _send(self, data: bytes, loop: int) -> int:
-        sent_ns = time.perf_counter_ns()
+        sent_ns = self._sent_ns = time.perf_counter_ns()
         if data and self._master is not None:
             try:
                 written = os.write(self._master, data)
@@ -342,7 +349,8 @@ class VirtualCart:
         return sent_ns
 
     def _receive(self, deadline_ns: int | None) -> tuple[int, int] | None:
-        """The next command byte and its arrival time, or None at the deadline.
+        """The next command byte and when it arrived (``ArrivalReader``'s stamp, never before the
+        status it answers was sent), or None at the deadline.
 
         With no deadline, waits until a byte comes, the duration ends, the unplug fault's time
         comes (``_Unplugged``) or stop() is called."""
@@ -350,26 +358,24 @@ class VirtualCart:
         unplug_ns = None if self._injector.unplugged else self._unplug_ns
         ends = [t for t in (deadline_ns, end_ns, unplug_ns) if t is not None]
         limit = min(ends) if ends else None
+        arrivals = self._arrivals
         while True:
+            taken = arrivals.take()
+            if taken is not None:  # on time if it came before the deadline, however late we look
+                return taken[0], max(taken[1], self._sent_ns)
+            if arrivals.failure is not None:
+                raise arrivals.failure
             timeout = None if limit is None else max(limit - time.perf_counter_ns(), 0) / 1e9
-            ready, _, _ = select.select([self._master, self._wake_read], [], [], timeout)
-            now = time.perf_counter_ns()
+            ready, _, _ = select.select([arrivals.ready_fd, self._wake_read], [], [], timeout if timeout is None
+                                        else min(timeout, 0.1))
             if self._wake_read in ready:
                 raise _Stopped("stopped")
-            if self._master in ready:
-                try:
-                    data = os.read(self._master, 1)
-                except BlockingIOError:
-                    continue
-                except OSError as error:
-                    if error.errno in (errno.EIO, errno.ECONNRESET):  # no client has the port open: nothing to read
-                        time.sleep(0.001)
-                        continue
-                    raise
-                if data:
-                    return data[0], now
-                time.sleep(0.001)  # a socket's client has gone (end of file) until the next connects
+            if arrivals.ready_fd in ready:
+                continue
+            now = time.perf_counter_ns()
             if limit is not None and now >= limit:
+                if arrivals.waiting:
+                    continue  # a byte the reader stamped while we woke: its stamp says whether in time
                 if deadline_ns is not None and deadline_ns <= limit:
                     return None
                 if unplug_ns is not None and unplug_ns <= limit:

@@ -7,8 +7,11 @@ Linux, so another process on the same machine can compare its own times with the
 - ``status``: one per loop top; ``loop``, ``counts`` (the encoder, before the int16 wrap),
   ``error`` (code or null), ``reply_ms`` (the figure byte 3 reports), ``voltage`` applied from
   this loop top, ``bytes`` actually sent (hex), ``position_rev`` (the plant's true position)
-- ``command``: a byte consumed; ``loop``, ``byte``, ``reply_ms`` (arrival minus that loop's status
-  send, exact), ``elapsed_ms`` (the integer ms the firmware counts), ``discarded``
+- ``command``: a byte consumed; ``t_ns`` its arrival (stamped as it was read, on a thread of its
+  own: ``simulator.virtual_cart.arrivals``), ``loop``, ``byte``, ``reply_ms`` (arrival minus that
+  loop's status send), ``elapsed_ms`` (the integer ms the firmware counts), ``discarded`` (it
+  answered a status the device had timed out on), ``taken_ms`` (arrival to the device loop taking
+  it: the device's own delay, not the PC's)
 - ``timeout``: no command within 50 ms of a status; the motor was stopped
 - ``fault``: ``kind`` = drop | corrupt | stall | unplug | overflow, with its details
 - ``end``: ``reason`` = duration | stopped | unplugged | error
@@ -101,6 +104,14 @@ def status_periods_ms(records: Iterable[dict[str, Any]]) -> np.ndarray:
 def reply_times_ms(records: Iterable[dict[str, Any]]) -> np.ndarray:
     """For each command the device consumed on time: arrival minus its status's send, ms."""
     return np.array([record["reply_ms"] for record in of_kind(records, "command") if not record["discarded"]])
+
+
+def reply_counts(records: Iterable[dict[str, Any]]) -> dict[str, int]:
+    """``replies``: commands the device took in time; ``discarded``: bytes it took after timing out
+    (each answers a status from before the timeout, so it is no reply); ``late``: its timeouts."""
+    commands = of_kind(records, "command")
+    discarded = sum(1 for record in commands if record["discarded"])
+    return {"replies": len(commands) - discarded, "discarded": discarded, "late": len(of_kind(records, "timeout"))}
 
 
 def summary_ms(values: np.ndarray) -> dict[str, float | int | None]:

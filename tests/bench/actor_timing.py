@@ -42,7 +42,8 @@ def device_figures(records: list[dict]) -> dict:
     periods = np.diff(sent) / 1e6
     regular = periods[periods < 45]  # periods that include a timeout's wait are not the clock's doing
     return {
-        "replies": int(len(commands)), "late_replies": int(late),
+        # replies are commands taken in time; bytes taken after a timeout answer nothing: apart
+        "replies": int(len(answered)), "discarded_commands": int(len(commands) - len(answered)), "late_replies": int(late),
         "reply_p50_ms": round(float(np.percentile(answered, 50)), 3), "reply_p99_ms": round(float(np.percentile(answered, 99)), 3),
         "reply_max_ms": round(float(answered.max()), 3),
         "replies_over_2ms": int((answered > 2).sum()), "replies_over_10ms": int((answered > 10).sum()),

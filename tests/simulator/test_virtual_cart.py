@@ -322,3 +322,47 @@ def test_serves_the_package_default_plant(device) -> None:
     statuses = exchange(client, voltage_to_command(0.6), 10)
     assert all(s.error is None for s in statuses[1:])
     assert cart.params_path is None and not of_kind(cart.records, "timeout")
+
+
+class BusyAfterSending(VirtualCart):
+    """The device busy 8 ms after each status it sends (its own work, or this process descheduled):
+    a command that comes meanwhile arrived then, as at a microcontroller's UART."""
+
+    def _send(self, data: bytes, loop: int) -> int:
+        sent_ns = super()._send(data, loop)
+        time.sleep(0.008)
+        return sent_ns
+
+
+def test_a_command_is_stamped_when_it_arrives_not_when_the_busy_device_reads_it(params_file: str) -> None:
+    cart = BusyAfterSending(params_path=params_file, seed=7)
+    client = serial.Serial(cart.open(), 115200, timeout=0.2)
+    try:
+        cart.start()
+        acknowledge(client)
+        exchange(client, 0, 20)                  # each answered at once, while the device is busy
+        time.sleep(0.05)
+        answered = [r for r in of_kind(cart.records, "command") if not r["discarded"]][1:]
+        replies = sorted(r["reply_ms"] for r in answered)
+        assert len(replies) >= 15 and replies[len(replies) // 2] < 4.0, replies   # the device's 8 ms not charged
+        assert sorted(r["taken_ms"] for r in answered)[len(answered) // 2] > 4.0    # but recorded, as its own
+    finally:
+        client.close()
+        cart.stop()
+
+
+def test_replies_are_counted_apart_from_discarded_commands_and_timeouts(device) -> None:
+    from simulator.virtual_cart.record import reply_counts
+
+    cart, client = device(seed=8)
+    acknowledge(client)
+    exchange(client, 0, 5)
+    read_frame(client)                                   # not answered: the device times out
+    with pytest.raises(TimeoutError):
+        read_frame(client, timeout_s=0.15)
+    client.write(b"\x00")                                # discarded: it answers that old status
+    exchange(client, 0, 3)
+    time.sleep(0.05)
+    counts = reply_counts(cart.records)
+    assert counts["discarded"] == 1 and counts["late"] == 1
+    assert counts["replies"] == sum(1 for r in of_kind(cart.records, "command") if not r["discarded"]) >= 8

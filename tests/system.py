@@ -165,6 +165,8 @@ class Watcher:
         self.versions: list[int] = []
         self.in_use: dict[str, list[int]] = {}
         self.refused = 0
+        self.heard: dict[str, float] = {}
+        """When (time.monotonic) each role's newest heartbeat came."""
 
     def poll(self) -> None:
         for subscriber in self._statuses:
@@ -178,11 +180,14 @@ class Watcher:
                 if status.role == "learner":
                     values = status.values if about is None else {f"{k}/{about}": v for k, v in status.values.items()}
                     self.status.setdefault("learner", {}).update(values)
+                    if about is None:
+                        self.heard["learner"] = time.monotonic()
                     continue
                 if about not in (None, status.id):
                     self.refused += 1
                     continue
                 self.status[status.id] = status.values
+                self.heard[status.id] = time.monotonic()
                 if status.role == "actor" and "snapshot_in_use" in status.values:
                     self.in_use.setdefault(status.id, []).append(int(status.values["snapshot_in_use"]))
         while (sample := self._snapshots.try_recv()) is not None:

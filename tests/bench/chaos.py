@@ -16,11 +16,15 @@ and unplugs it for 3 s. At the end the actors are stopped and drained, and:
 - ``late_replies_outside_stalls``: device timeouts other than those the stall and unplug cause;
 - ``crashes``: processes that ended without being killed by the schedule;
 - ``motor_zero_after_device_faults``: after each device fault, the device's next command is 0;
-- ``learning_after_faults``: after each fault the learner published a snapshot newer than any before it;
-- ``hostile_messages`` sent, ``hostile_rejected`` refused (counted by the receivers, summed over
-  their restarts: a message on the snapshot key reaches every actor; one on a key nobody
-  subscribes to, or that a latest-wins receiver overwrote unread, is counted by none);
-  ``hostile_acted_on``: hostile snapshots an actor used plus rows stored beyond those sent (0).
+- ``ring_overruns``: rows a loop overwrote in its ring before its courier numbered them (so
+  counted nowhere in ``lost``), summed over every actor's lives: target 0;
+- ``learning_after_faults``: after each fault, before the next, every actor took a newer snapshot
+  (its ``snapshot_in_use`` grew) and the learner stored more of every actor's rows (its
+  ``upto/<actor>`` grew): the actors' figures, not the learner's version (a clock, which grows anyway);
+- ``hostile``: per kind of hostile message, how many were sent and what became of them at every
+  receiver (refused, acted on, overwritten unread, unaccounted, not running: ``chaos_hostile``),
+  sent from a session of their own so that no sender counts its own; ``hostile_acted_on``: the
+  table's acted on plus rows stored beyond those sent (target 0).
 
 Needs root (the network namespace); the last line is one JSON object.
 """
@@ -37,16 +41,17 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-import msgpack  # noqa: E402
 import numpy as np  # noqa: E402
 
 from protocol import wire  # noqa: E402
-from protocol.keys import RunKeys  # noqa: E402
 from simulator.virtual_cart import read_records  # noqa: E402
-from tests.system import Processes, Watcher, free_endpoint, stored_sequences, veth_namespace  # noqa: E402
-from tests.protocol.test_wire import pack_snapshot, raw, snapshot, transitions  # noqa: E402
+from tests.bench.chaos_hostile import OLD_VERSION, HostileProbe  # noqa: E402
+from tests.system import Processes, Watcher, free_endpoint, loopback_session, stored_sequences, veth_namespace  # noqa: E402
+from tests.protocol.test_wire import snapshot  # noqa: E402
 
-NS, HOST_IF, NS_IF, HOST_IP, NS_IP = "dcmchaos", "vhchaos", "vgchaos", "10.233.1.1", "10.233.1.2"
+_TAG = os.getpid() % 250 + 1   # a namespace and a subnet of this run's own: another soak may be running
+NS, HOST_IF, NS_IF = f"dcmchaos{_TAG}", f"vhchaos{_TAG}", f"vgchaos{_TAG}"
+HOST_IP, NS_IP = f"10.233.{_TAG}.1", f"10.233.{_TAG}.2"
 
 
 def ip(*args: str) -> None:
@@ -54,29 +59,25 @@ def ip(*args: str) -> None:
 
 
 def make_namespace() -> None:
-    subprocess.run(["ip", "netns", "del", NS], capture_output=True)
+    subprocess.run(["ip", "netns", "del", NS], capture_output=True)  # one a killed run of this pid left
     veth_namespace(NS, HOST_IF, NS_IF, HOST_IP, NS_IP)
 
 
-def hostile_payloads(run: str, rng: np.random.Generator, old_signed: bytes, huge: bool) -> list[bytes]:
-    """One of each kind of bad message the issue lists, made fresh each round (the huge one on
-    one key per round: it is there to be refused unparsed, not to load the machine)."""
-    good = raw(snapshot(version=2**62))
-    nan_layer = dict(good["layers"][0], weight=np.full(32, np.nan, "<f4").tobytes())
-    batch = msgpack.unpackb(wire.encode(transitions(n=4, actor="sim-chaos-0")))
-    return [
-        rng.bytes(int(rng.integers(1, 400))),                                        # random bytes
-        wire.encode(snapshot(version=2**62))[: int(rng.integers(5, 200))],            # truncated msgpack
-        pack_snapshot(good, schema=99),                                               # unknown version
-        pack_snapshot(dict(good, version="latest")),                                  # wrong type
-        pack_snapshot(dict(good, layers=[nan_layer] + good["layers"][1:])),           # NaN weights
-        pack_snapshot(dict(good, input_scale=[float("inf")] * 3)),                    # infinite values
-        pack_snapshot(dict(good, layers=good["layers"][:1])),                         # wrong shape
-        msgpack.packb(dict(batch, count=60_000)),                                     # arrays shorter than claimed
-        *([b"\x81" + b"\x00" * (wire.MAX_MESSAGE_BYTES + 1)] if huge else []),     # a huge message
-        wire.encode(snapshot(version=2**62)),                                         # valid but unsigned
-        old_signed,                                                                   # a replayed old snapshot
-    ]
+def learning_after(fault_at: list[tuple[str, float]], progress: list, actors: list[str]) -> list[tuple[str, bool, dict]]:
+    """Per fault: whether, after it and before the next (or the end), every actor's snapshot in
+    use and the learner's upto for it both grew past what they were when it began."""
+    results = []
+    for index, (kind, when) in enumerate(fault_at):
+        until = fault_at[index + 1][1] if index + 1 < len(fault_at) else float("inf")
+        before = next((figures for t, figures in reversed(progress) if t <= when), None)
+        after = [figures for t, figures in progress if when < t < until]
+        detail = {}
+        for actor in actors:
+            in_use0, upto0 = before[actor] if before else (0.0, 0.0)
+            detail[actor] = {"snapshot": any(f[actor][0] > in_use0 for f in after),
+                             "stored": any(f[actor][1] > upto0 for f in after)}
+        results.append((kind, all(d["snapshot"] and d["stored"] for d in detail.values()), detail))
+    return results
 
 
 def device_figures(paths: list[Path]) -> dict:
@@ -141,7 +142,6 @@ def main() -> int:
     expected_exits: dict[str, int] = {}
     faults: dict[str, int] = {}
     crashes: list[str] = []
-    iterations_at: list[tuple[str, float, float]] = []   # (fault, time, newest snapshot version then)
     carts: list[Path] = []
     link = out / "cart-port"
 
@@ -181,22 +181,20 @@ def main() -> int:
         expected_exits[name] = 1
         processes.kill(name)
 
-    watcher = None
-    hostile_sent = hostile_round = 0
-    refused_total: dict[str, float] = {}   # summed over each process's lives (a restart starts from 0)
-    refused_last: dict[str, float] = {}
-    versions: list[tuple[float, float]] = []  # (when, the learner's snapshot version then)
+    watcher = intruder = probe = None
+    overruns_total: dict[str, float] = {}   # summed over each actor's lives (a restarted loop counts from 0)
+    overruns_last: dict[str, float] = {}
+    progress: list[tuple[float, dict[str, tuple[float, float]]]] = []  # (when, actor: (in use, learner's upto))
 
     def observe() -> None:
         watcher.poll()
-        for name in ["learner", *actors]:
-            value = watcher.get(name, "refused_messages")
-            last = refused_last.get(name, 0.0)
-            refused_total[name] = refused_total.get(name, 0.0) + (value - last if value >= last else value)
-            refused_last[name] = value
-        version = watcher.get("learner", "version")
-        if version and (not versions or version != versions[-1][1]):
-            versions.append((time.monotonic(), version))
+        for name in actors:
+            value = watcher.get(name, "ring_overruns")
+            last = overruns_last.get(name, 0.0)
+            overruns_total[name] = overruns_total.get(name, 0.0) + (value - last if value >= last else value)
+            overruns_last[name] = value
+        progress.append((time.monotonic(), {a: (watcher.get(a, "snapshot_in_use"), watcher.get("learner", f"upto/{a}"))
+                                            for a in actors}))
     try:
         start_router()
         time.sleep(1)
@@ -208,24 +206,23 @@ def main() -> int:
         for index in range(args.sims):
             start_sim(index)
         watcher = Watcher(run, local)
-        keys_of = RunKeys(run)
-        rng = np.random.default_rng(0)
         from protocol.signing import SnapshotSigner
 
-        old_signed = wire.encode(SnapshotSigner(keys / "snapshot-signing.key", run).sign(snapshot(version=5)))
-        hostile_keys = [keys_of.snapshot, keys_of.learner_status] + [k for a in actors for k in (
-            keys_of.transitions(a), keys_of.episodes(a), keys_of.actor_status(a), keys_of.ack(a))]
+        old_signed = wire.encode(SnapshotSigner(keys / "snapshot-signing.key", run).sign(snapshot(version=OLD_VERSION)))
+        intruder = loopback_session(connect=[local])   # subscribes to nothing: no sender counts its own
+        probe = HostileProbe(intruder, run, actors, old_signed)
+        fault_at: list[tuple[str, float]] = []
         schedule = [(0.10, "learner_kill"), (0.20, "router_kill"), (0.30, "network_cut"), (0.40, "sim_actor_kill"),
                     (0.50, "learner_kill"), (0.60, "cart_stall"), (0.70, "cart_unplug"), (0.80, "learner_kill")]
         began = time.monotonic()
-        next_hostile = began + 5
         while time.monotonic() - began < total:
             now = time.monotonic() - began
             while schedule and now >= schedule[0][0] * total:
                 _, kind = schedule.pop(0)
                 faults[kind] = faults.get(kind, 0) + 1
                 observe()
-                iterations_at.append((kind, time.monotonic(), max((v for _, v in versions), default=0.0)))
+                probe.interrupt()
+                fault_at.append((kind, time.monotonic()))
                 if kind == "learner_kill":
                     kill("learner")
                     time.sleep(2)
@@ -248,17 +245,8 @@ def main() -> int:
                     time.sleep(3)                                   # the cart closed its port; plug in another
                     expected_exits["cart0"] = 0
                     start_cart(1, None, None)
-            if time.monotonic() >= next_hostile:
-                huge_key = hostile_keys[hostile_round % len(hostile_keys)]
-                rounds = {key: hostile_payloads(run, rng, old_signed, huge=key == huge_key) for key in hostile_keys}
-                for kind in range(max(len(p) for p in rounds.values())):
-                    for key, payloads in rounds.items():
-                        if kind < len(payloads):
-                            watcher.session.put(key, payloads[kind])
-                            hostile_sent += 1
-                    time.sleep(0.03)  # receivers keep the latest message per key: give them time to see each
-                hostile_round += 1
-                next_hostile = time.monotonic() + 10
+            if time.monotonic() - began > 5:
+                probe.step(watcher)
             for name, process in list(processes.running.items()):
                 if process.poll() is not None and name not in expected_exits:
                     crashes.append(f"{name} (status {process.returncode})")
@@ -266,9 +254,7 @@ def main() -> int:
             observe()
             time.sleep(0.5)
         observe()
-        # learning went on after a fault: a snapshot newer than every one before it was published
-        learning = [(kind, any(t > when and v > then for t, v in versions)) for kind, when, then in iterations_at]
-        refused = dict(refused_total, watcher=float(watcher.refused))
+        learning = learning_after(fault_at, progress, actors)
         forged = sum(watcher.get(a, "forged_snapshots") for a in actors)
         names = {actor: "actor" if actor == "cart-0" else actor for actor in actors}
         for actor in actors:                      # stop acting; each courier stays until what it sent is stored
@@ -282,15 +268,15 @@ def main() -> int:
                 pass
             if (status := processes.stop(names[actor], timeout_s=200)) != 0:
                 crashes.append(f"{names[actor]} (status {status} at the stop)")
-        hostile_in_use = sum(v == 2**62 for seen in watcher.in_use.values() for v in seen)  # a hostile snapshot acted on
         regressions = 0
         for actor, seen in watcher.in_use.items():
             regressions += sum(1 for a, b in zip(seen, seen[1:]) if b < a and b != 0)  # 0: a restarted actor, not yet given one
         if (status := processes.stop("learner", timeout_s=60)) != 0:
             crashes.append(f"learner (status {status} at the stop)")
     finally:
-        if watcher is not None:
-            watcher.close()
+        for session in (watcher, intruder):
+            if session is not None:
+                session.close()
         processes.stop_all()
         subprocess.run(["ip", "netns", "del", NS], capture_output=True)
         if tuner is not None:
@@ -303,15 +289,20 @@ def main() -> int:
         seqs = stored.get(actor, np.array([], np.int64))
         duplicates += len(seqs) - len(np.unique(seqs))
         lost += count - int(np.isin(np.arange(count), seqs).sum())
+    unsent_stored = sum(int((np.unique(seqs) >= sent.get(actor, 0)).sum()) for actor, seqs in stored.items())
+    totals = probe.totals()
     report = {
         "faults": faults, "sent": sum(sent.values()), "stored": int(sum(len(np.unique(s)) for s in stored.values())),
         "lost": lost, "duplicates": duplicates, "drained": drained,
         **device_figures(carts),
+        "ring_overruns": int(sum(overruns_total.values())), "ring_overruns_by_actor": overruns_total,
         "crashes": len(crashes), "crashed": crashes, "snapshot_version_regressions": regressions,
-        "learning_after_faults": {f"{kind}@{i}": grew for i, (kind, grew) in enumerate(learning)},
-        "hostile_messages": hostile_sent, "hostile_rejected": int(sum(refused.values())),
-        "hostile_acted_on": int(hostile_in_use) + max(int(sum(len(np.unique(s)) for s in stored.values())) - sum(sent.values()), 0),
-        "hostile_rejected_by": refused, "forged_snapshots_refused": int(forged),
+        "learning_after_faults": {f"{kind}@{i}": ok for i, (kind, ok) in enumerate(learning)},
+        "learning_after_faults_detail": {f"{kind}@{i}": detail for i, (kind, _, detail) in enumerate(learning)},
+        "hostile_messages": probe.sent, "hostile_rounds": probe.rounds, "hostile_refused": totals["refused"],
+        "hostile_overwritten_unread": totals["overwritten_unread"], "hostile_unaccounted": totals["unaccounted"],
+        "hostile_acted_on": totals["acted_on"] + unsent_stored, "hostile": probe.table,
+        "forged_snapshots_refused": int(forged),
         "minutes": args.minutes, "sims": args.sims, "sent_by_actor": sent,
     }
     print(json.dumps(report))

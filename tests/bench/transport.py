@@ -11,7 +11,9 @@ each of them sent, once. Figures:
 - transition latency: a row's step -> in the learner's dataset (appended; the fit reads it), ms;
 - durable latency: a row's step -> the dataset made durable (fdatasync), when it is acknowledged, ms;
 - snapshot latency: a snapshot published -> the first step acting on it, at an actor, ms;
-- ingest: transitions stored per second over the measured part, all actors together.
+- ingest: transitions stored per second over the measured part, all actors together;
+- ring_overruns: rows a loop overwrote in its ring before its courier numbered them (so counted
+  nowhere in ``lost``), every actor together: target 0.
 
 The last line is one JSON object.
 """
@@ -75,6 +77,7 @@ def main() -> int:
             processes.stop(actor)
         drained = watcher.wait_all_stored(everyone, 120)
         sent = {a: int(watcher.get(a, "next_seq")) for a in everyone}
+        overruns = {a: int(watcher.get(a, "ring_overruns")) for a in everyone}
         processes.stop("learner")
     finally:
         watcher.close()
@@ -97,7 +100,8 @@ def main() -> int:
         "durable_latency_p99_ms": _round(learner.get("durable_latency_p99_ms/sim-rt-0")),
         "commit_p99_ms": _round(learner.get("commit_p99_ms")), "commit_max_ms": _round(learner.get("commit_max_ms")),
         "ingest_per_s": round(rate), "sent": sum(sent.values()), "received": int(sum(len(np.unique(v)) for v in stored.values())),
-        "lost": lost, "duplicates_stored": duplicates, "drained": drained,
+        "lost": lost, "ring_overruns": sum(overruns.values()), "ring_overruns_by_actor": overruns,
+        "duplicates_stored": duplicates, "drained": drained,
         "duplicates_dropped_by_learner": int(learner.get("duplicates", 0)), "learner_iterations": int(learner.get("iteration", 0)),
         "sims": args.sims, "wheels": args.wheels, "seconds": args.seconds,
     }

@@ -225,12 +225,17 @@ class Watcher:
 
 def journalled_rows(journal: Path) -> int:
     """Rows an actor has numbered and kept in its journal on disk (read while it runs), 0 if none."""
+    from protocol.recordlog import LogCorruptError
+
     rows = 0
     for segment in sorted(journal.glob("journal-*.log")):
-        with RecordLog(segment, read_only=True) as log:
-            for payload in log.records():
-                batch = wire.decode(payload, expect="transitions")
-                rows = max(rows, batch.first_seq + batch.count)
+        try:
+            with RecordLog(segment, read_only=True) as log:
+                for payload in log.records():
+                    batch = wire.decode(payload, expect="transitions")
+                    rows = max(rows, batch.first_seq + batch.count)
+        except (LogCorruptError, FileNotFoundError):  # a segment being made (no header yet) or just deleted
+            continue
     return rows
 
 

@@ -90,7 +90,12 @@ class LearnerService:
         self._trainer.start()
         child_end.close()
         self._trainer_starts += 1
-        kind, detail = self._pipe.recv() if self._pipe.poll(300) else ("failed", "the fit process did not start in 300 s")
+        began = time.monotonic()
+        while not self._pipe.poll(self.settings.status_every_s):  # heartbeats meanwhile: the intake is at work
+            if time.monotonic() - began > 300:
+                break
+            self._publish_status()
+        kind, detail = self._pipe.recv() if self._pipe.poll(0) else ("failed", "the fit process did not start in 300 s")
         if kind == "failed":
             self._trainer.join(timeout=5)
             raise CheckpointError(detail)

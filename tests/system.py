@@ -166,6 +166,8 @@ class Watcher:
         self.versions: list[int] = []
         self.in_use: dict[str, list[int]] = {}
         self.refused = 0
+        self.heard: dict[str, float] = {}
+        """When (time.monotonic) each role's newest heartbeat came."""
 
     def poll(self) -> None:
         for subscriber in self._statuses:
@@ -179,11 +181,14 @@ class Watcher:
                 if status.role == "learner":
                     values = status.values if about is None else {f"{k}/{about}": v for k, v in status.values.items()}
                     self.status.setdefault("learner", {}).update(values)
+                    if about is None:
+                        self.heard["learner"] = time.monotonic()
                     continue
                 if about not in (None, status.id):
                     self.refused += 1
                     continue
                 self.status[status.id] = status.values
+                self.heard[status.id] = time.monotonic()
                 if status.role == "actor" and "snapshot_in_use" in status.values:
                     self.in_use.setdefault(status.id, []).append(int(status.values["snapshot_in_use"]))
         while (sample := self._snapshots.try_recv()) is not None:
@@ -221,12 +226,17 @@ class Watcher:
 
 def journalled_rows(journal: Path) -> int:
     """Rows an actor has numbered and kept in its journal on disk (read while it runs), 0 if none."""
+    from protocol.recordlog import LogCorruptError
+
     rows = 0
     for segment in sorted(journal.glob("journal-*.log")):
-        with RecordLog(segment, read_only=True) as log:
-            for payload in log.records():
-                batch = wire.decode(payload, expect="transitions")
-                rows = max(rows, batch.first_seq + batch.count)
+        try:
+            with RecordLog(segment, read_only=True) as log:
+                for payload in log.records():
+                    batch = wire.decode(payload, expect="transitions")
+                    rows = max(rows, batch.first_seq + batch.count)
+        except (LogCorruptError, FileNotFoundError):  # a segment being made (no header yet) or just deleted
+            continue
     return rows
 
 

@@ -206,5 +206,6 @@ def run_courier(block: SharedBlock, launch: CourierLaunch, should_stop: Callable
     (``model_sink``: a sim actor that runs the learner's model of the cart)."""
     identity = launch.identity
     telemetry = Telemetry(identity.run, launch.rerun_save, launch.rerun_connect)
-    with transport.open_session(transport.config_from_options(launch.network), f"session of {identity.actor}") as session:
+    config = transport.config_from_options(launch.network)
+    with transport.open_session(config, f"session of {identity.actor}", should_stop=should_stop) as session:
         Courier(identity, launch.settings, block, session, telemetry, model_sink=model_sink).run(should_stop)

@@ -14,7 +14,9 @@ and the learner must hold every sequence number each of them sent, once. Figures
 - durable latency: a row's step -> the dataset made durable (fdatasync), when it is acknowledged, ms;
 - snapshot latency: a snapshot published -> the first step acting on it, at an actor, ms (the
   cart's steps are 20 ms apart, so up to 20 ms of it is waiting for the next step);
-- ingest: transitions stored per second over the measured part, all actors together.
+- ingest: transitions stored per second over the measured part, all actors together;
+- ring_overruns: rows a loop overwrote in its ring before its courier numbered them (so counted
+  nowhere in ``lost``), every actor together: target 0.
 
 The last line is one JSON object.
 """
@@ -87,6 +89,7 @@ def main() -> int:
             processes.stop("actor" if actor == "cart-0" else actor)
         drained = watcher.wait_all_stored(everyone, 120)
         sent = {a: int(watcher.get(a, "next_seq")) for a in everyone}
+        overruns = {a: int(watcher.get(a, "ring_overruns")) for a in everyone}
         processes.stop("learner")
     finally:
         watcher.close()
@@ -113,7 +116,8 @@ def main() -> int:
                                                           default=None)),
         "commit_p99_ms": _round(learner.get("commit_p99_ms")), "commit_max_ms": _round(learner.get("commit_max_ms")),
         "ingest_per_s": round(rate), "sent": sum(sent.values()), "received": int(sum(len(np.unique(v)) for v in stored.values())),
-        "lost": lost, "duplicates_stored": duplicates, "drained": drained,
+        "lost": lost, "ring_overruns": sum(overruns.values()), "ring_overruns_by_actor": overruns,
+        "duplicates_stored": duplicates, "drained": drained,
         "duplicates_dropped_by_learner": int(learner.get("duplicates", 0)), "learner_iterations": int(learner.get("iteration", 0)),
         "sims": args.sims, "wheels": args.wheels, "seconds": args.seconds, "partition": partition_line,
     }

@@ -261,5 +261,8 @@ TUNED: dict = {
     # the greedy policy swings from iteration to iteration (0.46 to 1.0 on validation starts within 50
     # episodes): the run's network is the best it showed on starts of its own (RESULTS.md)
     "validate_every": 10,
+    # one random action held for up to 8 steps reaches the fast, far states a coin per step never does
+    # (plant, 4 seeds, starts of seeds 1001 and 777: mean steps to goal 22.1/22.7 -> 21.3/20.4)
+    "explore_run": 8,
 }
 """What the ``tuned`` preset changes from the paper's settings (each change's share: README ablation)."""

@@ -76,15 +76,17 @@ class LearnerService:
         self._pub_status = session.declare_publisher(self.keys.learner_status, congestion_control=drop)
         self._queryable = session.declare_queryable(self.keys.snapshot, self._answer_query)
         self._token = session.liveliness().declare_token(self.keys.alive_learner)
+        # before the first heartbeat: the status carries its figures
+        self.models = ModelPublisher(session, self.keys, self.id, ModellerConfig(
+            str(self.state_dir), settings.model_prior, settings.model_every_s, settings.model_min_episodes,
+            settings.model_window_episodes))
         self.ingest.start()
         try:
             self._start_trainer()
         except BaseException:
+            self.models.close()
             self._close_intake()
             raise
-        self.models = ModelPublisher(session, self.keys, self.id, ModellerConfig(
-            str(self.state_dir), settings.model_prior, settings.model_every_s, settings.model_min_episodes,
-            settings.model_window_episodes))
 
     def _start_trainer(self) -> None:
         """Spawn the fit process and wait for it to say it is ready (or why it is not)."""

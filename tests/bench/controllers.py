@@ -1,6 +1,6 @@
 """Every controller on the same 100 starts, in both simulators: the table "a controller that works".
 
-    python tests/bench/controllers.py [--seeds 0 1 ... 7] [--starts-seed S] [--sims knn physics]
+    python tests/bench/controllers.py [--seeds 0 1 ... 7] [--starts-seed S ...] [--sims knn physics]
                                       [--sb3-seeds 0 1] [--cart-starts 20] [--cart-seeds 0 1] [--episodes N] [--data DIR]
 
 Per simulator and controller: success rate, mean steps to the goal, failures (entered the
@@ -16,8 +16,10 @@ controllers on the virtual cart in real time from the first ``--cart-starts`` st
 ``cart``: the classical controllers and the ``nfq_tuned`` networks of ``--cart-seeds`` on the virtual
 cart. A real-time run must not be starved of the CPU: with the learning under ``nice``, run the cart
 part on its own (``--cart-starts 0 --save-networks DIR``, then ``cart_loop.py DIR``); ``transfer.py
-DIR`` runs the saved networks in the other simulator. Last line: one JSON object, keys ``knn``, ``physics``
-(controller -> figures), ``cart``, ``seeds``.
+DIR`` runs the saved networks in the other simulator. ``--starts-seed`` (default: the fixed starts and
+those of seed 2612, which no tuning or selection has seen) evaluates the same networks and
+references from more start sets, under ``other_starts``.
+Last line: one JSON object, keys ``knn``, ``physics`` (controller -> figures), ``cart``, ``seeds``.
 """
 
 from __future__ import annotations
@@ -72,21 +74,22 @@ def ratio_to_oracle(steps: np.ndarray, oracle_steps: np.ndarray) -> float | None
     return round(float(steps[both].mean() / np.broadcast_to(oracle_steps, steps.shape)[both].mean()), 3)
 
 
-def nfq(settings: NFQSettings, seeds: list[int], dynamics, starts: np.ndarray, oracle_steps: np.ndarray,
-        networks: list | None = None) -> dict:
-    """Train one lane per seed, run the final networks greedily; their weights go into ``networks``."""
+def train_nfq(settings: NFQSettings, seeds: list[int], dynamics) -> tuple[list, dict]:
+    """One lane per seed: the final networks and what training says about them."""
     started = time.perf_counter()
     results = train_lanes([settings.replace(seed=s) for s in seeds], dynamics, TASK)
-    if networks is not None:
-        networks.extend(r.layers for r in results)
-    wall = time.perf_counter() - started
+    return results, {"wall_s_per_seed": round((time.perf_counter() - started) / len(seeds), 1),
+                     "parameters": settings.parameter_count}
+
+
+def nfq(results: list, training: dict, dynamics, starts: np.ndarray, oracle_steps: np.ndarray) -> dict:
+    """The trained networks run greedily from ``starts``."""
     played = greedy_episodes([r.layers for r in results], dynamics, TASK, starts,
-                             [r.settings.input_scale for r in results], settings.features)
-    rows, steps = figures(played, len(seeds))
+                             [r.settings.input_scale for r in results], results[0].settings.features)
+    rows, steps = figures(played, len(results))
     for row, result in zip(rows, results):
         row["train_successes"] = result.train_successes
-    return mean_over(rows, {"steps_ratio_to_oracle": ratio_to_oracle(steps, oracle_steps),
-                            "wall_s_per_seed": round(wall / len(seeds), 1), "parameters": settings.parameter_count})
+    return mean_over(rows, {"steps_ratio_to_oracle": ratio_to_oracle(steps, oracle_steps), **training})
 
 
 def make_simulator(name: str, args: argparse.Namespace):
@@ -97,17 +100,36 @@ def make_simulator(name: str, args: argparse.Namespace):
     return PlantDynamics(load_params())
 
 
-def simulator(name: str, dynamics, args: argparse.Namespace, classical: dict, starts: np.ndarray,
+def simulator(name: str, dynamics, args: argparse.Namespace, classical: dict, start_sets: list[np.ndarray],
               tuned_networks: list) -> dict:
+    """Every controller from the first start set; the oracle, the classical controllers and NFQ also
+    from the others (``other_starts``: the same trained networks, on starts nobody looked at)."""
     report = {}
-    started = time.perf_counter()
-    rows, oracle_steps = figures(controller_episodes(oracle_for(dynamics, TASK, args.beam), dynamics, TASK, starts), 1)
-    report["oracle"] = {**rows[0], "wall_s": round(time.perf_counter() - started, 1),
-                        "solvable_starts": int(np.isfinite(oracle_steps).sum())}
-    oracle_steps = oracle_steps[0]
-    for key, (controller, tuning) in classical.items():
-        rows, steps = figures(controller_episodes(controller, dynamics, TASK, starts), 1)
-        report[key] = {**rows[0], "steps_ratio_to_oracle": ratio_to_oracle(steps, oracle_steps), **tuning}
+    trained = {}
+    for key, settings in (("nfq_paper", NFQSettings.paper(episodes=args.episodes)),
+                          ("nfq_tuned", NFQSettings.tuned(episodes=args.episodes))):
+        trained[key] = train_nfq(settings, args.seeds, dynamics)
+    tuned_networks.extend(r.layers for r in trained["nfq_tuned"][0])
+    for index, starts in enumerate(start_sets):
+        figures_here = {}
+        started = time.perf_counter()
+        rows, oracle_steps = figures(controller_episodes(oracle_for(dynamics, TASK, args.beam), dynamics, TASK, starts), 1)
+        figures_here["oracle"] = {**rows[0], "wall_s": round(time.perf_counter() - started, 1),
+                                  "solvable_starts": int(np.isfinite(oracle_steps).sum())}
+        oracle_steps = oracle_steps[0]
+        for key, (controller, tuning) in classical.items():
+            rows, steps = figures(controller_episodes(controller, dynamics, TASK, starts), 1)
+            figures_here[key] = {**rows[0], "steps_ratio_to_oracle": ratio_to_oracle(steps, oracle_steps), **tuning}
+        for key, (results, training) in trained.items():
+            figures_here[key] = nfq(results, training, dynamics, starts, oracle_steps)
+            print(f"{name} starts {args.starts_seed[index]} {key}: {figures_here[key]['success_rate']} "
+                  f"+- {figures_here[key]['success_rate_std']}, steps x{figures_here[key]['steps_ratio_to_oracle']}",
+                  file=sys.stderr)
+        if index == 0:
+            report.update(figures_here)
+        else:
+            report.setdefault("other_starts", {})[str(args.starts_seed[index])] = figures_here
+    starts = start_sets[0]
     networks = authors_networks(args.data)
     rows, _ = figures(greedy_episodes(list(networks.values()), dynamics, TASK, starts), len(networks))
     report["authors_nets"] = {**mean_over(rows), "success_min": min(r["success_rate"] for r in rows),
@@ -119,18 +141,14 @@ def simulator(name: str, dynamics, args: argparse.Namespace, classical: dict, st
                 for seed in args.sb3_seeds]
         report["sb3_dqn"] = mean_over(runs, {"seeds": args.sb3_seeds,
                                              "wall_s_per_seed": round((time.perf_counter() - started) / len(runs), 1)})
-    for key, settings in (("nfq_paper", NFQSettings.paper(episodes=args.episodes)),
-                          ("nfq_tuned", NFQSettings.tuned(episodes=args.episodes))):
-        report[key] = nfq(settings, args.seeds, dynamics, starts, oracle_steps,
-                          tuned_networks if key == "nfq_tuned" else None)
-        print(f"{name} {key}: {report[key]['success_rate']} +- {report[key]['success_rate_std']}", file=sys.stderr)
     return report
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", type=int, nargs="+", default=list(range(8)))
-    parser.add_argument("--starts-seed", type=int, default=EVAL_SEED)
+    parser.add_argument("--starts-seed", type=int, nargs="+", default=[EVAL_SEED, 2612],
+                        help="evaluation start sets: the first gives the main figures, the others other_starts")
     parser.add_argument("--sims", nargs="+", default=["knn", "physics"], choices=["knn", "physics"])
     parser.add_argument("--sb3-seeds", type=int, nargs="*", default=[0, 1])
     parser.add_argument("--cart-starts", type=int, default=20)
@@ -145,13 +163,13 @@ def main() -> int:
         print(f"no golf-cart data at {args.data}: the 1-NN simulator is left out", file=sys.stderr)
         args.sims = [s for s in args.sims if s != "knn"]
     torch.set_num_threads(1)
-    starts = fixed_starts(seed=args.starts_seed, task=TASK)
+    start_sets = [fixed_starts(seed=seed, task=TASK) for seed in args.starts_seed]
     classical = {name: tuned_classical(name, TASK) for name in ("pid", "bang_bang")}
     report: dict = {"seeds": args.seeds, "starts_seed": args.starts_seed, "episodes": args.episodes}
     tuned = {name: [] for name in args.sims}
     for name in args.sims:
         dynamics = make_simulator(name, args)
-        report[name] = simulator(name, dynamics, args, classical, starts, tuned[name])
+        report[name] = simulator(name, dynamics, args, classical, start_sets, tuned[name])
     settings = NFQSettings.tuned()
     if args.save_networks:
         folder = Path(args.save_networks)
@@ -163,7 +181,7 @@ def main() -> int:
     if args.cart_starts:
         from cart_loop import cart_report
         report["cart"] = cart_report(classical, {learned: [tuned[learned][args.seeds.index(s)] for s in args.cart_seeds]
-                                                 for learned in args.sims}, starts[:args.cart_starts], settings)
+                                                 for learned in args.sims}, start_sets[0][:args.cart_starts], settings)
     print(json.dumps(report))
     return 0
 

@@ -37,8 +37,8 @@ def closing_lines(args, run: str, out: Path, watch: Watch, sim: str, why: str, c
                  f"steps, more with the repositioning between episodes), {summary['cart_successes']} of them ending on "
                  f"target; the sim actors ran {summary['sim_episodes']} episodes in {sim}.")
     lines.append(f"The learner ran {summary['iterations']} NFQ iterations on {summary['stored_rows']:,} stored "
-                 f"transitions and published a snapshot after each (the last is version "
-                 f"{int(watch.learner.get('version', 0))}; versions only grow).")
+                 f"transitions and published a snapshot after each, the best network its validation had found; the "
+                 f"cart acted on {summary['cart_snapshots_taken']} of them.")
     if summary["greedy_success"] is not None:
         model = "the virtual cart's model" if not args.port else "the project's model of the golf cart, not this device"
         lines.append(f"Greedy test: the final policy, run without exploration from the 100 fixed starts on the physics "
@@ -58,7 +58,7 @@ def closing_lines(args, run: str, out: Path, watch: Watch, sim: str, why: str, c
     lines.append(f"Simulator: {why}.")
     if summary.get("model_version"):
         lines.append(f"The sims ran the learner's model of the cart up to version {summary['model_version']} (fitted on "
-                     f"the cart's latest {summary['model_rows']} transitions); predicting those 10 steps ahead it was "
+                     f"the cart's latest {summary['model_rows']:,} transitions); predicting those 10 steps ahead it was "
                      f"off by {summary['model_rollout_10']:.4f} rev (RMSE; the shipped plant "
                      f"{summary['model_prior_rollout_10']:.4f}), 50 steps ahead {summary['model_rollout_50']:.4f} rev.")
     elif sim == "model":
@@ -88,8 +88,11 @@ def run_summary(args, out: Path, watch: Watch, sim: str, why: str) -> dict:
                "stored_rows": int(watch.learner.get("stored_rows", 0)), "greedy_success": None,
                "greedy_steps_to_goal": None, "greedy_failures": None, "device": args.port,
                "device_greedy_success": None, "device_greedy_starts": None, "device_steps_to_goal": None,
-               **{k: watch.learner[k] for k in ("model_version", "model_rows", "model_rollout_10", "model_rollout_50",
-                                                "model_prior_rollout_10", "model_prior_rollout_50") if k in watch.learner},
+               "snapshots_published": int(watch.learner.get("snapshots_published", 0)),
+               "cart_snapshots_taken": int(cart.get("snapshots_taken", 0)),
+               **{k: int(watch.learner[k]) for k in ("model_version", "model_rows") if k in watch.learner},
+               **{k: watch.learner[k] for k in ("model_rollout_10", "model_rollout_50", "model_prior_rollout_10",
+                                                "model_prior_rollout_50") if k in watch.learner},
                "model_waiting": watch.learner_text or None}
     if watch.snapshot is None:
         return summary

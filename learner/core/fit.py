@@ -77,8 +77,10 @@ class StackedMLP:
         return [p for pair in zip(self.weights, self.biases) for p in pair]
 
     def numpy_layers(self) -> list[tuple[np.ndarray, np.ndarray]]:
-        """Weights as numpy in the (lanes, fan_in, fan_out) / (lanes, 1, fan_out) convention."""
-        return [(np.ascontiguousarray(np.swapaxes(w.numpy(), 1, 2)), np.ascontiguousarray(np.swapaxes(b.numpy(), 1, 2)))
+        """Weights as numpy in the (lanes, fan_in, fan_out) / (lanes, 1, fan_out) convention: copies,
+        never views (a transposed axis of length 1 is contiguous already, and a view of it would go on
+        changing with the fit under whoever kept it)."""
+        return [(np.swapaxes(w.numpy(), 1, 2).copy(), np.swapaxes(b.numpy(), 1, 2).copy())
                 for w, b in zip(self.weights, self.biases)]
 
     def set_lanes(self, lanes: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray]]) -> None:

@@ -150,6 +150,8 @@ class NFQ:
         """Optional factor per source index on every row's weight in the fit (None: all 1)."""
         self._draws = [torch.Generator().manual_seed(int(np.random.SeedSequence([s.seed, 2]).generate_state(1)[0]))
                        for s in lane_settings]  # each lane's draw of the rows a fit uses (``fit_rows``)
+        self.last_draw: torch.Tensor | None = None
+        """The row indices (lanes, fit_rows) the last iteration drew, or None where it used every row."""
 
     # -- what the actors should do next ----------------------------------------------------
 
@@ -256,6 +258,7 @@ class NFQ:
         """``iterations`` NFQ iterations on every row so far: targets from the current network,
         a reset where due (after the first targets, as the authors do), then Rprop."""
         first = self.settings[0]
+        self.last_draw = None
         inputs, next_states, costs, bootstrap, row_weight = self.patterns.view(self.source_weights, first.weigh_repeats)
         if first.fit_rows and inputs.shape[-1] > first.fit_rows:
             inputs, next_states, costs, bootstrap, row_weight = self._draw_rows(
@@ -283,6 +286,7 @@ class NFQ:
         1/k: the fit's loss and gradient stay unbiased estimates of the whole pattern set's."""
         index = torch.stack([torch.multinomial(row_weight[lane], k, replacement=True, generator=self._draws[lane])
                              for lane in range(self.lanes)])                          # (lanes, k)
+        self.last_draw = index
         per_feature = index[:, None, :]
         return (torch.gather(inputs, 2, per_feature.expand(-1, inputs.shape[1], -1)),
                 torch.gather(next_states, 2, per_feature.expand(-1, next_states.shape[1], -1)),

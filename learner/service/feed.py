@@ -101,9 +101,10 @@ class Feed:
                 weights[sims] *= (1 - s.real_share) / s.real_share * real_mass / sim_mass
         self.nfq.source_weights = None if bool((weights == 1).all()) else weights
 
-    def rows_by_kind(self) -> dict[str, int]:
-        """Distinct rows the fit holds, per kind of source (lane 0; every lane holds the same)."""
+    def rows_by_kind(self, drawn: torch.Tensor | None = None) -> dict[str, int]:
+        """Distinct rows the fit holds, per kind of source (lane 0; every lane holds the same); or, given
+        the row indices of lane 0's last draw (``NFQ.last_draw[0]``), the rows that draw took, per kind."""
         patterns, used = self.nfq.patterns, int(self.nfq.patterns.rows[0])
-        source = patterns.source[0, :used]
+        source = patterns.source[0, :used] if drawn is None else patterns.source[0][drawn]
         sims = torch.isin(source, self._sim_sources())
         return {"sim": int(sims.sum()), "hint": int((source == 0).sum()), "real": int((~sims & (source != 0)).sum())}

@@ -142,7 +142,8 @@ class Trainer:
         began = time.perf_counter()
         self.report = self.nfq.iterate()
         self.iteration_s = time.perf_counter() - began
-        self.drawn = self.feed.rows_by_kind() if self.settings.nfq.fit_rows is None else self._drawn_by_kind()
+        draw = self.nfq.last_draw
+        self.drawn = self.feed.rows_by_kind(None if draw is None else draw[0])
         if self.chooser.due():
             self._follow_model()
             began = time.perf_counter()
@@ -171,13 +172,6 @@ class Trainer:
                 self.model_version = int(document["version"])
             except (ParamsError, KeyError) as error:
                 log.warning("model %s not used for validation: %s", document.get("version"), error)
-
-    def _drawn_by_kind(self) -> dict[str, int]:
-        """The rows of the last draw, per kind, scaled from the kinds' shares of the fit's weight."""
-        held = self.feed.rows_by_kind()
-        total = sum(held.values())
-        budget = min(self.settings.nfq.fit_rows, total)
-        return {kind: int(round(budget * rows / total)) if total else 0 for kind, rows in held.items()}
 
     def directions(self) -> wire.Directions:
         """What the cart does next: exploration falls with its own episodes (from ``cart_epsilon``

@@ -164,3 +164,20 @@ def test_set_lanes_and_reset_lanes_touch_only_those_lanes():
     steps, previous = flat(optimizer.steps), flat(optimizer.previous)
     assert (steps[1] == RpropSettings().initial_step).all() and (previous[1] == 0).all()
     assert not (steps[0] == RpropSettings().initial_step).all() and not (previous[0] == 0).all()
+
+
+@pytest.mark.parametrize("lanes", [1, 2])
+def test_a_network_taken_from_the_fit_does_not_change_as_the_fit_goes_on(lanes):
+    """numpy_layers hands out copies: a network kept (the best so far, the one to publish) must not
+    follow the live weights, whose last layer and biases transpose to arrays numpy calls contiguous."""
+    layers = init_weights(ARCHITECTURES[91], np.random.default_rng(4), lanes=lanes)
+    x, target, row_weight = regression_problem(lanes, [200] * lanes, seed=4)
+    net = StackedMLP(layers)
+    kept = net.numpy_layers()
+    before = [(w.copy(), b.copy()) for w, b in kept]
+    settings = RpropSettings(max_epochs=20)
+    fit(net, StackedRprop(net, settings), x, target, row_weight, settings)
+    for (w, b), (w0, b0) in zip(kept, before):
+        np.testing.assert_array_equal(w, w0)
+        np.testing.assert_array_equal(b, b0)
+    assert any(not np.array_equal(w, w0) for (w, _), (w0, _) in zip(net.numpy_layers(), before))

@@ -72,22 +72,23 @@ def test_a_population_run_returns_the_network_that_validated_best():
     assert again.best[0]["mean_cost"] == pytest.approx(chosen["mean_cost"])
 
 
+def flat_batch(actor: str, n: int, first: int = 0, seed: int = 1) -> wire.Transitions:
+    """``n`` rows at rest near the target from ``actor`` (real for cart-*, else simulated)."""
+    rng = np.random.default_rng(seed)
+    state = np.column_stack([rng.uniform(-0.5, 0.5, n), rng.uniform(-0.02, 0.02, n), np.zeros(n), np.zeros(n)])
+    arrays = {"episode": np.zeros(n, np.int64), "step": np.arange(n, dtype=np.int32), "t_monotonic": np.zeros(n),
+              "t_wall": np.zeros(n), "state": state, "action": rng.integers(0, 2, n).astype(np.uint8),
+              "command": np.zeros(n), "cost": np.full(n, 0.001), "next_state": state,
+              "end": np.zeros(n, np.uint8), "policy_version": np.zeros(n, np.int64), "period_ms": np.full(n, 20.0, np.float32)}
+    return wire.Transitions(actor, "real" if actor.startswith("cart-") else "sim", "x", first, arrays)
+
+
 def test_the_fit_keeps_a_share_for_the_carts_rows_however_many_sim_rows_come():
     settings = LearnerSettings(nfq=NFQSettings.tuned(), real_share=0.25, sim_window=0)
     nfq = NFQ([settings.nfq], TASK)
     feed = Feed(nfq, settings)
-    rng = np.random.default_rng(1)
-
-    def batch(actor: str, n: int, first: int) -> wire.Transitions:
-        state = np.column_stack([rng.uniform(-0.5, 0.5, n), rng.uniform(-0.02, 0.02, n), np.zeros(n), np.zeros(n)])
-        arrays = {"episode": np.zeros(n, np.int64), "step": np.arange(n, dtype=np.int32), "t_monotonic": np.zeros(n),
-                  "t_wall": np.zeros(n), "state": state, "action": rng.integers(0, 2, n).astype(np.uint8),
-                  "command": np.zeros(n), "cost": np.full(n, 0.001), "next_state": state,
-                  "end": np.zeros(n, np.uint8), "policy_version": np.zeros(n, np.int64), "period_ms": np.full(n, 20.0, np.float32)}
-        return wire.Transitions(actor, "real" if actor.startswith("cart-") else "sim", "x", first, arrays)
-
-    feed.batch(batch("cart-0", 200, 0))
-    feed.batch(batch("sim-a", 5000, 0))
+    feed.batch(flat_batch("cart-0", 200))
+    feed.batch(flat_batch("sim-a", 5000))
     feed.weigh()
     *_, weight = nfq.patterns.view(nfq.source_weights)
     sims = torch.isin(nfq.patterns.source[0, :weight.shape[1]], torch.tensor([feed.sources["sim-a"]]))
@@ -95,17 +96,38 @@ def test_the_fit_keeps_a_share_for_the_carts_rows_however_many_sim_rows_come():
     assert feed.rows_by_kind()["real"] == 200 and feed.rows_by_kind()["sim"] == 5000
 
 
-def test_the_learner_publishes_the_network_that_validates_best_and_keeps_it_against_worse():
-    nfq = filled(NFQSettings.tuned(validation_starts=10), rows=200, lanes=2)
+def test_the_drawn_rows_reported_per_kind_are_the_rows_the_fit_drew():
+    """With a row budget the cart's rows are a quarter of the draw (their weight), not their share of
+    the distinct rows held (200 of 5,200): the figure the status and the recording show."""
+    settings = LearnerSettings(nfq=NFQSettings.tuned(fit_rows=1000, max_epochs=2), real_share=0.25, sim_window=0)
+    nfq = NFQ([settings.nfq], TASK)
+    feed = Feed(nfq, settings)
+    feed.batch(flat_batch("cart-0", 200))
+    feed.batch(flat_batch("sim-a", 5000))
+    feed.weigh()
+    nfq.iterate()
+    drawn = feed.rows_by_kind(nfq.last_draw[0])
+    assert sum(drawn.values()) == 1000
+    assert 180 <= drawn["real"] + drawn["hint"] <= 320, drawn
+
+
+@pytest.mark.parametrize("lanes", [1, 2])
+def test_the_learner_publishes_the_network_that_validates_best_and_keeps_it_against_worse(lanes):
+    nfq = filled(NFQSettings.tuned(validation_starts=10), rows=200, lanes=lanes)
     chooser = Chooser(nfq, every_s=0.0)
     plant = PlantDynamics(load_params())
     assert chooser.network()[0][0].shape == nfq.layers(0)[0][0].shape  # lane 0's before any round
     chooser.consider(plant)
     kept, cost = chooser.network(), chooser.chosen_figures.mean_cost
+    kept_values = [(w.copy(), b.copy()) for w, b in kept]
     assert cost == min(f.mean_cost for f in chooser.lane_figures)
     nfq.net.flat.zero_()  # every lane now the same constant network: the chosen one is validated again
-    chooser.consider(plant)
-    assert chooser.chosen_figures.mean_cost <= cost + 1e-12 or chooser.network() is not kept
+    changed = chooser.consider(plant)
+    for (w, b), (w0, b0) in zip(kept, kept_values):  # the kept network is its own, not the fit's live weights
+        np.testing.assert_array_equal(w, w0)
+        np.testing.assert_array_equal(b, b0)
+    if not changed:  # the same network in the same model: the same figures
+        assert chooser.chosen_figures.mean_cost == pytest.approx(cost)
     assert chooser.figures()["validation_rounds"] == 2
 
 

@@ -109,17 +109,16 @@ class NFQ:
     synchronous loop) and the learner process (``learner.service.process``: rows arrive from actors over
     the wire, iterations run back to back). Everything that depends on the run's progress
     (exploration, start positions, resets) is counted over *episodes received*, so both
-    drivers follow the same schedule whatever the order in which data arrive.
-
-    Each lane owns a generator seeded by its settings; the learner draws its hint rows from it,
-    and the synchronous driver draws its starts and exploration from it too, so a seed replays.
+    drivers follow the same schedule whatever the order in which data arrive. Each lane owns a
+    generator seeded by its settings (hint rows; the synchronous driver's starts and exploration),
+    so a seed replays.
     """
 
     def __init__(self, lane_settings: list[NFQSettings], task: TaskSettings = TaskSettings(),
                  capacity: int | None = None):
         first = lane_settings[0]
-        shared = ("parameters", "hidden", "features", "explore_run", "weigh_repeats", "mirror", "episodes", "value_transform", "tolerance", "window", "min_epochs",
-                  "iterations", "action_gap", "fit_rows")
+        shared = ("parameters", "hidden", "features", "explore_run", "weigh_repeats", "mirror", "episodes",
+                  "value_transform", "tolerance", "window", "min_epochs", "iterations", "action_gap", "fit_rows")
         for name in shared:
             if any(getattr(s, name) != getattr(first, name) for s in lane_settings):
                 raise ValueError(f"lanes trained together must share {', '.join(shared)}; '{name}' differs")
@@ -144,14 +143,12 @@ class NFQ:
         self.episodes = np.zeros(self.lanes, dtype=np.int64)
         """Episodes received per lane (the clock of every schedule)."""
         self._episodes_at_fit = np.zeros(self.lanes, dtype=np.int64)
-        self.iterations = 0
-        """Calls of ``iterate`` so far."""
+        self.iterations = 0  # calls of ``iterate`` so far
         self.source_weights: torch.Tensor | None = None
         """Optional factor per source index on every row's weight in the fit (None: all 1)."""
         self._draws = [torch.Generator().manual_seed(int(np.random.SeedSequence([s.seed, 2]).generate_state(1)[0]))
                        for s in lane_settings]  # each lane's draw of the rows a fit uses (``fit_rows``)
-        self.last_draw: torch.Tensor | None = None
-        """The row indices (lanes, fit_rows) the last iteration drew, or None where it used every row."""
+        self.last_draw: torch.Tensor | None = None  # rows (lanes, fit_rows) the last iteration drew; None: all
 
     # -- what the actors should do next ----------------------------------------------------
 

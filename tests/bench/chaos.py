@@ -306,7 +306,7 @@ def main() -> int:
         **device_figures(carts),
         "ring_overruns": int(sum(overruns_total.values())), "ring_overruns_by_actor": overruns_total,
         "crashes": len(crashes), "crashed": crashes, "snapshot_version_regressions": regressions,
-        "learning_after_faults": {f"{kind}@{i}": ok for i, (kind, ok) in enumerate(learning)},
+        "learning_after_faults": {f"{kind}@{i}": ok for i, (kind, ok, _) in enumerate(learning)},
         "learning_after_faults_detail": {f"{kind}@{i}": detail for i, (kind, _, detail) in enumerate(learning)},
         "hostile_messages": probe.sent, "hostile_rounds": probe.rounds, "hostile_refused": totals["refused"],
         "hostile_overwritten_unread": totals["overwritten_unread"], "hostile_unaccounted": totals["unaccounted"],

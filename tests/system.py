@@ -248,3 +248,14 @@ def stored_sequences(dataset: Path) -> dict[str, np.ndarray]:
             batch = wire.decode(payload)
             seqs.setdefault(batch.actor, []).append(batch.seqs)
     return {actor: np.concatenate(parts) for actor, parts in seqs.items()}
+
+
+def lost_and_duplicates(sent: dict[str, int], stored: dict[str, np.ndarray]) -> tuple[int, int]:
+    """Of the sequence numbers 0..sent[actor]-1 each actor numbered: how many the dataset lacks, and
+    how many extra copies of a number it holds (``stored``: ``stored_sequences``)."""
+    lost = duplicates = 0
+    for actor, count in sent.items():
+        seqs = stored.get(actor, np.array([], np.int64))
+        duplicates += len(seqs) - len(np.unique(seqs))
+        lost += count - int(np.isin(np.arange(count), seqs).sum())
+    return lost, duplicates

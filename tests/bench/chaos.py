@@ -49,7 +49,8 @@ from actor.partition import Partition, format_list  # noqa: E402
 from protocol import wire  # noqa: E402
 from simulator.virtual_cart import read_records  # noqa: E402
 from tests.bench.chaos_hostile import OLD_VERSION, HostileProbe  # noqa: E402
-from tests.system import Processes, Watcher, free_endpoint, loopback_session, stored_sequences, veth_namespace  # noqa: E402
+from tests.system import (Processes, Watcher, free_endpoint, loopback_session, lost_and_duplicates,  # noqa: E402
+                          stored_sequences, veth_namespace)
 from tests.protocol.test_wire import snapshot  # noqa: E402
 
 _TAG = os.getpid() % 250 + 1   # a namespace and a subnet of this run's own: another soak may be running
@@ -293,11 +294,7 @@ def main() -> int:
         partition_line = partition.line()
         partition.restore()
     stored = stored_sequences(out / "learner" / "dataset.log")
-    lost = duplicates = 0
-    for actor, count in sent.items():
-        seqs = stored.get(actor, np.array([], np.int64))
-        duplicates += len(seqs) - len(np.unique(seqs))
-        lost += count - int(np.isin(np.arange(count), seqs).sum())
+    lost, duplicates = lost_and_duplicates(sent, stored)
     unsent_stored = sum(int((np.unique(seqs) >= sent.get(actor, 0)).sum()) for actor, seqs in stored.items())
     totals = probe.totals()
     report = {

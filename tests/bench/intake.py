@@ -24,10 +24,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-import numpy as np  # noqa: E402
 
 from actor.courier.settings import SIMULATOR_FLOW  # noqa: E402
-from tests.system import Processes, Watcher, free_endpoint, stored_sequences  # noqa: E402
+from tests.system import Processes, Watcher, free_endpoint, lost_and_duplicates, stored_sequences  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 FLOODER = """
@@ -107,11 +106,7 @@ def main() -> int:
                 flooder.wait()
         processes.stop_all()
     stored = stored_sequences(out / "learner" / "dataset.log")
-    lost = duplicates = 0
-    for actor, count in sent.items():
-        seqs = stored.get(actor, np.array([], np.int64))
-        duplicates += len(seqs) - len(np.unique(seqs))
-        lost += count - int(np.isin(np.arange(count), seqs).sum())
+    lost, duplicates = lost_and_duplicates(sent, stored)
     print(json.dumps({"ingest_per_s": round(rate), "sent": sum(sent.values()), "lost": lost, "duplicates": duplicates,
                       "drained": drained, "commit_p99_ms": learner.get("commit_p99_ms"),
                       "overflowed": learner.get("overflowed"), "flooders": args.flooders, "rows": args.rows,

@@ -35,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 import numpy as np  # noqa: E402
 
 from actor.partition import Partition, format_list  # noqa: E402
-from tests.system import Processes, Watcher, free_endpoint, stored_sequences  # noqa: E402
+from tests.system import Processes, Watcher, free_endpoint, lost_and_duplicates, stored_sequences  # noqa: E402
 
 WARM_UP_S = 20.0
 
@@ -97,12 +97,7 @@ def main() -> int:
         partition_line = partition.line()
         partition.restore()
     stored = stored_sequences(out / "learner" / "dataset.log")
-    lost = duplicates = 0
-    for actor, count in sent.items():
-        seqs = stored.get(actor, np.array([], np.int64))
-        unique = np.unique(seqs)
-        duplicates += len(seqs) - len(unique)
-        lost += count - int(np.isin(np.arange(count), unique).sum())
+    lost, duplicates = lost_and_duplicates(sent, stored)
     report = {
         "transition_latency_p99_ms": _round(learner.get("transition_latency_p99_ms/cart-0")),
         "snapshot_latency_p99_ms": _round(cart.get("snapshot_latency_p99_ms")),

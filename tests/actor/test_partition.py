@@ -165,6 +165,8 @@ SYSTEM_PYTHON = "/usr/bin/python3"
 @needs_two
 @pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("setpriv") or not os.access(SYSTEM_PYTHON, os.X_OK),
                     reason="needs root to become nobody (setpriv), and /usr/bin/python3")
+@pytest.mark.skipif(not all(os.stat(folder).st_mode & 0o005 == 0o005 for folder in [ROOT, *ROOT.parents]),
+                    reason=f"nobody cannot read the checkout at {ROOT} (a folder above it is private, e.g. mktemp -d)")
 def test_without_root_it_places_its_own_processes_and_says_what_it_could_not(workqueue_kept):
     result = subprocess.run(["setpriv", "--reuid=nobody", "--regid=nogroup", "--clear-groups", SYSTEM_PYTHON, "-c",
                              AS_NOBODY.format(root=str(ROOT))], capture_output=True, text=True, timeout=60, cwd="/")

@@ -87,7 +87,7 @@ CASES = [
     (("reproduce", "--seeds", "0"), "--seeds"),
     (("reproduce", "--workers", "0"), "--workers"),
     (("reproduce", "--data", "{text_npz}"), "not an .npz archive"),
-    (("reproduce", "--out", "/proc/nope"), "/proc/nope"),
+    (("reproduce", "--data", "{good}", "--out", "/proc/nope"), "/proc/nope"),
     # dcmotor reference
     (("reference", "nonsense"), "nonsense"),
     (("reference", "pid", "--sim", "physics", "--params", "{params}"), "{params}"),

@@ -205,12 +205,17 @@ def _finite(name: str, *values: float) -> None:
         raise InvalidFieldError(f"{name}: not a finite number")
 
 
-def _array(name: str, data: bytes, dtype: str, shape: tuple[int, ...]) -> np.ndarray:
-    expected = int(np.prod(shape)) * np.dtype(dtype).itemsize
+_DTYPES = {name: np.dtype(dtype) for name, (dtype, _) in TRANSITION_ARRAYS.items()}
+FLOAT32 = np.dtype("<f4")
+
+
+def _array(name: str, data: bytes, dtype: np.dtype, shape: tuple[int, ...]) -> np.ndarray:
+    # a replay decodes every stored batch (the cart sends a row per batch): math.prod, not np.prod
+    expected = math.prod(shape) * dtype.itemsize
     if len(data) != expected:
-        raise InvalidFieldError(f"{name}: {len(data)} bytes, expected {expected} ({np.dtype(dtype).name} x {shape})")
+        raise InvalidFieldError(f"{name}: {len(data)} bytes, expected {expected} ({dtype.name} x {shape})")
     array = np.frombuffer(data, dtype=dtype).reshape(shape)
-    if array.dtype.kind == "f" and not np.isfinite(array).all():
+    if dtype.kind == "f" and not np.isfinite(array).all():
         raise InvalidFieldError(f"{name}: holds NaN or infinite values")
     return array
 
@@ -219,9 +224,9 @@ def check_values(wire: OnWire) -> dict[str, object] | None:
     """Shapes, finiteness and ranges beyond what the typed decode checks; the arrays decoded."""
     if isinstance(wire, OnWireTransitions):
         _check_actor(wire.actor, wire.source)
-        arrays = {name: _array(f"transitions.{name}", getattr(wire, name), dtype,
+        arrays = {name: _array(f"transitions.{name}", getattr(wire, name), _DTYPES[name],
                                (wire.count,) if width == 1 else (wire.count, width))
-                  for name, (dtype, width) in TRANSITION_ARRAYS.items()}
+                  for name, (_, width) in TRANSITION_ARRAYS.items()}
         _range("transitions.action", arrays["action"], 0, 1)
         _range("transitions.end", arrays["end"], 0, ROW_END_MAX)
         for name in ("episode", "step", "policy_version"):
@@ -293,8 +298,8 @@ def _check_snapshot(wire: OnWireSnapshotBody) -> Weights:
     _finite("snapshot.t_wall", wire.t_wall)
     layers = []
     for index, layer in enumerate(wire.layers):
-        w = _array(f"snapshot.layers[{index}].weight", layer.weight, "<f4", (layer.fan_in, layer.fan_out))
-        b = _array(f"snapshot.layers[{index}].bias", layer.bias, "<f4", (layer.fan_out,))
+        w = _array(f"snapshot.layers[{index}].weight", layer.weight, FLOAT32, (layer.fan_in, layer.fan_out))
+        b = _array(f"snapshot.layers[{index}].bias", layer.bias, FLOAT32, (layer.fan_out,))
         layers.append((w, b))
     try:
         check_chain(layers, len(wire.features))

@@ -33,9 +33,9 @@
 #define VECTORS 4                   /* vectors per block */
 #define BLOCK (LANE * VECTORS)      /* rows per block */
 #define FLUSH_BLOCKS 4              /* blocks between float32 -> float64 flushes */
-#define MAX_WIDTH 16                /* widest layer supported */
+#define MAX_WIDTH 32                /* widest layer supported */
 #define MAX_LAYERS 4                /* weight layers supported */
-#define MAX_PARAMETERS 512          /* parameters supported */
+#define MAX_PARAMETERS 1536         /* parameters supported */
 
 typedef float vf __attribute__((vector_size(4 * LANE)));
 typedef int32_t vi __attribute__((vector_size(4 * LANE)));

@@ -37,9 +37,9 @@ import torch
 
 SOURCE = Path(__file__).with_name("fused.c")
 COMPILE_FLAGS = ("-O3", "-march=native", "-fPIC", "-std=gnu11", "-Wall")
-MAX_WIDTH = 16
+MAX_WIDTH = 32
 MAX_LAYERS = 4
-MAX_PARAMETERS = 512
+MAX_PARAMETERS = 1536
 COMPILE_TIMEOUT_S = 120.0
 
 

@@ -15,6 +15,8 @@ per kind: the cart's exploration follows the cart's own experience, not the simu
 
 from __future__ import annotations
 
+from typing import Iterable
+
 import numpy as np
 import torch
 
@@ -53,23 +55,37 @@ class Feed:
 
     def batch(self, batch: wire.Transitions) -> None:
         """One stored batch of an actor's transitions."""
-        actor = batch.actor
+        self.batches([batch])
+
+    def batches(self, batches: Iterable[wire.Transitions]) -> int:
+        """Stored batches, in order; each actor's rows among them go in as one addition (the cart sends
+        a row per batch for its latency: a replay that added them one by one took minutes). Returns
+        the rows taken."""
+        by_actor: dict[str, list[wire.Transitions]] = {}
+        for batch in batches:
+            by_actor.setdefault(batch.actor, []).append(batch)
+        for actor, group in by_actor.items():
+            self._add(actor, {name: np.concatenate([b[name] for b in group]) if len(group) > 1 else group[0][name]
+                              for name in ("state", "action", "cost", "next_state", "end")})
+        return sum(b.count for group in by_actor.values() for b in group)
+
+    def _add(self, actor: str, rows: dict[str, np.ndarray]) -> None:
         source = self.sources.get(actor)
         if source is None:
             source = self.sources[actor] = FIRST_ACTOR_SOURCE + len(self.sources)
             self.source_kind[source] = actor_source(actor)
-        end = batch["end"]
+        end, count = rows["end"], len(rows["end"])
         ended = int(np.isin(end, ENDS_EPISODE).sum())
         for lane in range(self.nfq.lanes):
-            self.nfq.add_transitions(lane, batch["state"], batch["action"], batch["cost"], batch["next_state"],
+            self.nfq.add_transitions(lane, rows["state"], rows["action"], rows["cost"], rows["next_state"],
                                      end == wire.END_CODES["forbidden"], source=source)
             self.nfq.end_episodes(lane, ended)
         kind = self.source_kind[source]
         self.episodes[kind] += ended
-        self.rows_by_actor[actor] = self.rows_by_actor.get(actor, 0) + batch.count
-        self.stored_rows += batch.count
+        self.rows_by_actor[actor] = self.rows_by_actor.get(actor, 0) + count
+        self.stored_rows += count
         if kind == "real":
-            self.real_rows += batch.count
+            self.real_rows += count
 
     def _sim_sources(self) -> torch.Tensor:
         return torch.tensor([i for i, kind in self.source_kind.items() if kind == "sim"], dtype=torch.long)

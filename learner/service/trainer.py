@@ -45,6 +45,8 @@ log = logging.getLogger("dcmotor.learner")
 FIT_NICENESS = 5
 """The fit yields the CPU to the learner's intake (latency) and the cart's actor: it has throughput
 to give, they have deadlines."""
+REPLAY_CHUNK = 2000
+"""Stored batches the replay at start-up adds at once (then the sim window is enforced)."""
 
 
 @dataclass(frozen=True)
@@ -97,10 +99,14 @@ class Trainer:
 
             self.feed.recorded(load_transitions(list(config.data)))
         self.dataset = RecordLog(self.state_dir / "dataset.log", read_only=True)
-        for index, payload in enumerate(self.dataset.records()):
-            self.feed.batch(wire.decode(payload, expect="transitions"))
-            if index % 1000 == 999:
+        chunk: list[wire.Transitions] = []
+        for payload in self.dataset.records():
+            chunk.append(wire.decode(payload, expect="transitions"))
+            if len(chunk) == REPLAY_CHUNK:
+                self.feed.batches(chunk)
                 self.feed.evict_sim_rows()  # keep the replay's memory and hashing to the window
+                chunk = []
+        self.feed.batches(chunk)
         self._restore_checkpoint()
         log.info("fit: %d stored transitions from %d actors, iteration %d, %d lanes, versions from %d",
                  self.feed.stored_rows, len(self.feed.sources), self.nfq.iterations, self.nfq.lanes,
@@ -123,12 +129,7 @@ class Trainer:
     def take_new_rows(self, max_batches: int = 100) -> int:
         """Feed what the learner process stored since the last call (a backlog goes in over several
         calls, each followed by an iteration and its snapshot)."""
-        taken = 0
-        for payload in self.dataset.follow(max_batches):
-            batch = wire.decode(payload, expect="transitions")
-            self.feed.batch(batch)
-            taken += batch.count
-        return taken
+        return self.feed.batches([wire.decode(payload, expect="transitions") for payload in self.dataset.follow(max_batches)])
 
     # -- the iteration ---------------------------------------------------------------------
 

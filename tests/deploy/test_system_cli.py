@@ -36,7 +36,7 @@ def bad_config(tmp_path) -> Path:
     (("learner", "--threads", "0"), "--threads: must be >= 1"),
     (("learner", "--set", "population=0"), "NFQSettings.population = 0: expected `int` >= 1"),
     (("learner", "--set", "fit_rows=0"), "NFQSettings.fit_rows = 0: expected `int` >= 256"),
-    (("learner", "--set", "hidden=(16,40)"), "hidden widths must lie in 1..16"),
+    (("learner", "--set", "hidden=(16,40)"), "hidden widths must lie in 1..32"),
     (("learner", "--set", "population=3", "validate_every=0"), "population = 3 needs validate_every > 0"),
     (("learner", "--real-share", "0"), "--real-share: must be > 0"),
     (("learner", "--model-params", "/nonexistent.json"), "/nonexistent.json"),

@@ -88,7 +88,7 @@ def test_other_layer_sizes_take_the_generic_code(kernel, sizes):
 
 
 def test_sizes_beyond_the_kernel_stay_on_the_torch_path(kernel):
-    layers, x, target, weight = problem((4, 17, 1), [30], seed=1)
+    layers, x, target, weight = problem((4, fused.MAX_WIDTH + 1, 1), [30], seed=1)
     net = StackedMLP(layers)
     assert fused.Shape.of(net.sizes) is None
     _, expected_loss, expected_grad = reference(layers, x, target, weight)

@@ -72,14 +72,14 @@ def test_a_population_run_returns_the_network_that_validated_best():
     assert again.best[0]["mean_cost"] == pytest.approx(chosen["mean_cost"])
 
 
-def flat_batch(actor: str, n: int, first: int = 0, seed: int = 1) -> wire.Transitions:
+def flat_batch(actor: str, n: int, first: int = 0, seed: int = 1, end: int = 0) -> wire.Transitions:
     """``n`` rows at rest near the target from ``actor`` (real for cart-*, else simulated)."""
     rng = np.random.default_rng(seed)
     state = np.column_stack([rng.uniform(-0.5, 0.5, n), rng.uniform(-0.02, 0.02, n), np.zeros(n), np.zeros(n)])
     arrays = {"episode": np.zeros(n, np.int64), "step": np.arange(n, dtype=np.int32), "t_monotonic": np.zeros(n),
               "t_wall": np.zeros(n), "state": state, "action": rng.integers(0, 2, n).astype(np.uint8),
               "command": np.zeros(n), "cost": np.full(n, 0.001), "next_state": state,
-              "end": np.zeros(n, np.uint8), "policy_version": np.zeros(n, np.int64), "period_ms": np.full(n, 20.0, np.float32)}
+              "end": np.full(n, end, np.uint8), "policy_version": np.zeros(n, np.int64), "period_ms": np.full(n, 20.0, np.float32)}
     return wire.Transitions(actor, "real" if actor.startswith("cart-") else "sim", "x", first, arrays)
 
 
@@ -94,6 +94,27 @@ def test_the_fit_keeps_a_share_for_the_carts_rows_however_many_sim_rows_come():
     sims = torch.isin(nfq.patterns.source[0, :weight.shape[1]], torch.tensor([feed.sources["sim-a"]]))
     assert float(weight[0, ~sims].sum()) == pytest.approx(0.25, abs=1e-4)
     assert feed.rows_by_kind()["real"] == 200 and feed.rows_by_kind()["sim"] == 5000
+
+
+def test_one_row_batches_of_interleaved_actors_go_in_as_one_addition_per_actor_with_every_row():
+    """The cart sends a row per batch: a replay of 100k of them added one by one took the restarted
+    fit minutes (chaos: no snapshot within 60 s of a learner kill). Grouped, each actor's rows go in
+    at once, in order, and the counts are those of adding them one by one."""
+    settings = LearnerSettings(nfq=NFQSettings.tuned(), sim_window=0)
+    batches = [flat_batch("cart-0", 1, first=i, seed=i, end=wire.END_CODES["time_limit"] if i % 50 == 49 else 0)
+               for i in range(300)]
+    batches[::3] = [flat_batch("sim-a", 7, first=7 * i, seed=1000 + i) for i in range(100)]
+    one_by_one, grouped = (Feed(NFQ([settings.nfq], TASK), settings) for _ in range(2))
+    for batch in batches:
+        one_by_one.batch(batch)
+    calls = []
+    add = grouped.nfq.add_transitions
+    grouped.nfq.add_transitions = lambda lane, states, *rest, **kw: (calls.append(len(states)), add(lane, states, *rest, **kw))
+    assert grouped.batches(batches) == 200 + 700
+    assert calls == [700, 200]  # in the order the actors first appear
+    assert grouped.rows_by_actor == one_by_one.rows_by_actor == {"cart-0": 200, "sim-a": 700}
+    assert grouped.episodes == one_by_one.episodes == {"real": 4, "sim": 0}
+    assert grouped.rows_by_kind() == one_by_one.rows_by_kind()
 
 
 def test_the_drawn_rows_reported_per_kind_are_the_rows_the_fit_drew():

@@ -60,7 +60,7 @@ def test_settings_check_scale_and_layer_widths():
     with pytest.raises(ValueError, match="input_scale.*pending"):
         NFQSettings(features=FEATURES)
     with pytest.raises(ValueError, match="hidden"):
-        NFQSettings(hidden=(17, 4))
+        NFQSettings(hidden=(33, 4))
     with pytest.raises(ValueError, match="features"):
         NFQSettings(features=("pos", "speed", "voltage"))
     wide = NFQSettings(hidden=(12, 6), **PENDING)

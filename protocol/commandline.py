@@ -285,3 +285,26 @@ def ignore_stop_signals() -> None:
     stopped, sends what is left in the ring and exits."""
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, signal.SIG_IGN)
+
+
+# --- how a process yields the CPU -------------------------------------------------------------------
+
+AUTOGROUP = Path("/proc/self/autogroup")
+
+
+def lower_priority(niceness: int) -> None:
+    """Raise this process's niceness by ``niceness``, and make it count against other sessions too.
+
+    With the kernel's autogroups (``/proc/sys/kernel/sched_autogroup_enabled``, on by default in
+    most distributions) the CPU is shared between sessions first and a niceness only weighs within
+    one session; every process ``dcmotor up`` starts leads a session of its own, so four sims at
+    niceness 10 took as much CPU as four processes at 0, and the learner's fit starved (chaos: an
+    iteration every 8 s). A session leader therefore also sets its session group's niceness; a
+    process that shares its session (a shell's) leaves the group alone, as that would slow the rest."""
+    os.nice(niceness)
+    if os.getsid(0) != os.getpid():
+        return
+    try:
+        AUTOGROUP.write_text(f"{niceness}\n")
+    except OSError:
+        pass  # no autogroups in this kernel, or not permitted: the process niceness still holds

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import signal
 import socket
 import subprocess
@@ -21,7 +20,7 @@ import time
 from actor.commands.running import check_common, common_options, run_actor
 from actor.loop import LoopSettings
 from protocol import transport
-from protocol.commandline import InputError, Parser, fail, settings_from, settings_options, stop_event, whole
+from protocol.commandline import InputError, Parser, fail, lower_priority, settings_from, settings_options, stop_event, whole
 from protocol.keys import check_actor
 from protocol.task import TaskSettings
 from simulator.choice import add_simulator_options, build_simulator, choose_simulator
@@ -74,7 +73,7 @@ def main(argv: list[str]) -> int:
     from actor.environments import SimEnvironment
 
     if args.nice:
-        os.nice(args.nice)
+        lower_priority(args.nice)
     sys.setswitchinterval(0.001)  # the courier thread gets its turn beside a busy loop
     actor = ids[0]
     env = SimEnvironment(dynamics, args.wheels, TaskSettings(), choice.kind, seed=seed)

@@ -13,11 +13,12 @@ from msgspec import Meta
 
 from learner.core.settings import NFQSettings
 
-ONLINE = {"reset_every": 0, "fit_rows": 20_000}
+ONLINE = {"reset_every": 0, "fit_rows": 20_000, "hidden": (16, 16)}
 """What the learner process changes in a preset (unless ``--set`` says otherwise): no resets, whose
 clock (episodes received) races with many sims and whose fresh network the population's
-validation would not publish anyway; and a bounded fit, so that an iteration stays well under a
-second however many rows the sims send."""
+validation would not publish anyway; and a bounded fit on a 16-16 network, so that an iteration
+stays well under a second however many rows the sims send (about 0.4 s on 20k rows here; the
+offline preset's 24-24 costs 1.75x per row)."""
 
 
 def online(nfq: NFQSettings, given: set[str] = frozenset()) -> NFQSettings:

@@ -98,9 +98,16 @@ class HostileProbe:
         """Send the next kind, or judge the one in flight once every receiver has spoken since."""
         watcher.poll()
         if self._pending is None:
-            self._send(watcher)
+            if self._learner_past_old_version(watcher):
+                self._send(watcher)
         elif all(watcher.heard.get(r, 0.0) > self._pending["at"] + self.settle_s for r in self._pending["expected"]):
             self._judge(watcher)
+
+    def _learner_past_old_version(self, watcher) -> bool:
+        """Whether every actor uses a snapshot newer than the replayed one's version. A fresh learner
+        numbers its snapshots from 1: before it is past OLD_VERSION, its own snapshot of that version
+        would be read as the replay acted on (a fit slow to start made 15 such in one run)."""
+        return all(max(watcher.in_use.get(actor, []), default=0) > OLD_VERSION for actor in self.actors)
 
     def interrupt(self) -> None:
         """A fault begins: what is in flight is not judged (its receivers may restart)."""

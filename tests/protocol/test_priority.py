@@ -1,0 +1,47 @@
+"""A niceness that holds against other sessions (``protocol.commandline.lower_priority``).
+
+With autogroups the kernel shares the CPU between sessions first: a sim that leads its own
+session (as ``dcmotor up`` starts every child) must set its session group's niceness, or its
+niceness weighs nothing against the learner's session. A process in someone else's session (a
+shell's) must leave that group alone.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from protocol.commandline import AUTOGROUP
+
+ROOT = Path(__file__).resolve().parents[2]
+PROBE = ("import sys; sys.path.insert(0, {root!r}); from protocol.commandline import lower_priority; "
+         "lower_priority(7); import os; print(os.nice(0), open('/proc/self/autogroup').read().split()[-1])")
+
+pytestmark = pytest.mark.skipif(not AUTOGROUP.exists(), reason="this kernel has no autogroups (/proc/self/autogroup)")
+
+
+def probe(new_session: bool) -> tuple[int, int]:
+    done = subprocess.run([sys.executable, "-c", PROBE.format(root=str(ROOT))], capture_output=True, text=True,
+                          timeout=60, start_new_session=new_session, check=True)
+    nice, group_nice = done.stdout.split()
+    return int(nice), int(group_nice)
+
+
+def test_a_session_leader_lowers_its_session_groups_priority_too():
+    own = int(Path("/proc/self/autogroup").read_text().split()[-1])
+    assert probe(new_session=True) == (own_nice() + 7, 7)
+    assert int(Path("/proc/self/autogroup").read_text().split()[-1]) == own  # ours untouched
+
+
+def test_a_process_in_another_session_leaves_that_sessions_group_alone():
+    own = int(Path("/proc/self/autogroup").read_text().split()[-1])
+    assert probe(new_session=False) == (own_nice() + 7, own)
+    assert int(Path("/proc/self/autogroup").read_text().split()[-1]) == own
+
+
+def own_nice() -> int:
+    return os.nice(0)

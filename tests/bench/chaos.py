@@ -146,6 +146,7 @@ def main() -> int:
     client = str(Path(__file__).resolve().parents[2] / "deploy" / "zenoh" / "insecure" / "client.json5")
     actors = ["cart-0"] + [f"sim-chaos-{i}" for i in range(args.sims)]
     expected_exits: dict[str, int] = {}
+    unplugs_due: dict[str, float] = {}   # a cart closes its port on its own clock (from its start), then exits 0
     faults: dict[str, int] = {}
     crashes: list[str] = []
     carts: list[Path] = []
@@ -171,6 +172,8 @@ def main() -> int:
                 (["--unplug-at", str(unplug_at)] if unplug_at else [])
         start(f"cart{index}", "virtual-cart", "--seed", str(index), "--realtime", "--record", str(record),
               "--drop-rate", "0.001", "--corrupt-rate", "0.001", *extra)
+        if unplug_at:
+            unplugs_due[f"cart{index}"] = time.monotonic() + unplug_at
         port = processes.port_of(f"cart{index}")
         tmp = link.with_suffix(".new")
         tmp.unlink(missing_ok=True)
@@ -257,6 +260,9 @@ def main() -> int:
                 probe.step(watcher)
             for name, process in list(processes.running.items()):
                 if process.poll() is not None and name not in expected_exits:
+                    if process.returncode == 0 and time.monotonic() >= unplugs_due.get(name, float("inf")):
+                        expected_exits[name] = 0   # its scheduled unplug, a moment before the schedule's own mark
+                        continue
                     crashes.append(f"{name} (status {process.returncode})")
                     expected_exits[name] = process.returncode
             observe()

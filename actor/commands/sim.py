@@ -3,8 +3,11 @@
 One actor per process, its courier a thread of it, many wheels stepped together; ``--count N``
 starts N such processes (ids ``<id>-0`` .. ``<id>-(N-1)``, seeds one apart) and stops them all on a
 signal. The simulator is chosen and loaded as every command chooses it (``simulator.choice``),
-before any process starts. Simulators run at niceness 10 by default: they take the CPU the
-learner and the cart's actor leave, not the other way round.
+before any process starts. Simulators run at niceness 3 by default,
+their session's too (``protocol.commandline.lower_priority``): two of them get about as much CPU as
+the learner and its fit, whose iterations would otherwise take all of it (at niceness 10, once
+autogroups honoured it, a 3-minute ``dcmotor up`` ran 587 sim episodes and its greedy test fell
+from 0.89-0.99 to 0.63), and the cart's actor, at real-time priority, is ahead of them all.
 """
 
 from __future__ import annotations
@@ -26,6 +29,8 @@ from protocol.task import TaskSettings
 from simulator.choice import add_simulator_options, build_simulator, choose_simulator
 
 PROG = "dcmotor sim-actor"
+SIM_NICENESS = 3
+
 log = logging.getLogger("dcmotor.actor")
 
 
@@ -36,9 +41,9 @@ def build_parser() -> Parser:
     add_simulator_options(parser, default="physics")
     parser.add_argument("--wheels", type=whole(1), default=1, help="wheels per actor, stepped together (default 1)")
     settings_options(parser, LoopSettings, ["pace", "episodes_per_snapshot"])
-    parser.add_argument("--nice", type=whole(), default=10,
-                        help="scheduling niceness (default 10): simulators take the CPU the learner and the cart's "
-                             "actor leave, not the other way round")
+    parser.add_argument("--nice", type=whole(), default=SIM_NICENESS,
+                        help=f"scheduling niceness (default {SIM_NICENESS}): two sims take about as much CPU as the "
+                             "learner, the cart's actor comes first")
     parser.add_argument("--id", help="actor id (default sim-<host>-0); with --count N the ids are <id>-0 .. <id>-(N-1) "
                                      "(default prefix sim-<host>)")
     common_options(parser)

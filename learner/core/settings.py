@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from msgspec import Meta
 
+from learner.core.fused import MAX_WIDTH
 from learner.core.network import layer_sizes
 from learner.core.schedules import EXPLORATIONS, STARTS
 from protocol.policy import DEFAULT_FEATURES, VALUE_TRANSFORMS, feature_columns
@@ -111,7 +112,7 @@ class NFQSettings:
     """State features the network reads, from pos, vel, voltage, pending (the paper: the first three).
     ``pending`` is the command already sent: with the actuation delay, the state without it is not Markov."""
     hidden: tuple[int, ...] = ()
-    """Hidden layer widths (at most 32 each); empty: those of ``parameters``' paper shape."""
+    """Hidden layer widths (at most ``learner.core.fused.MAX_WIDTH``, 32, each); empty: those of ``parameters``' paper shape."""
     fit_rows: Annotated[int, Meta(ge=256)] | None = None
     """Rows one fit uses at most: drawn anew at every iteration, in proportion to their weight, so
     that an iteration's cost stays bounded however many rows arrive (None: every row, the paper)."""
@@ -149,8 +150,8 @@ class NFQSettings:
             raise ValueError(f"NFQSettings.step_cost_factor must lie in (0, 100], got {self.step_cost_factor}")
         if self.explore_run < 1:
             raise ValueError(f"NFQSettings.explore_run must be >= 1, got {self.explore_run}")
-        if any(not 1 <= int(width) <= 32 for width in self.hidden):
-            raise ValueError(f"NFQSettings.hidden widths must lie in 1..32, got {self.hidden}")
+        if any(not 1 <= int(width) <= MAX_WIDTH for width in self.hidden):  # the fit kernel's widest layer
+            raise ValueError(f"NFQSettings.hidden widths must lie in 1..{MAX_WIDTH}, got {self.hidden}")
         if self.exploration not in EXPLORATIONS:
             raise ValueError(f"unknown exploration '{self.exploration}'; choose one of {', '.join(EXPLORATIONS)}")
         if self.value_transform not in VALUE_TRANSFORMS:

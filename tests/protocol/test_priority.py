@@ -32,16 +32,17 @@ def probe(new_session: bool) -> tuple[int, int]:
 
 
 def test_a_session_leader_lowers_its_session_groups_priority_too():
-    own = int(Path("/proc/self/autogroup").read_text().split()[-1])
-    assert probe(new_session=True) == (own_nice() + 7, 7)
-    assert int(Path("/proc/self/autogroup").read_text().split()[-1]) == own  # ours untouched
+    own = group_nice()
+    assert probe(new_session=True) == (os.nice(0) + 7, 7)
+    assert group_nice() == own  # ours untouched
 
 
 def test_a_process_in_another_session_leaves_that_sessions_group_alone():
-    own = int(Path("/proc/self/autogroup").read_text().split()[-1])
-    assert probe(new_session=False) == (own_nice() + 7, own)
-    assert int(Path("/proc/self/autogroup").read_text().split()[-1]) == own
+    own = group_nice()
+    assert probe(new_session=False) == (os.nice(0) + 7, own)
+    assert group_nice() == own
 
 
-def own_nice() -> int:
-    return os.nice(0)
+def group_nice() -> int:
+    """This test process's session group's niceness."""
+    return int(AUTOGROUP.read_text().split()[-1])

@@ -292,6 +292,17 @@ def ignore_stop_signals() -> None:
 AUTOGROUP = Path("/proc/self/autogroup")
 
 
+def autogroup_nice(path: Path = AUTOGROUP) -> int | None:
+    """This process's session group's niceness, or None where it is in no autogroup: a kernel
+    without them, autogroups switched off, or a task group of its own (a container's cgroup; the
+    kernel then prints nothing)."""
+    try:
+        fields = path.read_text().split()  # "/autogroup-1787 nice 0"
+    except OSError:
+        return None
+    return int(fields[-1]) if len(fields) == 3 and fields[1] == "nice" else None
+
+
 def lower_priority(niceness: int) -> None:
     """Raise this process's niceness by ``niceness``, and make it count against other sessions too.
 
@@ -302,7 +313,7 @@ def lower_priority(niceness: int) -> None:
     iteration every 8 s). A session leader therefore also sets its session group's niceness; a
     process that shares its session (a shell's) leaves the group alone, as that would slow the rest."""
     os.nice(niceness)
-    if os.getsid(0) != os.getpid():
+    if os.getsid(0) != os.getpid() or autogroup_nice() is None:
         return
     try:
         AUTOGROUP.write_text(f"{niceness}\n")

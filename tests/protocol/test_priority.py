@@ -15,13 +15,15 @@ from pathlib import Path
 
 import pytest
 
-from protocol.commandline import AUTOGROUP
+from protocol.commandline import autogroup_nice
 
 ROOT = Path(__file__).resolve().parents[2]
 PROBE = ("import sys; sys.path.insert(0, {root!r}); from protocol.commandline import lower_priority; "
-         "lower_priority(7); import os; print(os.nice(0), open('/proc/self/autogroup').read().split()[-1])")
+         "lower_priority(7); import os; from protocol.commandline import autogroup_nice; "
+         "print(os.nice(0), autogroup_nice())")
 
-pytestmark = pytest.mark.skipif(not AUTOGROUP.exists(), reason="this kernel has no autogroups (/proc/self/autogroup)")
+in_no_autogroup = pytest.mark.skipif(autogroup_nice() is None, reason="this process is in no autogroup (none in this "
+                                "kernel, switched off, or a container's task group): /proc/self/autogroup is empty")
 
 
 def probe(new_session: bool) -> tuple[int, int]:
@@ -31,18 +33,27 @@ def probe(new_session: bool) -> tuple[int, int]:
     return int(nice), int(group_nice)
 
 
+@in_no_autogroup
 def test_a_session_leader_lowers_its_session_groups_priority_too():
     own = group_nice()
     assert probe(new_session=True) == (os.nice(0) + 7, 7)
     assert group_nice() == own  # ours untouched
 
 
+@in_no_autogroup
 def test_a_process_in_another_session_leaves_that_sessions_group_alone():
     own = group_nice()
     assert probe(new_session=False) == (os.nice(0) + 7, own)
     assert group_nice() == own
 
 
-def group_nice() -> int:
+def group_nice() -> int | None:
     """This test process's session group's niceness."""
-    return int(AUTOGROUP.read_text().split()[-1])
+    return autogroup_nice()
+
+
+@pytest.mark.parametrize("text, nice", [("/autogroup-1787 nice 5\n", 5), ("", None)])
+def test_an_empty_autogroup_file_means_no_group_to_set(tmp_path, text, nice):
+    # A task in a container's cgroup reads an empty /proc/self/autogroup (CI did): no group, no error
+    (tmp_path / "autogroup").write_text(text)
+    assert autogroup_nice(tmp_path / "autogroup") == nice

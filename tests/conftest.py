@@ -7,6 +7,8 @@ imports no torch, so suites that never train do not pay for it.
 from __future__ import annotations
 
 import gc
+import subprocess
+import sys
 from pathlib import Path
 from typing import Callable
 
@@ -15,6 +17,7 @@ import pytest
 
 from protocol.golfcart import DEFAULT_DATA_DIR
 
+ROOT = Path(__file__).resolve().parents[1]
 NO_DATA = f"the shared golf-cart recordings are not at {DEFAULT_DATA_DIR} (protocol.golfcart.DEFAULT_DATA_DIR)"
 
 
@@ -102,3 +105,13 @@ def quiet_gc():
     gc.disable()
     yield
     gc.enable()
+
+
+@pytest.fixture(scope="session")
+def short_up_run(tmp_path_factory) -> tuple[subprocess.CompletedProcess, Path]:
+    """One ``dcmotor up --minutes 0.6 --sims 1`` (about 45 s), run once for the tests that read what
+    it printed and left: (the finished process, its ``--out`` folder). Tests only read the folder."""
+    out = tmp_path_factory.mktemp("up")
+    result = subprocess.run([sys.executable, "-m", "deploy.cli", "up", "--minutes", "0.6", "--sims", "1", "--out",
+                             str(out)], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    return result, out

@@ -97,10 +97,10 @@ def test_a_port_that_does_not_speak_the_protocol_is_named(tmp_path):
 
 
 @pytest.mark.slow
-def test_dcmotor_up_runs_the_whole_system_and_says_what_it_learned(tmp_path):
+def test_dcmotor_up_runs_the_whole_system_and_says_what_it_learned(short_up_run):
     from rerun.chunk import RrdReader
 
-    result = dcmotor("up", "--minutes", "0.6", "--sims", "1", "--out", str(tmp_path), timeout=240)
+    result, tmp_path = short_up_run
     assert result.returncode == 0, result.stderr[-3000:]
     out = result.stdout
     # one line says where each process ran and what could not be set (on a machine that refuses

@@ -82,11 +82,10 @@ def test_a_run_that_cannot_be_diagnosed_is_named_in_one_line_and_nothing_is_writ
 
 
 @pytest.mark.slow
-def test_a_short_dcmotor_up_run_is_read_and_called_too_short_to_decide(tmp_path):
-    up = subprocess.run([sys.executable, "-m", "deploy.cli", "up", "--minutes", "0.6", "--sims", "1", "--out",
-                         str(tmp_path)], capture_output=True, text=True, timeout=300, cwd=ROOT)
+def test_a_short_dcmotor_up_run_is_read_and_called_too_short_to_decide(short_up_run, tmp_path):
+    up, out = short_up_run
     assert up.returncode == 0, up.stderr[-2000:]
-    run = next(p for p in tmp_path.iterdir() if p.name.startswith("up-"))
+    run = next(p for p in out.iterdir() if p.name.startswith("up-"))
     result = subprocess.run([sys.executable, "-m", "deploy.cli", "gap", "--real", str(run), "--no-policy", "--out",
                              str(tmp_path / "gap")], capture_output=True, text=True, timeout=300, cwd=ROOT)
     lines = result.stderr.strip().splitlines()

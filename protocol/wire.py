@@ -29,6 +29,7 @@ from protocol.policy import GreedyPolicy, Weights
 
 # the limits and the error classes are part of this module's namespace: every process names them wire.X
 from protocol.wire_schema import (  # noqa: F401
+    BATCH_HEADER_DECODER,
     BODY_DECODER,
     DECODER,
     ENCODER,
@@ -270,8 +271,11 @@ def with_body(snapshot: Snapshot, body: bytes) -> Snapshot:
 
 # --- decoding -------------------------------------------------------------------------------------
 
-def decode(data: bytes | bytearray | memoryview, expect: str | None = None) -> Message:
-    """Parse and validate one message; ``expect`` is the kind the key it came on carries."""
+def decode(data: bytes | bytearray | memoryview, expect: str | None = None, stored: bool = False) -> Message:
+    """Parse and validate one message; ``expect`` is the kind the key it came on carries. ``stored``:
+    a record a learner's own store wrote (checksummed) after this decode had validated it; the
+    values are not checked again, only the types and shapes (a restart's replay of the cart's
+    one-row batches spent 80 % of its time in range checks)."""
     if len(data) > MAX_MESSAGE_BYTES:
         raise MessageTooLargeError(f"message of {len(data)} bytes exceeds {MAX_MESSAGE_BYTES}; not parsed")
     try:
@@ -288,7 +292,7 @@ def decode(data: bytes | bytearray | memoryview, expect: str | None = None) -> M
         wire = DECODER.decode(data)
     except msgspec.DecodeError as error:
         raise MalformedMessageError(f"{header.kind}: {error}") from None
-    arrays = check_values(wire)
+    arrays = check_values(wire, values=not stored)
     if isinstance(wire, OnWireSnapshot):
         try:
             body = BODY_DECODER.decode(wire.body)
@@ -296,6 +300,35 @@ def decode(data: bytes | bytearray | memoryview, expect: str | None = None) -> M
             raise MalformedMessageError(f"snapshot.body: {error}") from None
         return with_body(_from_wire(body, check_values(body), wire.signature), wire.body)
     return _from_wire(wire, arrays)
+
+
+@dataclass(frozen=True)
+class BatchHeader:
+    """A stored transitions batch as ``peek_transitions`` reads it: who sent it, which rows, and how
+    many episodes ended in it (rows whose ``end`` is forbidden or time_limit)."""
+
+    actor: str
+    source: str
+    first_seq: int
+    count: int
+    episodes_ended: int
+
+
+def peek_transitions(data: bytes | bytearray | memoryview) -> BatchHeader:
+    """A transitions message's header, its arrays unread (about 40x cheaper than ``decode``): for
+    records a store wrote itself, checksummed and validated by ``decode`` when they arrived, when
+    only their numbers matter (a restart's replay). Wrong schema or kind: the errors ``decode`` raises."""
+    try:
+        header = BATCH_HEADER_DECODER.decode(data)
+    except msgspec.DecodeError as error:
+        raise MalformedMessageError(f"not a transitions message: {error}") from None
+    if header.schema != SCHEMA:
+        raise UnknownSchemaError(f"schema version {header.schema!r} not understood (this build reads {SCHEMA})")
+    if header.kind != "transitions":
+        raise UnknownKindError(f"a '{header.kind}' message where 'transitions' are stored")
+    ends = np.frombuffer(header.end, dtype=np.uint8)
+    ended = int(np.count_nonzero((ends == END_CODES["forbidden"]) | (ends == END_CODES["time_limit"])))
+    return BatchHeader(header.actor, header.source, header.first_seq, header.count, ended)
 
 
 def _from_wire(wire: OnWire | OnWireSnapshotBody, arrays: dict | None, signature: bytes = b"") -> Message:

@@ -184,9 +184,22 @@ class OnWireHeader(msgspec.Struct):
     kind: object = None
 
 
+class OnWireBatchHeader(msgspec.Struct):
+    """What a transitions message says of itself; its arrays are skipped (``wire.peek_transitions``)."""
+
+    schema: object = None
+    kind: object = None
+    actor: str = ""
+    source: str = ""
+    first_seq: int = 0
+    count: int = 0
+    end: bytes = b""
+
+
 DECODER = msgspec.msgpack.Decoder(Union[OnWireTransitions, OnWireEpisode, OnWireSnapshot, OnWireAck, OnWireStatus,
                                           OnWireModel])
 HEADER_DECODER = msgspec.msgpack.Decoder(OnWireHeader)
+BATCH_HEADER_DECODER = msgspec.msgpack.Decoder(OnWireBatchHeader)
 BODY_DECODER = msgspec.msgpack.Decoder(OnWireSnapshotBody)
 ENCODER = msgspec.msgpack.Encoder()
 KINDS = ("transitions", "episode", "snapshot", "ack", "status", "model")
@@ -209,24 +222,27 @@ _DTYPES = {name: np.dtype(dtype) for name, (dtype, _) in TRANSITION_ARRAYS.items
 FLOAT32 = np.dtype("<f4")
 
 
-def _array(name: str, data: bytes, dtype: np.dtype, shape: tuple[int, ...]) -> np.ndarray:
+def _array(name: str, data: bytes, dtype: np.dtype, shape: tuple[int, ...], values: bool = True) -> np.ndarray:
     # a replay decodes every stored batch (the cart sends a row per batch): math.prod, not np.prod
     expected = math.prod(shape) * dtype.itemsize
     if len(data) != expected:
         raise InvalidFieldError(f"{name}: {len(data)} bytes, expected {expected} ({dtype.name} x {shape})")
     array = np.frombuffer(data, dtype=dtype).reshape(shape)
-    if dtype.kind == "f" and not np.isfinite(array).all():
+    if values and dtype.kind == "f" and not np.isfinite(array).all():
         raise InvalidFieldError(f"{name}: holds NaN or infinite values")
     return array
 
 
-def check_values(wire: OnWire) -> dict[str, object] | None:
-    """Shapes, finiteness and ranges beyond what the typed decode checks; the arrays decoded."""
+def check_values(wire: OnWire, values: bool = True) -> dict[str, object] | None:
+    """Shapes, finiteness and ranges beyond what the typed decode checks; the arrays decoded. With
+    ``values`` False a transitions message's shapes only (``wire.decode(stored=True)``)."""
     if isinstance(wire, OnWireTransitions):
-        _check_actor(wire.actor, wire.source)
         arrays = {name: _array(f"transitions.{name}", getattr(wire, name), _DTYPES[name],
-                               (wire.count,) if width == 1 else (wire.count, width))
+                               (wire.count,) if width == 1 else (wire.count, width), values)
                   for name, (_, width) in TRANSITION_ARRAYS.items()}
+        if not values:
+            return arrays
+        _check_actor(wire.actor, wire.source)
         _range("transitions.action", arrays["action"], 0, 1)
         _range("transitions.end", arrays["end"], 0, ROW_END_MAX)
         for name in ("episode", "step", "policy_version"):

@@ -69,6 +69,18 @@ class Feed:
                               for name in ("state", "action", "cost", "next_state", "end")})
         return sum(b.count for group in by_actor.values() for b in group)
 
+    def skipped(self, header: wire.BatchHeader) -> None:
+        """A stored batch whose rows the fit will not hold (simulated rows older than the window, at a
+        restart): its rows and episodes are counted as if it had gone in and been evicted."""
+        kind = actor_source(header.actor)
+        for lane in range(self.nfq.lanes):
+            self.nfq.end_episodes(lane, header.episodes_ended)
+        self.episodes[kind] += header.episodes_ended
+        self.rows_by_actor[header.actor] = self.rows_by_actor.get(header.actor, 0) + header.count
+        self.stored_rows += header.count
+        if kind == "real":
+            self.real_rows += header.count
+
     def _add(self, actor: str, rows: dict[str, np.ndarray]) -> None:
         source = self.sources.get(actor)
         if source is None:
@@ -89,6 +101,18 @@ class Feed:
 
     def _sim_sources(self) -> torch.Tensor:
         return torch.tensor([i for i, kind in self.source_kind.items() if kind == "sim"], dtype=torch.long)
+
+    def replayed(self, headers: list[wire.BatchHeader]) -> list[bool]:
+        """Which stored batches a restart feeds in: every real one, and the newest simulated ones up
+        to ``sim_window`` rows (older ones the window would evict at once: a replay that took them all
+        grew with the run, 52-85 s after 10 minutes of 4 sims)."""
+        kept = [actor_source(h.actor) != "sim" for h in headers]
+        window, sim_rows = self.settings.sim_window, 0
+        for index in reversed(range(len(headers))):
+            if not kept[index] and (not window or sim_rows < window):
+                kept[index] = True
+                sim_rows += headers[index].count
+        return kept
 
     def evict_sim_rows(self) -> None:
         """Keep the ``sim_window`` most recently seen simulated rows (once they are 20 % over)."""

@@ -95,9 +95,9 @@ class Modeller:
             self._keep(payload)
 
     def _keep(self, payload: bytes) -> None:
-        batch = wire.decode(payload, expect="transitions")
-        if batch.source != "real":
+        if wire.peek_transitions(payload).source != "real":  # the sims' rows, unread
             return
+        batch = wire.decode(payload, expect="transitions", stored=True)
         self.batches.setdefault(batch.actor, []).append(batch)
         self.rows += batch.count
         self.episodes += int(np.isin(batch["end"], (wire.END_CODES["forbidden"], wire.END_CODES["time_limit"])).sum())

@@ -80,16 +80,17 @@ class DatasetStore:
         self.duplicates = 0
         """Rows that arrived again and were dropped."""
 
-    def replay(self) -> Iterator[wire.Transitions]:
-        """Every stored batch, in order; rebuilds the held numbers as it goes."""
+    def replay(self) -> Iterator[wire.BatchHeader]:
+        """Every stored batch's header, in order (its arrays unread: ``wire.peek_transitions``); rebuilds
+        the held numbers as it goes."""
         for payload in self.log.records():
             try:
-                batch = wire.decode(payload, expect="transitions")
+                header = wire.peek_transitions(payload)
             except wire.WireError as error:  # checksummed: only a foreign or buggy writer gets here
                 log.error("%s: stored record unreadable, skipped: %s", self.log.path, error)
                 continue
-            self.held.setdefault(batch.actor, SeqSet()).add(batch.first_seq, batch.count)
-            yield batch
+            self.held.setdefault(header.actor, SeqSet()).add(header.first_seq, header.count)
+            yield header
 
     def add(self, batch: wire.Transitions, payload: bytes) -> wire.Transitions | None:
         """Append the rows of ``batch`` not held yet (not durable until ``commit``); returns them."""

@@ -99,18 +99,27 @@ class Trainer:
 
             self.feed.recorded(load_transitions(list(config.data)))
         self.dataset = RecordLog(self.state_dir / "dataset.log", read_only=True)
+        self._replay()
+        self._restore_checkpoint()
+        log.info("fit: %d stored transitions from %d actors, iteration %d, %d lanes, versions from %d",
+                 self.feed.stored_rows, len(self.feed.sources), self.nfq.iterations, self.nfq.lanes,
+                 self.versions.last + 1)
+
+    def _replay(self) -> None:
+        """The dataset stored before this start: headers first, then the batches the fit will hold
+        (``Feed.replayed``), decoded and added ``REPLAY_CHUNK`` at a time; the rest only counted."""
+        headers = [wire.peek_transitions(payload) for payload in self.dataset.records()]
         chunk: list[wire.Transitions] = []
-        for payload in self.dataset.records():
-            chunk.append(wire.decode(payload, expect="transitions"))
+        for (offset, length), header, kept in zip(self.dataset.index(), headers, self.feed.replayed(headers)):
+            if not kept:
+                self.feed.skipped(header)
+                continue
+            chunk.append(wire.decode(self.dataset.read_at(offset, length), expect="transitions", stored=True))
             if len(chunk) == REPLAY_CHUNK:
                 self.feed.batches(chunk)
                 self.feed.evict_sim_rows()  # keep the replay's memory and hashing to the window
                 chunk = []
         self.feed.batches(chunk)
-        self._restore_checkpoint()
-        log.info("fit: %d stored transitions from %d actors, iteration %d, %d lanes, versions from %d",
-                 self.feed.stored_rows, len(self.feed.sources), self.nfq.iterations, self.nfq.lanes,
-                 self.versions.last + 1)
 
     def _restore_checkpoint(self) -> None:
         path = self.state_dir / "checkpoint.npz"
@@ -129,7 +138,8 @@ class Trainer:
     def take_new_rows(self, max_batches: int = 100) -> int:
         """Feed what the learner process stored since the last call (a backlog goes in over several
         calls, each followed by an iteration and its snapshot)."""
-        return self.feed.batches([wire.decode(payload, expect="transitions") for payload in self.dataset.follow(max_batches)])
+        return self.feed.batches([wire.decode(payload, expect="transitions", stored=True)
+                                  for payload in self.dataset.follow(max_batches)])
 
     # -- the iteration ---------------------------------------------------------------------
 

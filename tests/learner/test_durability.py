@@ -125,7 +125,8 @@ def test_the_store_keeps_each_row_once_and_replays_it(tmp_path):
     again = DatasetStore(tmp_path)
     replayed = list(again.replay())
     assert sum(b.count for b in replayed) == 15 and again.ack("sim-a", "l").upto == 15
-    np.testing.assert_array_equal(np.concatenate([b.seqs for b in replayed]), np.arange(15))
+    np.testing.assert_array_equal(np.concatenate([np.arange(b.first_seq, b.first_seq + b.count) for b in replayed]),
+                                  np.arange(15))
 
 
 def test_checkpoints_are_atomic_and_versions_only_grow(tmp_path):

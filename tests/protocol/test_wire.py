@@ -235,3 +235,27 @@ def test_sim_actors_follow_their_own_directions_and_the_cart_its_own():
     back = wire.decode(wire.encode(both), expect="snapshot")
     assert back.directions_for("real").epsilon == 0.05 and back.directions_for("sim").epsilon == 0.4
     assert wire.decode(wire.encode(base)).directions_for("sim") == base.directions  # none given: the same
+
+
+def test_a_stored_batchs_header_is_read_without_its_arrays_and_says_what_decode_says():
+    ends = np.array([0, 2, 0, 1, 0])  # a time limit and a forbidden state: two episodes ended
+    batch = transitions(n=5, actor="cart-0", first_seq=40, end=ends)
+    header = wire.peek_transitions(wire.encode(batch))
+    decoded = wire.decode(wire.encode(batch))
+    assert (header.actor, header.source, header.first_seq, header.count) == (
+        decoded.actor, decoded.source, decoded.first_seq, decoded.count) == ("cart-0", "real", 40, 5)
+    assert header.episodes_ended == 2
+    with pytest.raises(wire.UnknownSchemaError, match="schema version 3 not understood"):
+        wire.peek_transitions(corrupt(transitions(), schema=3))
+    with pytest.raises(wire.UnknownKindError, match="a 'ack' message where 'transitions' are stored"):
+        wire.peek_transitions(wire.encode(wire.Ack("learner-x", "cart-0", 3, [], 1.7e9)))
+
+
+def test_a_stored_record_skips_the_value_checks_but_not_the_shapes():
+    far = corrupt(transitions(), cost=np.full(5, 5e3).tobytes())  # out of range: refused on arrival, not on replay
+    with pytest.raises(wire.InvalidFieldError, match="transitions.cost"):
+        wire.decode(far)
+    assert wire.decode(far, stored=True).count == 5
+    short = corrupt(transitions(), count=6)
+    with pytest.raises(wire.InvalidFieldError, match="expected"):
+        wire.decode(short, stored=True)

@@ -1,0 +1,58 @@
+"""A restarted fit's replay costs what the fit will hold, not what the run has stored.
+
+The fit keeps every real row and the ``sim_window`` newest simulated rows; a replay that decoded
+and added every stored batch grew with the run (chaos, 10 minutes of 4 sims: the restarted fit's
+first snapshot 52-85 s after the kill). It reads every header, decodes the cart's batches and the
+newest window's sim batches, and counts the rest as the full replay did.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from learner.core.nfq import NFQ
+from learner.core.settings import NFQSettings
+from learner.service.feed import Feed
+from learner.service.settings import LearnerSettings
+from learner.service.store import DatasetStore
+from learner.service.trainer import Trainer, TrainerConfig
+from protocol import wire
+from protocol.task import TaskSettings
+from tests.learner.test_population import flat_batch
+
+TIME_LIMIT = wire.END_CODES["time_limit"]
+
+
+def stored_run() -> list[wire.Transitions]:
+    """A cart's one-row batches between 40 sim batches of 500 rows (20,000 sim rows)."""
+    batches = []
+    for round_ in range(40):
+        batches.append(flat_batch("sim-a", 500, first=500 * round_, seed=1000 + round_, end=TIME_LIMIT))
+        batches += [flat_batch("cart-0", 1, first=10 * round_ + i, seed=10 * round_ + i,
+                               end=TIME_LIMIT if i == 9 else 0) for i in range(10)]
+    return batches
+
+
+def test_a_restart_decodes_the_carts_rows_and_only_the_newest_sim_window_and_counts_the_rest(tmp_path, monkeypatch):
+    settings = LearnerSettings(nfq=NFQSettings.tuned(), sim_window=3000)
+    batches = stored_run()
+    store = DatasetStore(tmp_path)
+    for batch in batches:
+        store.add(batch, wire.encode(batch))
+    store.close()
+    decoded: list[str] = []
+    decode = wire.decode
+    monkeypatch.setattr(wire, "decode", lambda data, *a, **kw: decoded.append(decode(data, *a, **kw).actor) or
+                        decode(data, *a, **kw))
+    trainer = Trainer(TrainerConfig(settings, "run", str(tmp_path), "learner-test"))
+    assert decoded.count("cart-0") == 400 and decoded.count("sim-a") == 6   # the newest 3,000 sim rows
+    full = Feed(NFQ([settings.nfq], TaskSettings()), settings)              # what a replay of everything counts
+    full.batches(batches)
+    full.evict_sim_rows()
+    feed = trainer.feed
+    assert feed.rows_by_actor == full.rows_by_actor == {"sim-a": 20_000, "cart-0": 400}
+    assert feed.episodes == full.episodes == {"real": 40, "sim": 40 * 500}
+    assert feed.stored_rows == 20_400 and feed.real_rows == 400
+    assert feed.rows_by_kind()["real"] == 400 and feed.rows_by_kind()["sim"] == 3000
+    assert np.array_equal(trainer.nfq.episodes, full.nfq.episodes)
+    trainer.close(checkpoint=False)

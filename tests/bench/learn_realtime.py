@@ -5,7 +5,10 @@
 
 Two runs, one after the other, of the whole system as processes: a virtual cart (real-time
 priority), the hardware actor on it and a fresh learner; the second run adds N sim actors
-(default 2, 4 wheels each). Each run lasts until the cart has had M minutes of interaction
+(default 2, 4 wheels each). The CPUs are partitioned as ``dcmotor up`` does it
+(``actor.partition``): the virtual cart and the control loop on the last CPU, the learner, the
+sims and this benchmark on the others (without it the virtual cart, a stand-in for a
+microcontroller, shared a CPU with the fit and the sims: 444 firmware timeouts in 10 minutes). Each run lasts until the cart has had M minutes of interaction
 (default 10: its steps x 20 ms, as the paper counts; the repositioning between episodes comes on
 top) or 2.5 M minutes of wall clock.
 
@@ -19,6 +22,7 @@ Per run, from the cart's heartbeat and episode summaries:
 | ``iterations_per_minute``  | the learner's NFQ iterations per wall-clock minute                   |
 | ``snapshots_taken``        | distinct snapshots the cart acted on (its loop's own count, a count, not a version) |
 | ``snapshots_published``    | snapshots the learner published (a count)                             |
+| ``device_lost``            | times the actor lost the device (a firmware timeout: an answer over 50 ms late), each aborting the open episode |
 
 The last line is one JSON object: the keys above for the cart alone, the same with ``_with_sim``,
 and both runs in full.
@@ -38,6 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 import zenoh  # noqa: E402
 
 from protocol import wire  # noqa: E402
+from actor.partition import Partition, format_list  # noqa: E402
 from tests.system import Processes, Watcher, free_endpoint  # noqa: E402
 
 PAPER = {"successes": 24, "episodes": 150, "steps": 31_751, "minutes": 10 + 35 / 60}
@@ -46,7 +51,12 @@ CHECKPOINTS = (1, 2, 3, 5, 10)
 
 
 def one_run(args, out: Path, sims: int) -> dict:
-    processes = Processes(out / "logs")
+    with Partition("auto", who="learn_realtime") as partition:
+        return _one_run(args, out, sims, partition)
+
+
+def _one_run(args, out: Path, sims: int, partition: Partition) -> dict:
+    processes = Processes(out / "logs", partition)
     endpoint, run = free_endpoint(), f"learn-{os.getpid()}-{sims}"
     watcher = Watcher(run, endpoint)
     episodes_sub = watcher.session.declare_subscriber(watcher.keys.episodes("cart-0"), zenoh.handlers.FifoChannel(10_000))
@@ -58,16 +68,18 @@ def one_run(args, out: Path, sims: int) -> dict:
     episodes, minutes = 0, 0.0
     checkpoints = [m for m in CHECKPOINTS if m <= args.minutes]
     try:
-        processes.start("cart", "virtual-cart", "--seed", str(args.seed), "--realtime")
+        processes.start("cart", "virtual-cart", "--seed", str(args.seed), "--realtime", side="control")
         port = processes.port_of("cart")
         processes.start("learner", "learner", "--run", run, "--listen", endpoint, "--state-dir", str(out / "learner"),
-                        *(["--set", *args.learner_set] if args.learner_set else []))
+                        *(["--set", *args.learner_set] if args.learner_set else []), side="rest")
         for index in range(sims):
             processes.start(f"sim-{index}", "sim-actor", "--run", run, "--connect", endpoint, "--id", f"sim-l-{index}",
                             "--sim", args.sim, "--wheels", str(args.wheels), "--state-dir", str(out / f"sim-{index}"),
-                            "--seed", str(args.seed + 1 + index))
+                            "--seed", str(args.seed + 1 + index), side="rest")
+        placement = format_list(partition.control) if partition.split.split else "off"
         processes.start("actor", "actor", "--port", port, "--run", run, "--connect", endpoint, "--seed", str(args.seed),
-                        "--state-dir", str(out / "cart-0"))
+                        "--state-dir", str(out / "cart-0"), "--partition", placement)
+        partition.place_self("rest", "this benchmark")  # after the actor, which splits itself from all the CPUs
         began = time.monotonic()
         while minutes < args.minutes and time.monotonic() - began < 2.5 * args.minutes * 60:
             time.sleep(0.5)
@@ -114,7 +126,8 @@ def one_run(args, out: Path, sims: int) -> dict:
             "snapshots_published": int(learner.get("snapshots_published", 0)),
             "episodes": episodes, "successes": len(successes),
             "interaction_minutes": round(minutes, 2), "wall_minutes": round(wall_minutes, 2),
-            "learner_iterations": int(learner.get("iteration", 0)), "learner": learner}
+            "learner_iterations": int(learner.get("iteration", 0)),
+            "device_lost": processes.log("actor").count("device lost"), "partition": partition.line(), "learner": learner}
 
 
 def _greedy(snapshot: wire.Snapshot, starts_seed: int) -> dict:
@@ -142,7 +155,8 @@ def main() -> int:
     out = Path(args.out) / time.strftime("%Y%m%d-%H%M%S")
     alone = one_run(args, out / "alone", 0) if args.only in (None, "alone") else {}
     with_sim = one_run(args, out / "with_sim", args.sims) if args.only in (None, "with_sim") else {}
-    keys = ("greedy_by_minute", "steps_by_minute", "minutes_to_24_successes", "iterations_per_minute", "snapshots_taken")
+    keys = ("greedy_by_minute", "steps_by_minute", "minutes_to_24_successes", "iterations_per_minute", "snapshots_taken",
+            "device_lost")
     report = {**{k: alone.get(k) for k in keys}, **{f"{k}_with_sim": with_sim.get(k) for k in keys},
               "alone": alone, "with_sim": with_sim, "paper_hardware": PAPER, "minutes": args.minutes,
               "sims": args.sims, "sim": args.sim, "starts_seed": args.starts_seed, "learner_set": args.learner_set}

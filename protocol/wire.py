@@ -278,12 +278,7 @@ def decode(data: bytes | bytearray | memoryview, expect: str | None = None, stor
     one-row batches spent 80 % of its time in range checks)."""
     if len(data) > MAX_MESSAGE_BYTES:
         raise MessageTooLargeError(f"message of {len(data)} bytes exceeds {MAX_MESSAGE_BYTES}; not parsed")
-    try:
-        header = HEADER_DECODER.decode(data)
-    except msgspec.DecodeError as error:
-        raise MalformedMessageError(f"not a msgpack map: {error}") from None
-    if header.schema != SCHEMA:
-        raise UnknownSchemaError(f"schema version {header.schema!r} not understood (this build reads {SCHEMA})")
+    header = _header(data, HEADER_DECODER, "not a msgpack map")
     if header.kind not in KINDS:
         raise UnknownKindError(f"unknown message kind {header.kind!r}; known: {', '.join(KINDS)}")
     if expect is not None and header.kind != expect:
@@ -302,6 +297,17 @@ def decode(data: bytes | bytearray | memoryview, expect: str | None = None, stor
     return _from_wire(wire, arrays)
 
 
+def _header(data: bytes | bytearray | memoryview, decoder: msgspec.msgpack.Decoder, malformed: str):
+    """The fields ``decoder`` reads first, of a message whose schema version this build reads."""
+    try:
+        header = decoder.decode(data)
+    except msgspec.DecodeError as error:
+        raise MalformedMessageError(f"{malformed}: {error}") from None
+    if header.schema != SCHEMA:
+        raise UnknownSchemaError(f"schema version {header.schema!r} not understood (this build reads {SCHEMA})")
+    return header
+
+
 @dataclass(frozen=True)
 class BatchHeader:
     """A stored transitions batch as ``peek_transitions`` reads it: who sent it, which rows, and how
@@ -318,12 +324,7 @@ def peek_transitions(data: bytes | bytearray | memoryview) -> BatchHeader:
     """A transitions message's header, its arrays unread (about 40x cheaper than ``decode``): for
     records a store wrote itself, checksummed and validated by ``decode`` when they arrived, when
     only their numbers matter (a restart's replay). Wrong schema or kind: the errors ``decode`` raises."""
-    try:
-        header = BATCH_HEADER_DECODER.decode(data)
-    except msgspec.DecodeError as error:
-        raise MalformedMessageError(f"not a transitions message: {error}") from None
-    if header.schema != SCHEMA:
-        raise UnknownSchemaError(f"schema version {header.schema!r} not understood (this build reads {SCHEMA})")
+    header = _header(data, BATCH_HEADER_DECODER, "not a transitions message")
     if header.kind != "transitions":
         raise UnknownKindError(f"a '{header.kind}' message where 'transitions' are stored")
     ends = np.frombuffer(header.end, dtype=np.uint8)

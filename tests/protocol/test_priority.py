@@ -36,14 +36,14 @@ def probe(new_session: bool) -> tuple[int, int]:
 @in_no_autogroup
 def test_a_session_leader_lowers_its_session_groups_priority_too():
     own = group_nice()
-    assert probe(new_session=True) == (os.nice(0) + 7, 7)
+    assert probe(new_session=True) == (min(os.nice(0) + 7, 19), 7)  # 19: the most niceness there is
     assert group_nice() == own  # ours untouched
 
 
 @in_no_autogroup
 def test_a_process_in_another_session_leaves_that_sessions_group_alone():
     own = group_nice()
-    assert probe(new_session=False) == (os.nice(0) + 7, own)
+    assert probe(new_session=False) == (min(os.nice(0) + 7, 19), own)
     assert group_nice() == own
 
 

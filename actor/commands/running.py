@@ -92,6 +92,35 @@ def log_off_the_loop(level: str, fmt: str) -> None:
     atexit.register(listener.stop)
 
 
+def remove_stale_rings(folder: Path) -> list[Path]:
+    """Remove the rings (``dcmotor-<run>-<actor>-<pid>.ring``) of hardware actors that are gone: an
+    actor unlinks its own at exit, but one that was killed (SIGKILL, a crash) cannot, and each
+    left 9 MB of shared memory behind. A ring whose loop's pid lives is kept; the removed ones are
+    returned. (A courier still draining a dead loop's ring keeps its mapping: unlinking a file
+    does not unmap it.)"""
+    removed = []
+    for path in folder.glob("dcmotor-*.ring"):
+        pid = path.stem.rsplit("-", 1)[-1]
+        if not pid.isdigit() or _alive(int(pid)):
+            continue
+        try:
+            path.unlink()
+            removed.append(path)
+        except OSError:
+            pass  # another user's, or removed meanwhile
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # another user's process
+    return True
+
+
 def run_actor(args: argparse.Namespace, actor: str, simulator: str, env: SimEnvironment | CartEnvironment,
               settings: LoopSettings, seed: int | None, courier_in_thread: bool, priority: int = 0,
               partition: Partition | None = None) -> int:
@@ -107,6 +136,8 @@ def run_actor(args: argparse.Namespace, actor: str, simulator: str, env: SimEnvi
         block = SharedBlock(RING_ROWS)
     else:
         shm = Path("/dev/shm") if Path("/dev/shm").is_dir() else Path(tempfile.gettempdir())
+        for path in remove_stale_rings(shm):
+            log.info("removed the ring of an actor that is gone: %s", path)
         block = SharedBlock(RING_ROWS, shm / f"dcmotor-{args.run}-{actor}-{os.getpid()}.ring")
     block.header[LOOP_PID] = os.getpid()
     model_sink = env.use_model if simulator == MODEL else None  # a sim actor that runs the learner's model

@@ -55,3 +55,18 @@ def test_count_starts_one_sim_actor_process_per_id(tmp_path):
         journal = tmp_path / "dcmotor-rl" / "count" / actor / "journal"
         assert any(journal.glob("journal-*.log")), f"{actor} kept no journal"
     assert "sim-c-0: 1 wheel(s) in physics plant" in result.stderr and "sim-c-1:" in result.stderr
+
+
+def test_a_killed_actors_ring_is_removed_by_the_next_actor_and_a_live_ones_kept(tmp_path):
+    # SIGKILL leaves an actor no chance to unlink its 9 MB ring in /dev/shm (the suite left 30)
+    from actor.commands.running import remove_stale_rings
+
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True,
+                          check=True, timeout=60)
+    dead = tmp_path / f"dcmotor-run-cart-0-{gone.stdout.strip()}.ring"
+    live = tmp_path / f"dcmotor-run-cart-1-{os.getpid()}.ring"
+    other = tmp_path / "dcmotor-notes.ring"
+    for path in (dead, live, other):
+        path.write_bytes(b"ring")
+    assert remove_stale_rings(tmp_path) == [dead]
+    assert not dead.exists() and live.exists() and other.exists()

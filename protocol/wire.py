@@ -308,6 +308,10 @@ def _header(data: bytes | bytearray | memoryview, decoder: msgspec.msgpack.Decod
     return header
 
 
+EPISODE_ENDS = (END_CODES["forbidden"], END_CODES["time_limit"])
+"""The ``end`` codes that end an episode (``aborted`` is no row's: an episode message's)."""
+
+
 @dataclass(frozen=True)
 class BatchHeader:
     """A stored transitions batch as ``peek_transitions`` reads it: who sent it, which rows, and how
@@ -327,8 +331,7 @@ def peek_transitions(data: bytes | bytearray | memoryview) -> BatchHeader:
     header = _header(data, BATCH_HEADER_DECODER, "not a transitions message")
     if header.kind != "transitions":
         raise UnknownKindError(f"a '{header.kind}' message where 'transitions' are stored")
-    ends = np.frombuffer(header.end, dtype=np.uint8)
-    ended = int(np.count_nonzero((ends == END_CODES["forbidden"]) | (ends == END_CODES["time_limit"])))
+    ended = int(np.isin(np.frombuffer(header.end, dtype=np.uint8), EPISODE_ENDS).sum())
     return BatchHeader(header.actor, header.source, header.first_seq, header.count, ended)
 
 

@@ -29,7 +29,6 @@ from simulator.rollout import recorded_rows
 
 RECORDED, FIRST_ACTOR_SOURCE = 1, 2
 """Source indices: 0 hint rows, 1 recorded golf-cart data, then one per actor."""
-ENDS_EPISODE = (wire.END_CODES["forbidden"], wire.END_CODES["time_limit"])
 
 
 class Feed:
@@ -72,14 +71,7 @@ class Feed:
     def skipped(self, header: wire.BatchHeader) -> None:
         """A stored batch whose rows the fit will not hold (simulated rows older than the window, at a
         restart): its rows and episodes are counted as if it had gone in and been evicted."""
-        kind = actor_source(header.actor)
-        for lane in range(self.nfq.lanes):
-            self.nfq.end_episodes(lane, header.episodes_ended)
-        self.episodes[kind] += header.episodes_ended
-        self.rows_by_actor[header.actor] = self.rows_by_actor.get(header.actor, 0) + header.count
-        self.stored_rows += header.count
-        if kind == "real":
-            self.real_rows += header.count
+        self._count(header.actor, actor_source(header.actor), header.count, header.episodes_ended)
 
     def _add(self, actor: str, rows: dict[str, np.ndarray]) -> None:
         source = self.sources.get(actor)
@@ -87,12 +79,16 @@ class Feed:
             source = self.sources[actor] = FIRST_ACTOR_SOURCE + len(self.sources)
             self.source_kind[source] = actor_source(actor)
         end, count = rows["end"], len(rows["end"])
-        ended = int(np.isin(end, ENDS_EPISODE).sum())
+        ended = int(np.isin(end, wire.EPISODE_ENDS).sum())
         for lane in range(self.nfq.lanes):
             self.nfq.add_transitions(lane, rows["state"], rows["action"], rows["cost"], rows["next_state"],
                                      end == wire.END_CODES["forbidden"], source=source)
+        self._count(actor, self.source_kind[source], count, ended)
+
+    def _count(self, actor: str, kind: str, count: int, ended: int) -> None:
+        """An actor's rows and ended episodes, whether the fit holds the rows or not."""
+        for lane in range(self.nfq.lanes):
             self.nfq.end_episodes(lane, ended)
-        kind = self.source_kind[source]
         self.episodes[kind] += ended
         self.rows_by_actor[actor] = self.rows_by_actor.get(actor, 0) + count
         self.stored_rows += count

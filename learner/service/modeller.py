@@ -26,7 +26,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 
 from protocol import wire
 from protocol.recordlog import RecordLog, atomic_write
@@ -95,12 +94,13 @@ class Modeller:
             self._keep(payload)
 
     def _keep(self, payload: bytes) -> None:
-        if wire.peek_transitions(payload).source != "real":  # the sims' rows, unread
+        header = wire.peek_transitions(payload)
+        if header.source != "real":  # the sims' rows, unread
             return
         batch = wire.decode(payload, expect="transitions", stored=True)
         self.batches.setdefault(batch.actor, []).append(batch)
         self.rows += batch.count
-        self.episodes += int(np.isin(batch["end"], (wire.END_CODES["forbidden"], wire.END_CODES["time_limit"])).sum())
+        self.episodes += header.episodes_ended
 
     def due(self) -> bool:
         return (time.monotonic() - self._last >= self.config.every_s

@@ -38,6 +38,8 @@ class RpropSettings:
     tolerance: float = 0.0
     """Stop a lane when its loss fell by less than this fraction over ``window`` epochs (0: never)."""
     window: int = 5
+    weight_decay: float = 0.0
+    """L2 penalty on every weight and bias (the loss gains ``weight_decay / 2 * |w|^2``; 0: none)."""
 
 
 class StackedMLP:
@@ -196,6 +198,9 @@ def fit(net: StackedMLP, optimizer: StackedRprop, x: torch.Tensor, target: torch
     last_loss = np.full(lanes, np.nan)
     for epoch in range(int(budget.max())):
         loss, grad = net.loss_and_gradients(x, target, row_weight)
+        if settings.weight_decay:
+            loss = loss + 0.5 * settings.weight_decay * net.flat.square().sum(dim=1)
+            grad = grad + settings.weight_decay * net.flat
         loss_np = loss.numpy()
         live = active.numpy()
         last_loss[live] = loss_np[live]

@@ -118,7 +118,7 @@ class NFQ:
                  capacity: int | None = None):
         first = lane_settings[0]
         shared = ("parameters", "hidden", "features", "explore_run", "weigh_repeats", "mirror", "episodes",
-                  "value_transform", "tolerance", "window", "min_epochs", "iterations", "action_gap", "fit_rows")
+                  "value_transform", "tolerance", "window", "min_epochs", "iterations", "action_gap", "fit_rows", "weight_decay")
         for name in shared:
             if any(getattr(s, name) != getattr(first, name) for s in lane_settings):
                 raise ValueError(f"lanes trained together must share {', '.join(shared)}; '{name}' differs")
@@ -132,7 +132,8 @@ class NFQ:
         self._init_rngs = [np.random.default_rng([s.seed, 1]) for s in lane_settings]
         self.net = StackedMLP(_fresh_layers(self.sizes, self._init_rngs, np.arange(self.lanes)))
         self.rprop = RpropSettings(max_epochs=max(max(s.max_epochs, s.reset_epochs) for s in lane_settings),
-                                   tolerance=first.tolerance, window=first.window, min_epochs=first.min_epochs)
+                                   tolerance=first.tolerance, window=first.window, min_epochs=first.min_epochs,
+                                   weight_decay=first.weight_decay)
         self.optimizer = StackedRprop(self.net, self.rprop)
         self.patterns = PatternSet(self.lanes, capacity or min(first.episodes, 400) * task.episode_steps,
                                    width=len(self.features))

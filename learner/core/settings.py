@@ -92,6 +92,9 @@ class NFQSettings:
     """Epochs always run in an iteration before convergence may stop it."""
     reset_epochs: int = 300
     """Rprop epochs at most in the iteration right after a network reset (a fit from scratch)."""
+    weight_decay: Annotated[float, Meta(ge=0, le=1)] = 0.0
+    """L2 penalty on the network's weights in every fit (0: none, the paper). Without resets, thousands of
+    warm-started fits let Rprop drive saturated units' weights to 10^5 and beyond."""
     step_cost_factor: float = 1.0
     """The learner weighs each step's cost (0.001, 0.002 moving away) by this factor; failure stays 1. Above 1
     a long stall costs as much as a failure, so stalling below the breakaway command stops being the safe choice."""

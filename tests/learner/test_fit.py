@@ -181,3 +181,33 @@ def test_a_network_taken_from_the_fit_does_not_change_as_the_fit_goes_on(lanes):
         np.testing.assert_array_equal(w, w0)
         np.testing.assert_array_equal(b, b0)
     assert any(not np.array_equal(w, w0) for (w, _), (w0, _) in zip(net.numpy_layers(), before))
+
+
+def _warm_started_fits(decay: float, fits: int = 20) -> torch.Tensor:
+    """``fits`` fits of one network in a row, Rprop state kept (as the online learner runs them), on a
+    target of exact 0s and 1s that only infinite weights reach; its weights at the end."""
+    x, _, row_weight = regression_problem(1, [200], seed=5)
+    target = (x[:, 0] > 0).float()
+    net = StackedMLP(init_weights(ARCHITECTURES[91], np.random.default_rng(5), lanes=1))
+    settings = RpropSettings(max_epochs=150, weight_decay=decay)
+    optimizer = StackedRprop(net, settings)
+    for _ in range(fits):
+        fit(net, optimizer, x, target, row_weight, settings)
+    return net.flat
+
+
+def test_weight_decay_keeps_a_saturating_fit_from_running_its_weights_off():
+    plain, decayed = _warm_started_fits(0.0).abs().max(), _warm_started_fits(1e-6).abs().max()
+    assert decayed < 30, decayed
+    assert plain > 10 * decayed, (plain, decayed)
+
+
+def test_weight_decay_adds_its_penalty_to_the_loss_a_fit_reports():
+    layers = init_weights(ARCHITECTURES[61], np.random.default_rng(2), lanes=2)
+    x, target, row_weight = regression_problem(2, [50, 40], seed=2)
+    net = StackedMLP(layers)
+    squared_error, _ = net.loss_and_gradients(x, target, row_weight)
+    settings = RpropSettings(max_epochs=1, weight_decay=0.01)
+    report = fit(net, StackedRprop(net, settings), x, target, row_weight, settings)
+    expected = squared_error.numpy() + 0.005 * (net.flat.numpy().astype(np.float64) ** 2).sum(axis=1)
+    np.testing.assert_allclose(report.loss, expected, rtol=1e-5)

@@ -22,6 +22,7 @@ from pathlib import Path
 from actor.partition import CpuListError, Partition, check_request, format_list
 from deploy.closing import closing_lines
 from deploy.supervise import Child, supervise
+from learner.service.settings import learner_nfq
 from protocol.commandline import InputError, Parser, whole
 from protocol.golfcart import DEFAULT_DATA_DIR
 from simulator import choice as simulator_choice
@@ -72,8 +73,11 @@ def main(argv: list[str]) -> int:
     else:
         try:
             check_request(args.partition)
+            learner_nfq(args.learner_set)  # a setting the learner would refuse stops the run before it starts
         except CpuListError as error:
             problem = f"--partition: {error}"
+        except ValueError as error:
+            problem = f"--learner-set: {error}"
     if problem:
         print(f"{prog}: {problem}", file=sys.stderr)
         return 2

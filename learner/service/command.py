@@ -13,10 +13,10 @@ import logging
 import sys
 from pathlib import Path
 
-from learner.core.settings import PRESETS, NFQSettings, parse_overrides
+from learner.core.settings import PRESETS
 from learner.service.checkpoint import CheckpointError
 from learner.service.process import LearnerService
-from learner.service.settings import LearnerSettings, online
+from learner.service.settings import LearnerSettings, learner_nfq
 from protocol import telemetry, transport
 from protocol.commandline import (
     Parser,
@@ -68,8 +68,7 @@ def main(argv: list[str]) -> int:
     prog = parser.prog
     logging.basicConfig(level=args.log_level, format="%(asctime)s learner %(levelname)s %(message)s")
     try:
-        given = {pair.split("=", 1)[0].strip() for pair in args.set}
-        nfq = online(parse_overrides(args.set, NFQSettings.preset(args.preset)), given)
+        nfq = learner_nfq(args.set, args.preset)
         if args.model_params:
             load_params(args.model_params)  # a bad file is refused here, naming it
         settings = settings_from(args, LearnerSettings, nfq=nfq, model_prior=args.model_params)

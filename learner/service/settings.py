@@ -11,7 +11,7 @@ from typing import Annotated
 
 from msgspec import Meta
 
-from learner.core.settings import NFQSettings
+from learner.core.settings import NFQSettings, parse_overrides
 
 ONLINE = {"reset_every": 0, "fit_rows": 20_000, "hidden": (16, 16), "weight_decay": 1e-6}
 """What the learner process changes in a preset (unless ``--set`` says otherwise): no resets, whose
@@ -28,6 +28,14 @@ one cart run's rows gave networks of greedy success 0.03-0.09 on the plant all a
 def online(nfq: NFQSettings, given: set[str] = frozenset()) -> NFQSettings:
     """``nfq`` with ``ONLINE`` applied where the user did not set the field (``given``)."""
     return nfq.replace(**{k: v for k, v in ONLINE.items() if k not in given})
+
+
+def learner_nfq(pairs: list[str], preset: str = "tuned") -> NFQSettings:
+    """The NFQ settings a learner process runs from its ``--set`` pairs: the preset, the pairs on top,
+    ``ONLINE`` where they do not set the field. Raises ValueError naming the pair or the field (so
+    ``dcmotor up`` refuses a bad ``--learner-set`` before it starts a process)."""
+    given = {pair.split("=", 1)[0].strip() for pair in pairs}
+    return online(parse_overrides(pairs, NFQSettings.preset(preset)), given)
 
 
 @dataclass(frozen=True)

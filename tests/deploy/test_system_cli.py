@@ -57,6 +57,7 @@ def bad_config(tmp_path) -> Path:
     (("up", "--minutes", "0"), "--minutes must be > 0"),
     (("up", "--port", "/dev/nonexistent-cart"), "--port /dev/nonexistent-cart: no such serial device"),
     (("up", "--partition", "1-x"), "--partition: '1-x' is not a CPU list"),
+    (("up", "--learner-set", "fit_rows=0"), "--learner-set: NFQSettings.fit_rows = 0: expected `int` >= 256"),
     (("actor", "--port", "/dev/null", "--partition", "two"), "'two' is not a CPU list"),
 ])
 def test_bad_input_is_named_in_one_line(args, words, bad_config, tmp_path):
@@ -65,6 +66,15 @@ def test_bad_input_is_named_in_one_line(args, words, bad_config, tmp_path):
     assert result.returncode == 2, (result.stdout, result.stderr)
     assert words in result.stderr, result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_up_refuses_a_learner_setting_that_cannot_work_before_it_starts_anything(tmp_path):
+    """The learner would refuse it and exit; before, `dcmotor up` then ran its minutes without a learner."""
+    runs = tmp_path / "runs"
+    result = dcmotor("up", "--minutes", "1", "--learner-set", "weight_decay=2", "--out", str(runs))
+    assert result.returncode == 2, (result.stdout, result.stderr)
+    assert "--learner-set: NFQSettings.weight_decay = 2: expected `float` <= 1.0" in result.stderr, result.stderr
+    assert not runs.exists(), "a run folder was made: something started"
 
 
 def test_an_endpoint_nobody_answers_is_tried_again_with_a_log_line_saying_why_until_stopped(tmp_path):

@@ -22,7 +22,7 @@ offline preset's 24-24 costs 1.75x per row); and a small L2 penalty on the weigh
 the fit runs thousands of warm-started iterations (2,000 a minute on the cart's rows alone), and
 Rprop drove saturated units' weights past 10^5 within 500 of them: replayed in order into the fit,
 one cart run's rows gave networks of greedy success 0.03-0.09 on the plant all along; with
-``weight_decay`` 1e-6 the weights stay near 10 and the same rows give 0.67-0.91 (RESULTS.md)."""
+``weight_decay`` 1e-6 the weights stay near 10 and the same rows give 0.18-0.91, mean 0.69 (RESULTS.md)."""
 
 
 def online(nfq: NFQSettings, given: set[str] = frozenset()) -> NFQSettings:

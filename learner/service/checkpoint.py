@@ -23,7 +23,10 @@ from protocol.recordlog import atomic_write
 
 log = logging.getLogger(__name__)
 
-VERSION_BLOCK = 1000
+VERSION_BLOCK = 600_000
+"""Versions reserved on disk at a time: ten minutes of the wall clock in milliseconds. Versions follow
+the clock, so a block of 1,000 lasted one second and every snapshot rewrote (and fsynced) the
+reservation on its way out: 50-70 ms of its latency while the dataset's own fdatasyncs kept the disk busy."""
 
 
 class CheckpointError(RuntimeError):

@@ -4,7 +4,7 @@ after every iteration.
 Two processes. This one holds the Zenoh session: its intake (``learner.service.ingest``) takes
 transition batches from every actor of the run, validates them, drops what it holds already (by
 actor and sequence number), appends the rest to the dataset on disk, makes it durable in group
-commits and only then acknowledges it; it publishes the snapshots, answers queries for the
+commits and only then acknowledges it; it stamps, signs and publishes the snapshots, answers queries for the
 newest, and sends the heartbeat. The fit (``learner.service.trainer``, a process of its own, so that its
 Python work never holds up the intake) follows the dataset on disk, adds new rows to the NFQ
 learner (``learner.core.nfq.NFQ``, the same object ``dcmotor train`` drives), runs iteration after
@@ -28,6 +28,7 @@ import multiprocessing
 import os
 import socket
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import zenoh
@@ -40,6 +41,7 @@ from learner.service.store import DatasetStore
 from learner.service.trainer import TrainerConfig, run_trainer
 from protocol import wire
 from protocol.keys import RunKeys
+from protocol.signing import SnapshotSigner
 
 log = logging.getLogger("dcmotor.learner")
 
@@ -59,7 +61,9 @@ class LearnerService:
             log.warning("the dataset's last %d bytes were torn or corrupt and were cut off", self.store.cut_bytes)
         log.info("resumed: %d stored transitions from %d actors", replayed, len(self.store.held))
         self.config = TrainerConfig(settings, run, str(self.state_dir), self.id, tuple(data) if data else None,
-                                    rerun_save, rerun_connect, threads, signing_key)
+                                    rerun_save, rerun_connect, threads)
+        # the key stays in this process, which publishes: the fit process, which reads what actors sent, never holds it
+        self.signer = SnapshotSigner(signing_key, run) if signing_key else None
         self.trainer_figures: dict[str, float] = {}
         self._latest_payload: bytes | None = None
         self._trainer_starts = 0
@@ -121,7 +125,7 @@ class LearnerService:
             except (EOFError, OSError):
                 return
             if kind == "snapshot":
-                self._latest_payload = detail
+                self._latest_payload = detail = self._issue(detail)
                 try:
                     self._pub_snapshot.put(detail)
                     self.snapshots_published += 1
@@ -129,6 +133,11 @@ class LearnerService:
                     log.warning("snapshot not published: %s", error)
             elif kind == "figures":
                 self.trainer_figures = detail
+
+    def _issue(self, snapshot: wire.Snapshot) -> bytes:
+        """The fit's snapshot as published: made now (``t_wall``, which its latency counts from), signed."""
+        made = replace(snapshot, t_wall=time.time())
+        return wire.encode(self.signer.sign(made) if self.signer is not None else made)
 
     def status_values(self) -> dict[str, float]:
         """The learner's own figures (a fixed set, whatever the number of actors)."""

@@ -37,7 +37,6 @@ from learner.service.settings import LearnerSettings
 from protocol import telemetry, wire
 from protocol.policy import QNetwork, Weights
 from protocol.recordlog import RecordLog
-from protocol.signing import KeyFileError, SnapshotSigner
 from protocol.task import TaskSettings
 
 log = logging.getLogger("dcmotor.learner")
@@ -61,8 +60,6 @@ class TrainerConfig:
     rerun_save: str | None = None
     rerun_connect: str | None = None
     threads: int = 1
-    signing_key: str | None = None
-    """The learner's Ed25519 key: every snapshot is signed with it (``protocol.signing``)."""
 
 
 class Trainer:
@@ -83,7 +80,6 @@ class Trainer:
         self.model_version = 0
         self._model_checked = 0.0
         self.versions = VersionCounter(self.state_dir / "versions.json")
-        self.signer = SnapshotSigner(config.signing_key, config.run) if config.signing_key else None
         sink_blueprint = telemetry.blueprint() if (config.rerun_save or config.rerun_connect) else None
         self.telemetry = telemetry.Telemetry(config.run, config.rerun_save, config.rerun_connect, sink_blueprint)
         self.version = 0
@@ -143,9 +139,11 @@ class Trainer:
 
     # -- the iteration ---------------------------------------------------------------------
 
-    def iterate(self) -> bytes | None:
-        """New rows, one NFQ iteration on every lane, a validation round when due; the encoded
-        snapshot of the network to publish (None without data or if not valid)."""
+    def iterate(self) -> wire.Snapshot | None:
+        """New rows, one NFQ iteration on every lane, a validation round when due; the snapshot of the
+        network to publish, unsigned (None without data or if not valid). The learner process stamps,
+        signs and publishes it: at niceness 5 beside the sims this process can wait tens of ms for the
+        CPU between two lines, which would count in every snapshot's latency."""
         self.take_new_rows()
         if self.nfq.patterns.rows[0] == 0:
             return None
@@ -167,8 +165,7 @@ class Trainer:
             log.error("snapshot not published: %s", error)
             return None
         self.version = self.versions.next()
-        snapshot = replace(snapshot, version=self.version)
-        return wire.encode(self.signer.sign(snapshot) if self.signer is not None else snapshot)
+        return replace(snapshot, version=self.version)
 
     def _follow_model(self) -> None:
         """Validate in the newest model of the cart the modeller wrote (the prior plant before it)."""
@@ -288,7 +285,7 @@ def run_trainer(connection: Connection, config: TrainerConfig) -> None:
     s = config.settings
     try:
         trainer = Trainer(config)
-    except (CheckpointError, KeyFileError, ValueError, OSError) as error:
+    except (CheckpointError, ValueError, OSError) as error:
         connection.send(("failed", str(error)))
         return
     connection.send(("ready", trainer.figures()))
@@ -300,10 +297,10 @@ def run_trainer(connection: Connection, config: TrainerConfig) -> None:
                 orderly = True
                 break
             began = time.monotonic()
-            payload = trainer.iterate()
+            snapshot = trainer.iterate()
             now = time.monotonic()
-            if payload is not None:
-                connection.send(("snapshot", payload))
+            if snapshot is not None:
+                connection.send(("snapshot", snapshot))
             if now - last_figures >= s.status_every_s:
                 trainer.iterations_per_s = trainer.iteration_rate()
                 connection.send(("figures", trainer.figures()))
@@ -313,7 +310,7 @@ def run_trainer(connection: Connection, config: TrainerConfig) -> None:
             if now - last_checkpoint >= s.checkpoint_every_s and trainer.nfq.iterations:
                 trainer.checkpoint()
                 last_checkpoint = now
-            rest = (s.min_iteration_s if payload is not None else 0.02) - (time.monotonic() - began)
+            rest = (s.min_iteration_s if snapshot is not None else 0.02) - (time.monotonic() - began)
             if rest > 0:
                 time.sleep(rest)
     except (BrokenPipeError, EOFError, ConnectionResetError):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 
 import numpy as np
@@ -147,3 +148,23 @@ def test_checkpoints_are_atomic_and_versions_only_grow(tmp_path):
     time.sleep(0.01)                                             # a learner takes seconds to start again
     elsewhere = VersionCounter(tmp_path / "lost" / "versions.json")  # its state lost: the clock keeps it above
     assert elsewhere.next() > max(used)
+
+
+def test_snapshot_versions_rewrite_their_reservation_once_per_block_not_per_snapshot(tmp_path, monkeypatch):
+    """An iteration every 2 s for an hour: the reservation is rewritten (an fsync on each snapshot's way
+    out) once per ten minutes, not at every snapshot; the versions still only grow."""
+    clock = [time.time()]
+
+    def tick() -> float:
+        clock[0] += 2.0
+        return clock[0]
+
+    monkeypatch.setattr("learner.service.checkpoint.time.time", tick)  # an hour of the wall clock in no time
+    path = tmp_path / "versions.json"
+    versions, written, used = VersionCounter(path), set(), []
+    for _ in range(1800):
+        used.append(versions.next())
+        written.add(json.loads(path.read_text())["reserved"])   # each rewrite reserves a new block
+    assert used == sorted(set(used))
+    assert len(written) <= 7                                     # 60 min in 10-minute blocks (+ the first)
+    assert VersionCounter(path).next() > max(used)               # a restart still continues above them

@@ -82,13 +82,14 @@ def validation_starts(settings: NFQSettings, task: TaskSettings) -> np.ndarray:
 
 
 class Selection:
-    """The best network each run's population has shown on its validation starts (lowest mean cost:
-    the task's own measure, which counts failures, stalls and slow approaches alike)."""
+    """The best network each run's population has shown on its validation starts: the lowest mean
+    cost (the task's own measure, which counts failures, stalls and slow approaches alike), or with
+    ``select_margin`` the fastest of those within that margin of the best success."""
 
     def __init__(self, runs: list[NFQSettings], task: TaskSettings):
         self.runs, self.task = runs, task
         self.starts = [validation_starts(s, task) for s in runs]
-        self.best: list[dict | None] = [None] * len(runs)
+        self.candidates: list[list[dict]] = [[] for _ in runs]
 
     def due(self, episode: int) -> bool:
         s = self.runs[0]
@@ -96,7 +97,7 @@ class Selection:
             (episode + 1) % s.validate_every == 0 or episode + 1 == s.episodes)
 
     def consider(self, learner: NFQ, dynamics: Dynamics, episode: int) -> None:
-        """Validate every member of every run now; keep each run's best so far."""
+        """Validate every member of every run now; keep what each network showed."""
         population = self.runs[0].population
         stacked = learner.stacked_layers()
         for run, settings in enumerate(self.runs):
@@ -105,10 +106,20 @@ class Selection:
             played = greedy_episodes(networks, dynamics, self.task, self.starts[run],
                                      [settings.input_scale] * population, settings.features)
             for member, figures in enumerate(evaluations_of(played, population, self.task)):
-                best = self.best[run]
-                if best is None or figures.mean_cost < best["mean_cost"]:
-                    self.best[run] = {"member": member, "episode": episode + 1, "layers": networks[member],
-                                      **figures.as_dict()}
+                self.candidates[run].append({"member": member, "episode": episode + 1, "layers": networks[member],
+                                             **figures.as_dict()})
+
+    def best(self, run: int) -> dict | None:
+        """The chosen candidate of run ``run`` (the earliest of equals), None before any validation."""
+        shown = self.candidates[run]
+        if not shown:
+            return None
+        margin = self.runs[run].select_margin
+        if not margin:
+            return min(shown, key=lambda c: c["mean_cost"])
+        floor = max(c["success_rate"] for c in shown) - margin
+        return min((c for c in shown if c["success_rate"] >= floor and c["success_rate"] > 0),
+                   key=lambda c: c["mean_steps_to_goal"], default=min(shown, key=lambda c: c["mean_cost"]))
 
 
 def train_lanes(lane_settings: list[NFQSettings], dynamics: Dynamics, task: TaskSettings = TaskSettings(),
@@ -158,7 +169,7 @@ def train_lanes(lane_settings: list[NFQSettings], dynamics: Dynamics, task: Task
 
     final = learner.stacked_layers()
     for run, result in enumerate(results):
-        best = selection.best[run]
+        best = selection.best(run)
         if best is None:
             result.layers = [(w[run * population], b[run * population, 0]) for w, b in final]
         else:

@@ -128,6 +128,10 @@ class NFQSettings:
     the run's network is its last: the paper)."""
     validate_from: Annotated[float, Meta(ge=0, le=1)] = 0.3
     """Fraction of the run before which no network is a candidate (early ones succeed by chance)."""
+    select_margin: Annotated[float, Meta(ge=0, le=1)] = 0.0
+    """How validation picks the run's network: 0, the lowest mean cost (the task's measure, where a
+    start that fails outweighs 250 slow steps); above 0, the fewest mean steps to goal among the
+    networks whose validation success is within this margin of the best success any showed."""
     validation_starts: Annotated[int, Meta(ge=1, le=10_000)] = 100
     """Starts of a validation, uniform over the start range, drawn from the run's own seed."""
     seed: Annotated[int, Meta(ge=0)] = 0

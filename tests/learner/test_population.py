@@ -66,10 +66,29 @@ def test_a_population_run_returns_the_network_that_validated_best():
     again = Selection([settings], TASK)
     nfq = NFQ([settings.replace(population=1)], TASK)
     nfq.net.set_lanes(np.array([0]), [(w[None], b[None, None]) for w, b in result.layers])
-    again.best = [None]
     again.runs = [settings.replace(population=1)]
     again.consider(nfq, plant, 0)
-    assert again.best[0]["mean_cost"] == pytest.approx(chosen["mean_cost"])
+    assert again.best(0)["mean_cost"] == pytest.approx(chosen["mean_cost"])
+
+
+def candidate(episode: int, success: float, steps: float, cost: float) -> dict:
+    return {"member": 0, "episode": episode, "layers": [], "success_rate": success, "mean_steps_to_goal": steps,
+            "mean_cost": cost}
+
+
+def test_a_select_margin_takes_the_fastest_network_of_nearly_the_best_success():
+    """Mean cost prefers a network that crawls in from one more start; with a margin of 0.02 the fast
+    one within 0.02 of the best success is the run's; a slower or much less successful one never is."""
+    shown = [candidate(100, 0.97, 55.0, 0.061), candidate(200, 0.96, 21.0, 0.030 + 0.04 * 0.25),
+             candidate(300, 0.90, 15.0, 0.114), candidate(310, 0.93, 19.0, 0.095)]
+    by_cost = Selection([NFQSettings.tuned(validate_every=10)], TASK)
+    by_margin = Selection([NFQSettings.tuned(validate_every=10, select_margin=0.02)], TASK)
+    by_cost.candidates = [list(shown)]
+    by_margin.candidates = [list(shown)]
+    assert by_cost.best(0)["episode"] == 200 and by_margin.best(0)["episode"] == 200
+    shown[1] = candidate(200, 0.96, 21.0, 0.070)  # now cost prefers the crawler; the margin keeps the fast one
+    by_cost.candidates, by_margin.candidates = [list(shown)], [list(shown)]
+    assert by_cost.best(0)["episode"] == 100 and by_margin.best(0)["episode"] == 200
 
 
 def flat_batch(actor: str, n: int, first: int = 0, seed: int = 1, end: int = 0) -> wire.Transitions:

@@ -114,12 +114,12 @@ class Selection:
         shown = self.candidates[run]
         if not shown:
             return None
-        margin = self.runs[run].select_margin
+        by_cost, margin = min(shown, key=lambda c: c["mean_cost"]), self.runs[run].select_margin
         if not margin:
-            return min(shown, key=lambda c: c["mean_cost"])
+            return by_cost
         floor = max(c["success_rate"] for c in shown) - margin
         return min((c for c in shown if c["success_rate"] >= floor and c["success_rate"] > 0),
-                   key=lambda c: c["mean_steps_to_goal"], default=min(shown, key=lambda c: c["mean_cost"]))
+                   key=lambda c: c["mean_steps_to_goal"], default=by_cost)
 
 
 def train_lanes(lane_settings: list[NFQSettings], dynamics: Dynamics, task: TaskSettings = TaskSettings(),

@@ -18,8 +18,9 @@ ONLINE = {"reset_every": 0, "fit_rows": 20_000, "hidden": (16, 16), "weight_deca
 clock (episodes received) races with many sims and whose fresh network the population's
 validation would not publish anyway; a bounded fit on a 16-16 network, so that an iteration
 stays well under a second however many rows the sims send (about 0.4 s on 20k rows here; the
-offline preset's 24-24 costs 1.75x per row); and a small L2 penalty on the weights. Without resets
-the fit runs thousands of warm-started iterations (2,000 a minute on the cart's rows alone), and
+offline preset's 32-32 costs about 2.6x per row: 24-24 costs 1.75x, 32-32 1.5x that); and a small
+L2 penalty on the weights. Without resets the fit runs thousands of warm-started iterations
+(2,000 a minute on the cart's rows alone), and
 Rprop drove saturated units' weights past 10^5 within 500 of them: replayed in order into the fit,
 one cart run's rows gave networks of greedy success 0.03-0.09 on the plant all along; with
 ``weight_decay`` 1e-6 the weights stay near 10 and the same rows give 0.18-0.91, mean 0.69 (RESULTS.md)."""

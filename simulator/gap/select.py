@@ -12,7 +12,11 @@ an episode are correlated; episodes are the independent units):
   answer is then "cannot decide", with the held-out episodes needed for the interval to clear it
   (the interval narrows as one over the square root of the episodes);
 * two significant effects are **tied** when the interval of the paired difference of their
-  held-out errors holds zero: the data cannot tell them apart, and the reason is reported.
+  held-out errors holds zero: the data cannot tell them apart, and the reason is reported;
+* a **pair** (``best_pair``): each round also fits its best candidates two at a time, all
+  parameters together, and takes the best pair that beats each of its members and every other
+  candidate alone significantly: two effects missing at once, which one at a time each take
+  part of the other's share and so mislead the rounds after.
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ from simulator.gap.judge import (  # noqa: F401  (SelectSettings, Trial, tied: p
     per_episode,
     tied,
 )
-from simulator.gap.lookalike import decide, groups_of, tie_reason
+from simulator.gap.lookalike import decide, tie_reason
 from simulator.gap.models import (
     FitSettings,
     Model,
@@ -100,12 +104,16 @@ def candidates(model: Model) -> tuple[list[str], dict[str, str]]:
 
 def trial_starts(params: PlantParams, effect: str, fit_episodes: Episodes, reference: Model) -> list[PlantParams]:
     """Starting points for ``effect`` added to ``params``: plausible values, latency steps by search,
-    the cogging period from the reference model's one-step residuals."""
+    the cogging period from the reference model's one-step residuals, a lock also where the data end."""
     start = params.with_values(**{effect: STARTING_VALUES.get(effect, {})}).with_effects(on=[effect])
     if effect == "latency":
         return [params.with_values(latency={"enabled": True, "steps": s, "fraction": 0.0}) for s in LATENCY_STEPS]
     if effect == "cogging":
         return [start.with_values(cogging={"cycles_per_rev": float(_cogging_cycles(fit_episodes, reference))})]
+    if effect == "end_stop":  # a lock beyond every recorded position has no gradient: also start where the data end
+        reach = float(np.quantile(np.abs(fit_episodes.pos), 0.95))
+        if reach < start.value("end_stop", "position"):
+            return [start, start.with_values(end_stop={"position": reach})]
     return [start]
 
 
@@ -200,12 +208,13 @@ def select(reference: Model, fit_episodes: Episodes, held: Starts, fit_settings:
         undecided = None if winner else next((t for t in trials if t.status == "undecided"), None)
         if winner is not None and hold:
             winner = joint_refit(winner, fit_episodes, objective, held, fit_settings)
-        both = None
-        if ties and len(selection.chosen_so_far()) + 2 <= settings.max_effects:
-            both = joint_pair(winner, ties[0], fit_episodes, objective, held, fit_settings, settings, whole, log)
-        if both is not None:  # two effects that explain different starts: both are found, in this order
-            selection.rounds.append(Round(current, before, trials, winner, [], "", None))
-            selection.rounds.append(Round(winner.model, winner.episode_errors, [both], both, [], "", None))
+        pair = None
+        if len(selection.chosen_so_far()) + 2 <= settings.max_effects:
+            pair = best_pair(trials, winner, before, fit_episodes, objective, held, fit_settings, settings, whole, log)
+        if pair is not None:  # two effects that each explain what the other leaves: both are found, in this order
+            first, both = pair
+            selection.rounds.append(Round(current, before, trials, first, [], "", None))
+            selection.rounds.append(Round(first.model, first.episode_errors, [both], both, [], "", None))
             current = both.model
             continue
         selection.rounds.append(Round(current, before, trials, winner, [t.effect for t in ties], reason, undecided))
@@ -217,34 +226,62 @@ def select(reference: Model, fit_episodes: Episodes, held: Starts, fit_settings:
     return selection
 
 
-def joint_pair(winner: Trial, other: Trial, fit_episodes: Episodes, objective: Objective, held: Starts,
-               fit_settings: FitSettings, settings: SelectSettings, whole: np.ndarray, log=print) -> Trial | None:
-    """Two tied effects that are no look-alikes of each other may each explain part of the gap (a pair
-    withheld): both added and refitted together, they are kept when the pair beats each alone
-    significantly (on the gap each leaves); the returned trial is ``other`` added to ``winner``."""
-    if groups_of(winner.effect, other.effect):
-        return None  # look-alikes tie because they explain the same starts: that is the answer
-    values = {k: v for k, v in other.model.params.effects[other.effect].items() if k != "enabled"}
-    start = winner.model.params.with_values(**{other.effect: values}).with_effects(on=[other.effect])
-    model = fit_model(f"{winner.model.name} + {other.effect}", start, fit_episodes, fit_settings,
-                      winner.model.observer_gain, objective)
-    errors = squared_errors(model, held)
-    pair = Trial(other.effect, model, per_episode(combined(errors), held), errors, free_count(other.effect))
-    against_other = Trial(winner.effect, model, pair.episode_errors, errors, free_count(winner.effect))
-    judge(pair, winner.episode_errors, settings, whole)
-    judge(against_other, other.episode_errors, settings, whole)
-    found = pair.status == "significant" and against_other.status == "significant"
-    log(f"gap: tied {winner.effect} and {other.effect} together: {100 * pair.improvement:+.1f}% "
-        f"[{100 * pair.ci[0]:+.1f}, {100 * pair.ci[1]:+.1f}] beyond {winner.effect} alone, "
-        f"{100 * against_other.improvement:+.1f}% [{100 * against_other.ci[0]:+.1f}, {100 * against_other.ci[1]:+.1f}] "
-        f"beyond {other.effect} alone: {'both found' if found else 'a tie'}")
+PAIR_CANDIDATES = 5
+"""A round's best candidates (by penalised gain, significant or undecided) whose pairs are fitted together."""
+
+
+def best_pair(trials: list[Trial], winner: Trial | None, before: np.ndarray, fit_episodes: Episodes,
+              objective: Objective, held: Starts, fit_settings: FitSettings, settings: SelectSettings,
+              whole: np.ndarray, log=print) -> tuple[Trial, Trial] | None:
+    """The small-set search of forward selection: two effects missing at once each take part of the
+    gap, and alone the larger often takes the other's share too (friction standing in for a dead zone
+    beside a periodic torque), so the round's one winner and the effect found on top of it are not
+    the best pair. The round's best candidates are fitted in pairs, all parameters together; a pair
+    counts when it beats each of its members alone significantly (on the gap each leaves), and every
+    other candidate alone and the round's winner; the best such pair by held-out error less its
+    penalty is returned as (its first member alone, the pair as the second member's trial), the
+    member that gains more alone first."""
+    pool = [t for t in trials if t.status in ("significant", "undecided")][:PAIR_CANDIDATES]
+    found = []
+    for index, a in enumerate(pool):
+        for b in pool[index + 1:]:
+            pair = fit_pair(a, b, fit_episodes, objective, held, fit_settings)
+            # every candidate alone, the winner too: a pair that one effect explains as well is not needed
+            others = {t.effect: t for t in [*pool, winner] if t is not None and t.effect not in (a.effect, b.effect)}
+            beats = [a, b, *others.values()]
+            verdicts = []
+            for alone in beats:
+                check = Trial(b.effect, pair.model, pair.episode_errors, pair.errors,
+                              a.n_params + b.n_params - alone.n_params)
+                judge(check, alone.episode_errors, settings, whole)
+                verdicts.append(check)
+            both = all(v.status == "significant" for v in verdicts)
+            log(f"gap: {a.effect} and {b.effect} together: " + ", ".join(
+                f"{100 * v.improvement:+.1f}% [{100 * v.ci[0]:+.1f}, {100 * v.ci[1]:+.1f}] beyond {alone.effect} alone"
+                for v, alone in zip(verdicts, beats)) + (": both found" if both else ""))
+            if both:
+                judge(pair, before, settings, whole)
+                found.append((a, pair, verdicts))
     if not found:
         return None
-    note = (f"tied with {winner.effect} alone; together they close {100 * pair.improvement:.0f} % "
-            f"[{100 * pair.ci[0]:.0f}, {100 * pair.ci[1]:.0f}] of the gap {winner.effect} leaves and "
-            f"{100 * against_other.improvement:.0f} % of the gap {other.effect} leaves: both are missing")
-    pair.notes.append(note)
-    return pair
+    a, pair, verdicts = max(found, key=lambda entry: entry[1].improvement
+                            - settings.penalty_per_parameter * (entry[0].n_params + entry[1].n_params))
+    judge(pair, a.episode_errors, settings, whole)
+    pair.notes.append(f"found as a pair with {a.effect}: together they close {100 * verdicts[0].improvement:.0f} % "
+                      f"[{100 * verdicts[0].ci[0]:.0f}, {100 * verdicts[0].ci[1]:.0f}] of the gap {a.effect} leaves "
+                      f"and {100 * verdicts[1].improvement:.0f} % of the gap {pair.effect} leaves alone")
+    return a, pair
+
+
+def fit_pair(a: Trial, b: Trial, fit_episodes: Episodes, objective: Objective, held: Starts,
+             fit_settings: FitSettings) -> Trial:
+    """``b`` added to ``a``'s model (from ``b``'s fitted values) and everything refitted together."""
+    values = {k: v for k, v in b.model.params.effects[b.effect].items() if k != "enabled"}
+    start = a.model.params.with_values(**{b.effect: values}).with_effects(on=[b.effect])
+    model = fit_model(f"{a.model.name} + {b.effect}", start, fit_episodes, fit_settings, a.model.observer_gain,
+                      objective)
+    errors = squared_errors(model, held)
+    return Trial(b.effect, model, per_episode(combined(errors), held), errors, b.n_params)
 
 
 def choose(trials: list[Trial], held: Starts, before: np.ndarray, settings: SelectSettings,

@@ -16,7 +16,7 @@ from simulator.gap.diagnose import DiagnosisSettings, diagnose
 from simulator.gap.models import FitSettings, Model, Starts
 from simulator.gap.report import rerun_entities, write
 from simulator.gap.select import SelectSettings, Trial, judge, tied
-from simulator.gap.selftest import draw_plant, is_right
+from simulator.gap.selftest import Case, SelftestSettings, draw_plant, is_right, run_case
 from simulator.gap.where import WhereSettings, labels, shares
 from simulator.plant import PlantParams
 
@@ -168,6 +168,17 @@ def test_a_withheld_effect_is_named_and_the_report_is_written(tmp_path):
     assert {p.name for p in written} >= {"report.json", "report.md", "where_heatmap.png", "report.rrd"}
     assert json.loads((tmp_path / "report.json").read_text())["verdict"]["effects"] == report["verdict"]["effects"]
     assert {"/where/rmse_50_before", "/where/rmse_50_after", "/report"} <= rerun_entities(tmp_path / "report.rrd")
+
+
+@pytest.mark.slow
+def test_a_dead_zone_and_a_centring_spring_withheld_together_are_both_named():
+    """A pair the one-at-a-time selection missed (it tied a periodic torque with the spring: alone, each
+    takes part of the dead zone's share too): the pair search fits the round's best candidates together.
+    With these settings the selection without the pair search answers "cogging ~ spring_load"."""
+    case = Case(("dead_zone", "spring_load"), "pd", seed=26)  # the self-test's own case (pairs from seed 24)
+    result = run_case(case, SelftestSettings(fit=FitSettings(200, 100, 15)), None, log=lambda line: None)
+    assert result["decision"] == "found" and set(result["named"]) == {"dead_zone", "spring_load"}
+    assert result["shrink_rollout_50"] > 0.5
 
 
 def test_load_real_refuses_nothing_given():

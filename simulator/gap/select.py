@@ -210,7 +210,8 @@ def select(reference: Model, fit_episodes: Episodes, held: Starts, fit_settings:
             winner = joint_refit(winner, fit_episodes, objective, held, fit_settings)
         pair = None
         if len(selection.chosen_so_far()) + 2 <= settings.max_effects:
-            pair = best_pair(trials, winner, before, fit_episodes, objective, held, fit_settings, settings, whole, log)
+            pair = best_pair(trials, winner, before, fit_episodes, objective, held, fit_settings, settings, whole,
+                             hold, log)
         if pair is not None:  # two effects that each explain what the other leaves: both are found, in this order
             first, both = pair
             selection.rounds.append(Round(current, before, trials, first, [], "", None))
@@ -232,7 +233,7 @@ PAIR_CANDIDATES = 5
 
 def best_pair(trials: list[Trial], winner: Trial | None, before: np.ndarray, fit_episodes: Episodes,
               objective: Objective, held: Starts, fit_settings: FitSettings, settings: SelectSettings,
-              whole: np.ndarray, log=print) -> tuple[Trial, Trial] | None:
+              whole: np.ndarray, hold: tuple[str, ...] = (), log=print) -> tuple[Trial, Trial] | None:
     """The small-set search of forward selection: two effects missing at once each take part of the
     gap, and alone the larger often takes the other's share too (friction standing in for a dead zone
     beside a periodic torque), so the round's one winner and the effect found on top of it are not
@@ -240,12 +241,13 @@ def best_pair(trials: list[Trial], winner: Trial | None, before: np.ndarray, fit
     counts when it beats each of its members alone significantly (on the gap each leaves), and every
     other candidate alone and the round's winner; the best such pair by held-out error less its
     penalty is returned as (its first member alone, the pair as the second member's trial), the
-    member that gains more alone first."""
+    member that gains more alone first. The earlier rounds' effects ``hold`` stay fixed in the pairs'
+    fits, as in the trials'; the chosen pair is refitted with them."""
     pool = [t for t in trials if t.status in ("significant", "undecided")][:PAIR_CANDIDATES]
     found = []
     for index, a in enumerate(pool):
         for b in pool[index + 1:]:
-            pair = fit_pair(a, b, fit_episodes, objective, held, fit_settings)
+            pair = fit_pair(a, b, fit_episodes, objective, held, fit_settings, hold)
             # every candidate alone, the winner too: a pair that one effect explains as well is not needed
             others = {t.effect: t for t in [*pool, winner] if t is not None and t.effect not in (a.effect, b.effect)}
             beats = [a, b, *others.values()]
@@ -266,6 +268,8 @@ def best_pair(trials: list[Trial], winner: Trial | None, before: np.ndarray, fit
         return None
     a, pair, verdicts = max(found, key=lambda entry: entry[1].improvement
                             - settings.penalty_per_parameter * (entry[0].n_params + entry[1].n_params))
+    if hold:
+        pair = joint_refit(pair, fit_episodes, objective, held, fit_settings)
     judge(pair, a.episode_errors, settings, whole)
     pair.notes.append(f"found as a pair with {a.effect}: together they close {100 * verdicts[0].improvement:.0f} % "
                       f"[{100 * verdicts[0].ci[0]:.0f}, {100 * verdicts[0].ci[1]:.0f}] of the gap {a.effect} leaves "
@@ -274,12 +278,13 @@ def best_pair(trials: list[Trial], winner: Trial | None, before: np.ndarray, fit
 
 
 def fit_pair(a: Trial, b: Trial, fit_episodes: Episodes, objective: Objective, held: Starts,
-             fit_settings: FitSettings) -> Trial:
-    """``b`` added to ``a``'s model (from ``b``'s fitted values) and everything refitted together."""
+             fit_settings: FitSettings, hold: tuple[str, ...] = ()) -> Trial:
+    """``b`` added to ``a``'s model (from ``b``'s fitted values), both and the motor refitted together
+    (the effects ``hold`` fixed)."""
     values = {k: v for k, v in b.model.params.effects[b.effect].items() if k != "enabled"}
     start = a.model.params.with_values(**{b.effect: values}).with_effects(on=[b.effect])
     model = fit_model(f"{a.model.name} + {b.effect}", start, fit_episodes, fit_settings, a.model.observer_gain,
-                      objective)
+                      objective, fixed=held_parameters(hold))
     errors = squared_errors(model, held)
     return Trial(b.effect, model, per_episode(combined(errors), held), errors, b.n_params)
 

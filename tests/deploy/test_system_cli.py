@@ -82,20 +82,32 @@ def test_an_endpoint_nobody_answers_is_tried_again_with_a_log_line_saying_why_un
     once (Zenoh's clients make one attempt) but tries again, 0.5 s then twice as long each time,
     saying why, and a SIGTERM stops it in order."""
     import signal
+    import threading
     import time
 
     process = subprocess.Popen([sys.executable, "-m", "deploy.cli", "learner", "--zenoh-config",
                                 "deploy/zenoh/insecure/client.json5", "--connect", "tcp/127.0.0.1:9", "--state-dir",
                                 str(tmp_path)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(iter(process.stdout.readline, "")), daemon=True)
+    reader.start()
+
+    def retries() -> list[str]:
+        return [line for line in list(lines) if "learner session: cannot reach tcp/127.0.0.1:9 yet" in line]
+
     try:
-        time.sleep(6)                                    # 0.5 + 1 + 2 s of waiting: at least three attempts
-        assert process.poll() is None, "it gave up"
-        process.send_signal(signal.SIGTERM)
-        out, _ = process.communicate(timeout=30)
+        deadline = time.monotonic() + 60                 # start-up (torch, zenoh) takes seconds on a busy machine
+        while len(retries()) < 3 and process.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert process.poll() is None, "it gave up: " + "".join(lines)
+        process.send_signal(signal.SIGTERM)              # right after the third line: it is waiting 2 s
+        process.wait(timeout=30)
     finally:
         if process.poll() is None:
             process.kill()
-    retries = [line for line in out.splitlines() if "learner session: cannot reach tcp/127.0.0.1:9 yet" in line]
+    reader.join(timeout=10)
+    out = "".join(lines)
+    retries = retries()
     assert len(retries) >= 3 and "Unable to connect to any of" in retries[0], out
     assert "trying again in 0.5 s" in retries[0] and "trying again in 1.0 s" in retries[1], out
     assert process.returncode == 2 and "stopped while waiting to reach" in out and "Traceback" not in out, out

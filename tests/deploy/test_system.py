@@ -189,9 +189,11 @@ def test_the_hardware_actor_drives_a_virtual_cart_and_leaves_the_motor_at_zero(s
     commands = [r for r in records if r["event"] == "command"]
     assert commands[-1]["byte"] in (0x00, 0x80), "the last command must stop the motor"
     statuses = [r for r in records if r["event"] == "status" and r["error"] is None]
-    assert len(statuses) > 3 * 250                                # three episodes and the moves between them
     stored = stored_sequences(tmp / "learner" / "dataset.log")["cart-0"]
     np.testing.assert_array_equal(np.sort(stored), np.arange(int(watcher.get("cart-0", "next_seq"))))
+    # the device answered every stored step and the moves between episodes (an episode that enters
+    # the forbidden set ends before its 250 steps, so the count of steps is not fixed)
+    assert len(statuses) > len(stored) >= 3
     assert "SCHED_FIFO" in processes.log("actor") or "not permitted" in processes.log("actor")
 
 

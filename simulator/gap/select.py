@@ -13,28 +13,30 @@ an episode are correlated; episodes are the independent units):
   (the interval narrows as one over the square root of the episodes);
 * two significant effects are **tied** when the interval of the paired difference of their
   held-out errors holds zero: the data cannot tell them apart, and the reason is reported;
-* a **pair** (``best_pair``): each round also fits its best candidates two at a time, all
+* a **pair** (``pairs.best_pair``): each round also fits its best candidates two at a time, all
   parameters together, and takes the best pair that beats each of its members and every other
   candidate alone significantly: two effects missing at once, which one at a time each take
-  part of the other's share and so mislead the rounds after.
+  part of the other's share and so mislead the rounds after; each member then meets the
+  round's candidates of its look-alike group beside the same partner (``pairs.settle_members``):
+  replaced where the telling starts favour the look-alike, tied where they cannot tell.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from simulator.gap.judge import (  # noqa: F401  (SelectSettings, Trial, tied: part of this module's face)
     SelectSettings,
     Trial,
-    bootstrap_ratio,
     judge,
     penalised,
     per_episode,
     tied,
 )
 from simulator.gap.lookalike import decide, tie_reason
+from simulator.gap.pairs import best_pair, held_parameters, joint_refit, settle_members
 from simulator.gap.models import (
     FitSettings,
     Model,
@@ -158,20 +160,6 @@ def run_trial(base: Model, effect: str, fit_episodes: Episodes, objective: Objec
     return Trial(effect, best, per_episode(combined(errors), held), errors, free_count(effect))
 
 
-def held_parameters(effects: tuple[str, ...]) -> tuple[tuple[str, str], ...]:
-    return tuple((effect, key) for effect in effects for key in EFFECT_FIT_PARAMS.get(effect, []))
-
-
-def joint_refit(trial: Trial, fit_episodes: Episodes, objective: Objective, held: Starts, settings: FitSettings) -> Trial:
-    """The trial's model with every chosen effect and the motor refitted together (a round's trials
-    hold the earlier effects fixed, for speed); the refit is kept when it fits better."""
-    model = fit_model(trial.model.name, trial.model.params, fit_episodes, settings, trial.model.observer_gain, objective)
-    if model.fit_result.cost >= trial.model.fit_result.cost:
-        return trial
-    errors = squared_errors(model, held)
-    return replace(trial, model=model, episode_errors=per_episode(combined(errors), held), errors=errors)
-
-
 WEAK_STARTS = {
     "dead_zone": {"width": 0.01}, "coulomb_friction": {"kinetic": 0.5, "breakaway": 0.6, "stribeck_speed": 0.5},
     "backlash": {"width": 0.001}, "saturation": {"limit": 0.98}, "cogging": {"amplitude": 0.1},
@@ -213,9 +201,14 @@ def select(reference: Model, fit_episodes: Episodes, held: Starts, fit_settings:
             pair = best_pair(trials, winner, before, fit_episodes, objective, held, fit_settings, settings, whole,
                              hold, log)
         if pair is not None:  # two effects that each explain what the other leaves: both are found, in this order
-            first, both = pair
+            settled = settle_members(*pair, trials, fit_episodes, objective, held, fit_settings, settings, whole,
+                                     hold, log)
+            first, both = settled.first, settled.both
             selection.rounds.append(Round(current, before, trials, first, [], "", None))
-            selection.rounds.append(Round(first.model, first.episode_errors, [both], both, [], "", None))
+            selection.rounds.append(Round(first.model, first.episode_errors, [both], both, settled.tied_with,
+                                          settled.tie_reason, None))
+            if settled.tied_with:
+                break  # as after a single tie: the next round would build on a coin toss
             current = both.model
             continue
         selection.rounds.append(Round(current, before, trials, winner, [t.effect for t in ties], reason, undecided))
@@ -225,68 +218,6 @@ def select(reference: Model, fit_episodes: Episodes, held: Starts, fit_settings:
     if len(selection.chosen) > 1:
         prune(selection, fit_episodes, objective, held, fit_settings, settings, whole, log)
     return selection
-
-
-PAIR_CANDIDATES = 5
-"""A round's best candidates (by penalised gain, significant or undecided) whose pairs are fitted together."""
-
-
-def best_pair(trials: list[Trial], winner: Trial | None, before: np.ndarray, fit_episodes: Episodes,
-              objective: Objective, held: Starts, fit_settings: FitSettings, settings: SelectSettings,
-              whole: np.ndarray, hold: tuple[str, ...] = (), log=print) -> tuple[Trial, Trial] | None:
-    """The small-set search of forward selection: two effects missing at once each take part of the
-    gap, and alone the larger often takes the other's share too (friction standing in for a dead zone
-    beside a periodic torque), so the round's one winner and the effect found on top of it are not
-    the best pair. The round's best candidates are fitted in pairs, all parameters together; a pair
-    counts when it beats each of its members alone significantly (on the gap each leaves), and every
-    other candidate alone and the round's winner; the best such pair by held-out error less its
-    penalty is returned as (its first member alone, the pair as the second member's trial), the
-    member that gains more alone first. The earlier rounds' effects ``hold`` stay fixed in the pairs'
-    fits, as in the trials'; the chosen pair is refitted with them."""
-    pool = [t for t in trials if t.status in ("significant", "undecided")][:PAIR_CANDIDATES]
-    found = []
-    for index, a in enumerate(pool):
-        for b in pool[index + 1:]:
-            pair = fit_pair(a, b, fit_episodes, objective, held, fit_settings, hold)
-            # every candidate alone, the winner too: a pair that one effect explains as well is not needed
-            others = {t.effect: t for t in [*pool, winner] if t is not None and t.effect not in (a.effect, b.effect)}
-            beats = [a, b, *others.values()]
-            verdicts = []
-            for alone in beats:
-                check = Trial(b.effect, pair.model, pair.episode_errors, pair.errors,
-                              a.n_params + b.n_params - alone.n_params)
-                judge(check, alone.episode_errors, settings, whole)
-                verdicts.append(check)
-            both = all(v.status == "significant" for v in verdicts)
-            log(f"gap: {a.effect} and {b.effect} together: " + ", ".join(
-                f"{100 * v.improvement:+.1f}% [{100 * v.ci[0]:+.1f}, {100 * v.ci[1]:+.1f}] beyond {alone.effect} alone"
-                for v, alone in zip(verdicts, beats)) + (": both found" if both else ""))
-            if both:
-                judge(pair, before, settings, whole)
-                found.append((a, pair, verdicts))
-    if not found:
-        return None
-    a, pair, verdicts = max(found, key=lambda entry: entry[1].improvement
-                            - settings.penalty_per_parameter * (entry[0].n_params + entry[1].n_params))
-    if hold:
-        pair = joint_refit(pair, fit_episodes, objective, held, fit_settings)
-    judge(pair, a.episode_errors, settings, whole)
-    pair.notes.append(f"found as a pair with {a.effect}: together they close {100 * verdicts[0].improvement:.0f} % "
-                      f"[{100 * verdicts[0].ci[0]:.0f}, {100 * verdicts[0].ci[1]:.0f}] of the gap {a.effect} leaves "
-                      f"and {100 * verdicts[1].improvement:.0f} % of the gap {pair.effect} leaves alone")
-    return a, pair
-
-
-def fit_pair(a: Trial, b: Trial, fit_episodes: Episodes, objective: Objective, held: Starts,
-             fit_settings: FitSettings, hold: tuple[str, ...] = ()) -> Trial:
-    """``b`` added to ``a``'s model (from ``b``'s fitted values), both and the motor refitted together
-    (the effects ``hold`` fixed)."""
-    values = {k: v for k, v in b.model.params.effects[b.effect].items() if k != "enabled"}
-    start = a.model.params.with_values(**{b.effect: values}).with_effects(on=[b.effect])
-    model = fit_model(f"{a.model.name} + {b.effect}", start, fit_episodes, fit_settings, a.model.observer_gain,
-                      objective, fixed=held_parameters(hold))
-    errors = squared_errors(model, held)
-    return Trial(b.effect, model, per_episode(combined(errors), held), errors, b.n_params)
 
 
 def choose(trials: list[Trial], held: Starts, before: np.ndarray, settings: SelectSettings,

@@ -171,7 +171,7 @@ def test_a_withheld_effect_is_named_and_the_report_is_written(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_dead_zone_and_a_centring_spring_withheld_together_are_both_named():
+def test_a_dead_zone_and_a_centring_spring_withheld_together_are_both_named_each_over_its_look_alike():
     """A pair the one-at-a-time selection missed (it tied a periodic torque with the spring: alone, each
     takes part of the dead zone's share too): the pair search fits the round's best candidates together.
     With these settings the selection without the pair search answers "cogging ~ spring_load"."""
@@ -179,6 +179,10 @@ def test_a_dead_zone_and_a_centring_spring_withheld_together_are_both_named():
     result = run_case(case, SelftestSettings(fit=FitSettings(200, 100, 15)), None, log=lambda line: None)
     assert result["decision"] == "found" and set(result["named"]) == {"dead_zone", "spring_load"}
     assert result["shrink_rollout_50"] > 0.5
+    # each member met its look-alike beside the same partner, and the telling starts chose it
+    decided = {member["effect"]: " ".join(member["decided_by"]) for member in result["order"]}
+    assert "spring_load rather than end_stop" in decided["spring_load"]
+    assert "dead_zone rather than coulomb_friction" in decided["dead_zone"]
 
 
 def test_load_real_refuses_nothing_given():

@@ -19,6 +19,8 @@ part on its own (``--cart-starts 0 --save-networks DIR``, then ``cart_loop.py DI
 DIR`` runs the saved networks in the other simulator. ``--starts-seed`` (default: the fixed starts and
 those of seed 2612, which no tuning or selection has seen) evaluates the same networks and
 references from more start sets, under ``other_starts``.
+The two simulators' halves run side by side, a process each (on 2 cores or more); the cart part
+waits for both, so that its real-time episodes have the CPU.
 Last line: one JSON object, keys ``knn``, ``physics`` (controller -> figures), ``cart``, ``seeds``.
 """
 
@@ -26,8 +28,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
+import os
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
@@ -144,6 +149,13 @@ def simulator(name: str, dynamics, args: argparse.Namespace, classical: dict, st
     return report
 
 
+def simulator_half(name: str, args: argparse.Namespace, classical: dict, start_sets: list[np.ndarray]) -> tuple[dict, list]:
+    """One simulator's figures and its ``nfq_tuned`` networks, in a process of its own."""
+    torch.set_num_threads(1)
+    networks: list = []
+    return simulator(name, make_simulator(name, args), args, classical, start_sets, networks), networks
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", type=int, nargs="+", default=list(range(8)))
@@ -166,10 +178,14 @@ def main() -> int:
     start_sets = [fixed_starts(seed=seed, task=TASK) for seed in args.starts_seed]
     classical = {name: tuned_classical(name, TASK) for name in ("pid", "bang_bang")}
     report: dict = {"seeds": args.seeds, "starts_seed": args.starts_seed, "episodes": args.episodes}
-    tuned = {name: [] for name in args.sims}
-    for name in args.sims:
-        dynamics = make_simulator(name, args)
-        report[name] = simulator(name, dynamics, args, classical, start_sets, tuned[name])
+    tuned = {}
+    # the two simulators' halves are independent single-threaded jobs: one process each, side by side
+    # on a machine of two cores or more (the cart part, which runs in real time, waits for both)
+    workers = max(1, min(len(args.sims), os.cpu_count() or 1))
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        halves = {name: pool.submit(simulator_half, name, args, classical, start_sets) for name in args.sims}
+        for name, half in halves.items():
+            report[name], tuned[name] = half.result()
     settings = NFQSettings.tuned()
     if args.save_networks:
         folder = Path(args.save_networks)

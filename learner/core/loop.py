@@ -150,7 +150,10 @@ def train_lanes(lane_settings: list[NFQSettings], dynamics: Dynamics, task: Task
         acted = time.perf_counter()
         successes = played.success(task.episode_steps, task)
         for lane in range(lanes):
-            learner.add_transitions(lane, *played.lane_rows(lane, uses_pending))
+            rows = played.lane_rows(lane, uses_pending)
+            # a whole episode that ended in the goal set or the forbidden set: its costs bound the optimum's
+            finished = bool(successes[lane]) or bool(rows[4][-1])
+            learner.add_transitions(lane, *rows, finished=finished)
             learner.end_episodes(lane)
         report = learner.iterate()
         fitted = time.perf_counter()

@@ -26,7 +26,12 @@ fitting changes):
   so greedy actions are read off the outputs directly;
 - Rprop stops when the loss improves by less than 0.01 % over 10 epochs (after 20), and a
   fit right after a reset may run to 300 epochs;
-- no reset after the last episode (it would hand back a network fitted once).
+- no reset after the last episode (it would hand back a network fitted once);
+- with ``return_bound`` (the tuned preset) no target exceeds the cost the row's own episode went on
+  to pay, where that episode ended in the goal or the forbidden set (over a repeated row, the lowest
+  such cost): any run of actions bounds the optimal cost-to-go from above (exactly in a deterministic
+  simulator, nearly on the noisy plant), so a manoeuvre that once reached the goal keeps a target
+  the fit's errors elsewhere cannot raise (one half of He et al. 2017, "optimality tightening").
 
 Off by default, for experiments (measured in the README; none raised greedy success):
 ``iterations`` NFQ iterations per episode, ``action_gap`` (advantage learning), ``reset_until``.
@@ -62,7 +67,8 @@ from protocol.task import TaskSettings
 @torch.no_grad()
 def compute_targets(net: StackedMLP, next_states: torch.Tensor, costs: torch.Tensor,
                     bootstrap: torch.Tensor, gamma: torch.Tensor, transform: str = "identity",
-                    inputs: torch.Tensor | None = None, action_gap: float = 0.0) -> torch.Tensor:
+                    inputs: torch.Tensor | None = None, action_gap: float = 0.0,
+                    bound: torch.Tensor | None = None) -> torch.Tensor:
     """c + gamma * min_b Q(s', b), both actions in one network pass; just c where not bootstrapped.
 
     Returned in the network's output space (see ``to_network``); the transforms are monotonic,
@@ -87,6 +93,8 @@ def compute_targets(net: StackedMLP, next_states: torch.Tensor, costs: torch.Ten
         own = torch.where(inputs[:, width] > 0.5, here[:, rows:], here[:, :rows])
         gap = own - torch.minimum(here[:, :rows], here[:, rows:])
         target = target + action_gap * gap * bootstrap
+    if bound is not None:  # no target above a cost the row's own episode went on to pay
+        target = torch.minimum(target, bound)
     return to_network(target, transform)
 
 
@@ -118,7 +126,8 @@ class NFQ:
                  capacity: int | None = None):
         first = lane_settings[0]
         shared = ("parameters", "hidden", "features", "explore_run", "weigh_repeats", "mirror", "episodes",
-                  "value_transform", "tolerance", "window", "min_epochs", "iterations", "action_gap", "fit_rows", "weight_decay")
+                  "value_transform", "tolerance", "window", "min_epochs", "iterations", "action_gap", "fit_rows", "weight_decay",
+                  "return_bound")
         for name in shared:
             if any(getattr(s, name) != getattr(first, name) for s in lane_settings):
                 raise ValueError(f"lanes trained together must share {', '.join(shared)}; '{name}' differs")
@@ -177,7 +186,7 @@ class NFQ:
     # -- data in ---------------------------------------------------------------------------
 
     def add_transitions(self, lane: int, states: np.ndarray, actions: np.ndarray, costs: np.ndarray,
-                        next_states: np.ndarray, terminal: np.ndarray, source: int = 0) -> None:
+                        next_states: np.ndarray, terminal: np.ndarray, source: int = 0, finished: bool = False) -> None:
         """Append transitions to a lane and top its hint rows up.
 
         States and next states are unscaled rows in ``protocol.policy.FEATURES`` order: 4 wide
@@ -193,14 +202,21 @@ class NFQ:
             costs = np.where((costs > 0) & (costs < self.task.forbidden_cost), costs * factor, costs)
         actions = np.asarray(actions, np.float64)
         bootstrap = (~np.asarray(terminal, bool)).astype(np.float64)
+        bound = None
+        if finished and self.settings[lane].return_bound:  # each row's cost-to-go along the episode, discounted
+            gamma, bound, running = self.settings[lane].gamma, np.empty(len(costs)), 0.0
+            for i in range(len(costs) - 1, -1, -1):
+                running = costs[i] + gamma * running * bootstrap[i]
+                bound[i] = running
         if self.settings[lane].mirror:
             # the wheel's mirror image: every feature changes sign and the other action ramps the
             # same way; cost and failure are symmetric about the target
             states, next_states = np.concatenate([states, -states]), np.concatenate([next_states, -next_states])
             actions, costs, bootstrap = np.concatenate([actions, 1 - actions]), np.tile(costs, 2), np.tile(bootstrap, 2)
+            bound = None if bound is None else np.tile(bound, 2)
         scale = self.scale[lane]
         inputs = np.concatenate([states * scale, actions[:, None]], axis=1)
-        self.patterns.append(lane, inputs, next_states * scale, costs, bootstrap, source=source)
+        self.patterns.append(lane, inputs, next_states * scale, costs, bootstrap, source=source, bound=bound)
         self._top_up_hints(lane)
 
     def _select(self, rows: np.ndarray) -> np.ndarray:
@@ -258,14 +274,16 @@ class NFQ:
         first = self.settings[0]
         self.last_draw = None
         inputs, next_states, costs, bootstrap, row_weight = self.patterns.view(self.source_weights, first.weigh_repeats)
+        bound = self.patterns.bound[:, :inputs.shape[-1]] if first.return_bound else None
         if first.fit_rows and inputs.shape[-1] > first.fit_rows:
             inputs, next_states, costs, bootstrap, row_weight = self._draw_rows(
                 first.fit_rows, inputs, next_states, costs, bootstrap, row_weight)
+            bound = None if bound is None else torch.gather(bound, 1, self.last_draw)
         reset = self.resets_due()
         epochs_run = np.zeros(self.lanes, dtype=np.int64)
         for iteration in range(first.iterations):
             targets = compute_targets(self.net, next_states, costs, bootstrap, self._gamma, first.value_transform,
-                                      inputs, first.action_gap)
+                                      inputs, first.action_gap, bound)
             restart = reset & (iteration == 0)  # the targets above still come from the old network
             if restart.any():
                 index = np.flatnonzero(restart)

@@ -28,6 +28,7 @@ class PatternSet:
         self.next_states = torch.zeros(lanes, width, capacity)
         self.costs = torch.zeros(lanes, capacity)
         self.bootstrap = torch.zeros(lanes, capacity)      # 0 on terminal and hint rows
+        self.bound = torch.full((lanes, capacity), float("inf"))  # the lowest cost-to-go observed after the row
         self.counts = torch.zeros(lanes, capacity)         # how often each distinct row occurred
         self.source = torch.zeros(lanes, capacity, dtype=torch.long)
         self.last_seen = torch.zeros(lanes, capacity, dtype=torch.long)  # the append call that last brought it
@@ -45,7 +46,7 @@ class PatternSet:
         if needed <= self.capacity:
             return
         new = max(needed, int(self.capacity * 1.5))
-        for name in ("inputs", "next_states", "costs", "bootstrap", "counts", "source", "last_seen"):
+        for name in ("inputs", "next_states", "costs", "bootstrap", "bound", "counts", "source", "last_seen"):
             old = getattr(self, name)
             grown = torch.zeros(old.shape[:-1] + (new,), dtype=old.dtype)
             grown[..., :self.capacity] = old
@@ -53,7 +54,7 @@ class PatternSet:
         self.capacity = new
 
     def append(self, lane: int, inputs: np.ndarray, next_states: np.ndarray, costs: np.ndarray,
-               bootstrap: np.ndarray, hint: bool = False, source: int = 0) -> None:
+               bootstrap: np.ndarray, hint: bool = False, source: int = 0, bound: np.ndarray | None = None) -> None:
         """Add rows to one lane; a row equal (in float32, as stored) to an earlier one of the same
         source raises its count.
 
@@ -61,6 +62,7 @@ class PatternSet:
         bits (a collision, never seen in practice) is simply stored as a row of its own, which
         leaves the loss unchanged: merging is only a saving."""
         rows = np.concatenate([inputs, next_states, costs[:, None], bootstrap[:, None]], axis=1).astype(np.float32)
+        bound = np.full(len(rows), np.inf, np.float32) if bound is None else np.asarray(bound, np.float32)
         seen = self._seen[lane]
         fresh: list[int] = []
         repeats: list[int] = []
@@ -75,21 +77,23 @@ class PatternSet:
             else:
                 repeats.append(row)
                 where.append(i)
-        self._store(lane, rows[fresh], source)
+        self._store(lane, rows[fresh], source, bound[fresh])
         if repeats:  # after the fresh rows are written: a repeat may be of a row new in this call
             index = torch.as_tensor(repeats)
             same = (self._stored_rows(lane, index).view(np.uint32) == rows[where].view(np.uint32)).all(axis=1)
             if not same.all():  # a hash collision: keep those rows as rows of their own
-                self._store(lane, rows[np.asarray(where)[~same]], source)
+                self._store(lane, rows[np.asarray(where)[~same]], source, bound[np.asarray(where)[~same]])
                 index = index[torch.from_numpy(same)]
+                where = list(np.asarray(where)[same])
             self.counts[lane].index_add_(0, index, torch.ones(len(index)))
+            self.bound[lane].scatter_reduce_(0, index, torch.from_numpy(bound[where]), reduce="amin")
             self.last_seen[lane, index] = self._calls
         if hint:
             self.hints[lane] += len(rows)
         else:
             self.transitions[lane] += len(rows)
 
-    def _store(self, lane: int, rows: np.ndarray, source: int) -> None:
+    def _store(self, lane: int, rows: np.ndarray, source: int, bound: np.ndarray) -> None:
         """Write new distinct rows at the end of a lane."""
         if not len(rows):
             return
@@ -103,6 +107,7 @@ class PatternSet:
         self.costs[lane, span] = new[2 * w + 1]
         self.bootstrap[lane, span] = new[2 * w + 2]
         self.counts[lane, span] = 1.0
+        self.bound[lane, span] = torch.from_numpy(np.ascontiguousarray(bound))
         self.source[lane, span] = source
         self.last_seen[lane, span] = self._calls
         self.rows[lane] += len(rows)
@@ -148,7 +153,7 @@ class PatternSet:
         keep_mask = torch.ones(used, dtype=torch.bool)
         keep_mask[oldest] = False
         kept = int(keep_mask.sum())
-        for name in ("inputs", "next_states", "costs", "bootstrap", "counts", "source", "last_seen"):
+        for name in ("inputs", "next_states", "costs", "bootstrap", "bound", "counts", "source", "last_seen"):
             tensor = getattr(self, name)
             tensor[lane, ..., :kept] = tensor[lane, ..., :used][..., keep_mask].clone()
             tensor[lane, ..., kept:used] = 0

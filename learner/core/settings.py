@@ -101,6 +101,10 @@ class NFQSettings:
     mirror: bool = False
     """Also learn from every transition's mirror image (all features negated, the other action): the task is
     symmetric about the target, so the network sees both directions of every manoeuvre."""
+    return_bound: bool = False
+    """Cap each transition's target by the cost its own episode went on to pay (a whole episode that ended
+    in the goal set or the forbidden one: a cost any policy can match, so an upper bound on the optimal
+    Q); the lowest such cost of a repeated row. Off: plain NFQ targets (the paper)."""
     weigh_repeats: bool = True
     """A transition seen k times weighs k in the fit (the full batch); off: every distinct row weighs the same."""
     iterations: int = 1
@@ -275,5 +279,11 @@ TUNED: dict = {
     # one random action held for up to 8 steps reaches the fast, far states a coin per step never does
     # (plant, 4 seeds, starts of seeds 1001 and 777: mean steps to goal 22.1/22.7 -> 21.3/20.4)
     "explore_run": 8,
+    # a break-away that once reached the goal keeps its cost as a ceiling on its target (1-NN model, 8
+    # seeds, tuning starts of seeds 7 / 1001: greedy success 0.895 / 0.887 -> 0.946 / 0.947), and of the
+    # validated networks within 0.02 of the best success the fastest is the run's (without it one seed
+    # in 8 published a network that crawled in at 64 steps); RESULTS.md "the cost a run went on to pay"
+    "return_bound": True,
+    "select_margin": 0.02,
 }
 """What the ``tuned`` preset changes from the paper's settings (each change's share: README ablation)."""

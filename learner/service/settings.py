@@ -13,7 +13,7 @@ from msgspec import Meta
 
 from learner.core.settings import NFQSettings, parse_overrides
 
-ONLINE = {"reset_every": 0, "fit_rows": 20_000, "hidden": (16, 16), "weight_decay": 1e-6}
+ONLINE = {"reset_every": 0, "fit_rows": 20_000, "hidden": (16, 16), "weight_decay": 1e-6, "return_bound": False}
 """What the learner process changes in a preset (unless ``--set`` says otherwise): no resets, whose
 clock (episodes received) races with many sims and whose fresh network the population's
 validation would not publish anyway; a bounded fit on a 16-16 network, so that an iteration
@@ -23,7 +23,9 @@ L2 penalty on the weights. Without resets the fit runs thousands of warm-started
 (2,000 a minute on the cart's rows alone), and
 Rprop drove saturated units' weights past 10^5 within 500 of them: replayed in order into the fit,
 one cart run's rows gave networks of greedy success 0.03-0.09 on the plant all along; with
-``weight_decay`` 1e-6 the weights stay near 10 and the same rows give 0.18-0.91, mean 0.69 (RESULTS.md)."""
+``weight_decay`` 1e-6 the weights stay near 10 and the same rows give 0.18-0.91, mean 0.69 (RESULTS.md).
+No ``return_bound``: it needs an episode's rows whole and in order, and the wire brings them in
+batches from many actors (a learner process refuses it)."""
 
 
 def online(nfq: NFQSettings, given: set[str] = frozenset()) -> NFQSettings:
@@ -36,7 +38,11 @@ def learner_nfq(pairs: list[str], preset: str = "tuned") -> NFQSettings:
     ``ONLINE`` where they do not set the field. Raises ValueError naming the pair or the field (so
     ``dcmotor up`` refuses a bad ``--learner-set`` before it starts a process)."""
     given = {pair.split("=", 1)[0].strip() for pair in pairs}
-    return online(parse_overrides(pairs, NFQSettings.preset(preset)), given)
+    settings = online(parse_overrides(pairs, NFQSettings.preset(preset)), given)
+    if settings.return_bound:
+        raise ValueError("NFQSettings.return_bound needs whole episodes in order, which a learner process does not "
+                         "receive (the offline trainer's does: dcmotor train)")
+    return settings
 
 
 @dataclass(frozen=True)

@@ -58,6 +58,7 @@ def bad_config(tmp_path) -> Path:
     (("up", "--port", "/dev/nonexistent-cart"), "--port /dev/nonexistent-cart: no such serial device"),
     (("up", "--partition", "1-x"), "--partition: '1-x' is not a CPU list"),
     (("up", "--learner-set", "fit_rows=0"), "--learner-set: NFQSettings.fit_rows = 0: expected `int` >= 256"),
+    (("up", "--learner-set", "return_bound=True"), "--learner-set: NFQSettings.return_bound needs whole episodes"),
     (("actor", "--port", "/dev/null", "--partition", "two"), "'two' is not a CPU list"),
 ])
 def test_bad_input_is_named_in_one_line(args, words, bad_config, tmp_path):

@@ -156,6 +156,34 @@ def test_targets_bootstrap_on_the_best_next_action():
     torch.testing.assert_close(targets[:, 3:5], costs[:, 3:5])  # terminal (and hint) rows: just the cost
 
 
+def test_a_finished_episode_caps_its_rows_targets_by_the_cost_it_went_on_to_pay():
+    rng = np.random.default_rng(6)
+    states = rng.uniform(-0.3, 0.3, (5, 4))
+    next_states = np.concatenate([states[1:], rng.uniform(-0.3, 0.3, (1, 4))])
+    costs, terminal = np.array([0.001, 0.002, 0.001, 0.0, 1.0]), np.array([0, 0, 0, 0, 1], bool)
+    learner = NFQ([NFQSettings.tuned(return_bound=True, hint_percent=0.0)])
+    learner.add_transitions(0, states, np.array([1, 0, 1, 1, 0]), costs, next_states, terminal, finished=True)
+    # each row's bound is the cost paid from it to the episode's end (gamma 1)
+    np.testing.assert_allclose(learner.patterns.bound[0, :5].numpy(), [1.004, 1.003, 1.001, 1.0, 1.0], rtol=1e-6)
+    # row 3 again, as the last of an episode that ended in the goal: a repeated row keeps the lowest cost seen
+    learner.add_transitions(0, states[3:4], np.array([1]), np.array([0.0]), next_states[3:4], np.zeros(1, bool),
+                            finished=True)
+    assert learner.patterns.rows[0] == 5 and learner.patterns.bound[0, 3] == 0.0
+    # an unfinished episode (cut off outside both sets) bounds nothing: row 2's bound stays, a new row has none
+    learner.add_transitions(0, states[1:3], np.array([1, 1]), costs[1:3], next_states[1:3], np.zeros(2, bool))
+    assert learner.patterns.rows[0] == 6 and learner.patterns.bound[0, 2] == pytest.approx(1.001)
+    assert learner.patterns.bound[0, 5] == float("inf")  # row 1 with the other action is a row of its own
+    # targets never exceed the bound, in cost space
+    layers = init_weights(learner.sizes, np.random.default_rng(7), lanes=1)
+    net = StackedMLP(layers)
+    inputs, nxt, cost, boot, _ = learner.patterns.view()
+    bound = learner.patterns.bound[:, :inputs.shape[-1]]
+    capped = from_network(compute_targets(net, nxt, cost, boot, torch.ones(1), "log", inputs, 0.0, bound), "log")
+    plain = from_network(compute_targets(net, nxt, cost, boot, torch.ones(1), "log", inputs), "log")
+    torch.testing.assert_close(capped, torch.minimum(plain, bound.clamp(max=1.0)), rtol=1e-5, atol=1e-6)
+    assert (capped < plain - 1e-4).any()  # the bound did cap some target
+
+
 @pytest.mark.parametrize("transform", VALUE_TRANSFORMS)
 def test_value_transforms_are_monotonic_inverses_on_the_unit_interval(transform):
     q = torch.linspace(0.0, 1.0, 1001, dtype=torch.float64)

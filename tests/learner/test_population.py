@@ -81,7 +81,7 @@ def test_a_select_margin_takes_the_fastest_network_of_nearly_the_best_success():
     one within 0.02 of the best success is the run's; a slower or much less successful one never is."""
     shown = [candidate(100, 0.97, 55.0, 0.061), candidate(200, 0.96, 21.0, 0.030 + 0.04 * 0.25),
              candidate(300, 0.90, 15.0, 0.114), candidate(310, 0.93, 19.0, 0.095)]
-    by_cost = Selection([NFQSettings.tuned(validate_every=10)], TASK)
+    by_cost = Selection([NFQSettings.tuned(validate_every=10, select_margin=0.0)], TASK)
     by_margin = Selection([NFQSettings.tuned(validate_every=10, select_margin=0.02)], TASK)
     by_cost.candidates = [list(shown)]
     by_margin.candidates = [list(shown)]

@@ -193,7 +193,9 @@ class NFQ:
         (pos, vel, voltage, pending; what the wire delivers) or 3 wide (the paper's state, for
         learners that do not read the pending command); the learner keeps its ``features``.
         ``source`` tags the rows (0 for hint rows and a synchronous run; ``source_weights``
-        weighs sources against each other).
+        weighs sources against each other). ``finished``: the rows are one whole episode, in order,
+        that ended in the goal set or the forbidden set (with ``return_bound`` its costs to go cap
+        the rows' targets).
         """
         states, next_states = self._select(states), self._select(next_states)
         costs = np.asarray(costs, np.float64)

@@ -8,7 +8,9 @@ exactly those of the full batch while an epoch touches only the distinct rows.
 
 Rows remember their *source* (0 for hint rows and for a synchronous run; the learner process
 gives each actor its own), so that sources can be weighted against each other, and when each
-was last seen, so that a source's oldest rows can be dropped to bound the fit (``evict``).
+was last seen, so that a source's oldest rows can be dropped to bound the fit (``evict``), and
+the lowest cost-to-go any of its episodes went on to pay (``bound``, infinite where none finished;
+``NFQSettings.return_bound``).
 """
 
 from __future__ import annotations

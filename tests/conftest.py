@@ -21,6 +21,17 @@ ROOT = Path(__file__).resolve().parents[1]
 NO_DATA = f"the shared golf-cart recordings are not at {DEFAULT_DATA_DIR} (protocol.golfcart.DEFAULT_DATA_DIR)"
 
 
+@pytest.fixture(scope="session", autouse=True)
+def no_ring_left_behind():
+    """A hardware actor a test kills (SIGKILL) cannot unlink its 9 MB ring in /dev/shm; the next actor's
+    start would remove it, but after the suite none comes: the suite removes its dead actors' rings."""
+    yield
+    from actor.commands.running import remove_stale_rings
+
+    if Path("/dev/shm").is_dir():
+        remove_stale_rings(Path("/dev/shm"))
+
+
 def real_data_files() -> list[Path]:
     """The shared .npz sessions, or [] where the folder is absent (tests then skip)."""
     return sorted(DEFAULT_DATA_DIR.glob("*.npz")) if DEFAULT_DATA_DIR.is_dir() else []

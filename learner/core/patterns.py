@@ -19,6 +19,10 @@ import numpy as np
 import torch
 
 
+_PER_ROW = ("inputs", "next_states", "costs", "bootstrap", "bound", "counts", "source", "last_seen")
+"""The per-row tensors of a ``PatternSet`` (the row is their last axis): grown and evicted together."""
+
+
 class PatternSet:
     """Each lane's pattern set, feature-major, padded to a common length; duplicates carry a count."""
 
@@ -48,7 +52,7 @@ class PatternSet:
         if needed <= self.capacity:
             return
         new = max(needed, int(self.capacity * 1.5))
-        for name in ("inputs", "next_states", "costs", "bootstrap", "bound", "counts", "source", "last_seen"):
+        for name in _PER_ROW:
             old = getattr(self, name)
             grown = torch.zeros(old.shape[:-1] + (new,), dtype=old.dtype)
             grown[..., :self.capacity] = old
@@ -155,7 +159,7 @@ class PatternSet:
         keep_mask = torch.ones(used, dtype=torch.bool)
         keep_mask[oldest] = False
         kept = int(keep_mask.sum())
-        for name in ("inputs", "next_states", "costs", "bootstrap", "bound", "counts", "source", "last_seen"):
+        for name in _PER_ROW:
             tensor = getattr(self, name)
             tensor[lane, ..., :kept] = tensor[lane, ..., :used][..., keep_mask].clone()
             tensor[lane, ..., kept:used] = 0

@@ -106,17 +106,28 @@ def candidates(model: Model) -> tuple[list[str], dict[str, str]]:
 
 def trial_starts(params: PlantParams, effect: str, fit_episodes: Episodes, reference: Model) -> list[PlantParams]:
     """Starting points for ``effect`` added to ``params``: plausible values, latency steps by search,
-    the cogging period from the reference model's one-step residuals, a lock also where the data end."""
+    the cogging period from the reference model's one-step residuals, a threshold also at depths of the data."""
     start = params.with_values(**{effect: STARTING_VALUES.get(effect, {})}).with_effects(on=[effect])
     if effect == "latency":
         return [params.with_values(latency={"enabled": True, "steps": s, "fraction": 0.0}) for s in LATENCY_STEPS]
     if effect == "cogging":
         return [start.with_values(cogging={"cycles_per_rev": float(_cogging_cycles(fit_episodes, reference))})]
-    if effect == "end_stop":  # a lock beyond every recorded position has no gradient: also start where the data end
-        reach = float(np.quantile(np.abs(fit_episodes.pos), 0.95))
-        if reach < start.value("end_stop", "position"):
-            return [start, start.with_values(end_stop={"position": reach})]
+    if effect in THRESHOLDS:  # a threshold beyond every recorded value has no gradient, and one started past
+        # the true one finds too little data beyond it to come back: also start at several depths of the data
+        key, column = THRESHOLDS[effect]
+        recorded = np.abs(getattr(fit_episodes, column))
+        depths = np.quantile(recorded[recorded > 0], THRESHOLD_DEPTHS)
+        return [start, *(start.with_values(**{effect: {key: float(d)}}) for d in depths if d < start.value(effect, key))]
     return [start]
+
+
+THRESHOLDS = {"end_stop": ("position", "pos"), "saturation": ("limit", "voltage")}
+"""Effects that act only beyond a threshold: the parameter and the recorded column it is a threshold on."""
+THRESHOLD_DEPTHS = (0.5, 0.8, 0.95)
+"""Quantiles of the recorded magnitudes a threshold's fit also starts from. Two self-test cases the
+single start missed: a steering lock at 0.26 rev under the NFQ policy (from the 95 % depth, 0.35, the
+fit gained 0.1 %; from the 80 % one, 0.29, 98 %), and a command limit of 0.49 under the random policy
+(from the plausible 0.75: no gain)."""
 
 
 def _cogging_cycles(episodes: Episodes, reference: Model, count: int = 1500) -> int:

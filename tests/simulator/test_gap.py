@@ -209,3 +209,19 @@ def test_drawn_plants_are_valid_and_spread():
     kinetic = [p.value("coulomb_friction", "kinetic") for p in drawn]
     assert all(p.value("coulomb_friction", "breakaway") >= p.value("coulomb_friction", "kinetic") for p in drawn)
     assert np.ptp(kinetic) > 1.0 and {p.value("latency", "steps") for p in drawn} <= {1, 2}
+
+
+def test_a_steering_locks_fit_also_starts_inside_the_recorded_range():
+    """A lock started past the true one's position finds too little data beyond it to come back (the
+    self-test's end_stop case under the NFQ policy: lock at 0.26 rev, 95 % of |pos| within 0.35)."""
+    from types import SimpleNamespace
+
+    from simulator.gap.select import trial_starts
+    from simulator.plant.identify import STARTING_VALUES
+
+    pos = np.random.default_rng(0).uniform(-0.46, 0.46, (40, 50))
+    tried = trial_starts(PlantParams().with_effects(only=["viscous_friction"]), "end_stop", SimpleNamespace(pos=pos), None)
+    positions = sorted(p.value("end_stop", "position") for p in tried)
+    assert all(p.enabled("end_stop") for p in tried) and len(positions) == 4
+    assert positions[-1] == STARTING_VALUES["end_stop"]["position"]  # the plausible start, beyond the data
+    assert positions[0] < float(np.quantile(np.abs(pos), 0.6))  # and one deep inside the range they cover

@@ -14,6 +14,7 @@ What it does, where permitted:
 | processes on the control core or the rest | affinity of every thread (``place``); children inherit it | nothing (own processes) |
 | the same, kept from drifting            | a cpuset cgroup per side (v1, or v2 with cpuset enabled) | root |
 | the kernel's unbound workqueue (every tty's received bytes) on the control core | ``/sys/devices/virtual/workqueue/cpumask`` | root |
+| its threads (``kworker/u*``) above normal work, new ones as they come | SCHED_FIFO 49 (``system.KWORKER_PRIORITY``), the guard re-applying it | root |
 | a USB serial adapter's latency timer at 1 ms | ``/sys/bus/usb-serial/devices/*/latency_timer`` | root |
 
 What it could not do it says, with how to grant it, and the system runs without it. System
@@ -95,6 +96,7 @@ class Partition:
             return self
         if self.system_settings:
             self._workqueue()
+            self._kworkers()
             self._cpusets()
         if self.port:
             self._latency_timer(self.port)
@@ -119,6 +121,12 @@ class Partition:
             self.found.append(f"the unbound workqueue (serial bytes) on {where}")
         elif self._make(change, f"the unbound workqueue on {where} ({GRANT_ROOT.replace('CPU', _list(self.control))})"):
             self.done.append(f"the unbound workqueue (serial bytes) on {where}")
+
+    def _kworkers(self) -> None:
+        change = system.plan_kworkers()
+        what = f"the workqueue's threads (kworker/u*) at SCHED_FIFO {change.value}"
+        if self._make(change, f"{what} (as root; or the dcmotor-kworkers unit)"):
+            self.done.append(f"{what}, new ones as they come")
 
     def _cpusets(self) -> None:
         tag = f"dcmotor-{os.getpid()}"

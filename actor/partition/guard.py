@@ -7,7 +7,9 @@ stdin, each change before it makes it (one JSON line ``{"change": {...}}``), and
 refused (``{"refused": {...}}``: nothing to undo). Asked to
 (``{"undo": true}``) it undoes them, newest first, answers one line per change
 (``{"result": "..."}``) and ``{"done": true}``, and exits. Should its stdin close first (that
-process crashed, or was killed with SIGKILL), it undoes them all the same.
+process crashed, or was killed with SIGKILL), it undoes them all the same. While a "kworkers"
+change holds, it raises the unbound workqueue's threads the kernel makes later too, every
+``KWORKER_WATCH_S`` (they start at normal priority).
 """
 
 from __future__ import annotations
@@ -15,8 +17,17 @@ from __future__ import annotations
 import json
 import signal
 import sys
+import threading
 
-from actor.partition.system import Change, undo
+from actor.partition.system import KWORKER_WATCH_S, Change, Refused, raise_kworkers, undo
+
+
+def watch_kworkers(priority: int, stop: threading.Event) -> None:
+    while not stop.wait(KWORKER_WATCH_S):
+        try:
+            raise_kworkers(priority)
+        except Refused:
+            return
 
 
 def main() -> int:
@@ -24,6 +35,7 @@ def main() -> int:
         signal.signal(getattr(signal, name), signal.SIG_IGN)
     changes: list[Change] = []
     asked = False
+    stop, watchers = threading.Event(), []
     for line in sys.stdin:
         try:
             message = json.loads(line)
@@ -31,12 +43,18 @@ def main() -> int:
             continue
         if "change" in message:
             changes.append(Change(**message["change"]))
+            if changes[-1].kind == "kworkers":
+                watchers.append(threading.Thread(target=watch_kworkers, args=(int(changes[-1].value), stop), daemon=True))
+                watchers[-1].start()
         elif "refused" in message:  # the machine refused it: nothing to undo
             refused = Change(**message["refused"])
             changes = [change for change in changes if change != refused]
         elif message.get("undo"):
             asked = True
             break
+    stop.set()
+    for watcher in watchers:  # none raises a thread after its undo
+        watcher.join()
     results = [undo(change) for change in reversed(changes)]
     out = sys.stdout if asked else sys.stderr
     try:

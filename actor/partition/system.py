@@ -6,6 +6,7 @@ the guard process imports this and nothing heavier).
 | the unbound workqueue     | ``/sys/devices/virtual/workqueue/cpumask``        | writing the old mask back |
 | a USB serial latency timer | ``/sys/bus/usb-serial/devices/ttyUSBn/latency_timer`` | writing the old value back |
 | a cpuset                  | a cgroup of the cpuset controller (v1 or v2)      | moving its tasks out, removing it |
+| the workqueue's threads   | ``kworker/u*`` at SCHED_FIFO ``KWORKER_PRIORITY`` | SCHED_OTHER again          |
 
 A setting is put back only while it still holds what was written: should something else have
 changed it since, it is left as it is (and ``undo`` says so).
@@ -31,8 +32,10 @@ class Refused(Exception):
 
 @dataclass(frozen=True)
 class Change:
-    """One setting changed: ``kind`` "write" (``path`` held ``original``, now ``value``) or
-    "cpuset" (the cgroup ``path`` was made; its tasks go back to ``original``, a cgroup folder)."""
+    """One setting changed: ``kind`` "write" (``path`` held ``original``, now ``value``),
+    "cpuset" (the cgroup ``path`` was made; its tasks go back to ``original``, a cgroup folder) or
+    "kworkers" (the unbound workqueue's threads at SCHED_FIFO priority ``value``; the guard raises
+    the ones the kernel makes later too, ``raise_kworkers``)."""
 
     kind: str
     path: str
@@ -81,6 +84,8 @@ def apply(change: Change) -> None:
             raise Refused(f"{change.path}: wrote {change.value}, it reads {now}")
     elif change.kind == "cpuset":
         _make_cpuset(Path(change.path), change.value)
+    elif change.kind == "kworkers":
+        raise_kworkers(int(change.value))
     else:
         raise ValueError(f"unknown change {change.kind!r}")
 
@@ -96,6 +101,8 @@ def undo(change: Change) -> str:
         except OSError as error:
             return f"{change.path}: could not restore {change.original}: {_why(error)}"
         return f"{change.path} back to {change.original}"
+    if change.kind == "kworkers":
+        return f"{lower_kworkers(int(change.value))} kworker/u* threads back to SCHED_OTHER"
     return _remove_cpuset(Path(change.path), Path(change.original))
 
 
@@ -110,6 +117,64 @@ def workqueue_cpus() -> frozenset[int] | None:
         return from_mask(read(WORKQUEUE_CPUMASK))
     except (OSError, ValueError):
         return None
+
+
+# -- the unbound workqueue's threads -----------------------------------------------------------
+
+KWORKER_PRIORITY = 49
+"""SCHED_FIFO priority of the ``kworker/u*`` threads: above all normal work, below the control loop (50).
+At normal priority the thread that hands a status frame on waits its turn behind any busy process on
+the control CPU (actor_timing, 2 minutes, as root: reply p99 1.07 ms with them normal, 0.45 with them raised)."""
+KWORKER_WATCH_S = 0.2
+"""How often the guard raises the kworker/u* threads the kernel made since (they start at normal priority)."""
+
+
+def plan_kworkers(priority: int = KWORKER_PRIORITY) -> Change:
+    return Change("kworkers", "kworker/u*", "SCHED_OTHER", str(priority))
+
+
+def unbound_kworkers() -> list[int]:
+    """Thread ids of the kernel's unbound workqueue workers (``kworker/u*``; each a process of its own)."""
+    found = []
+    for entry in os.scandir("/proc"):
+        if entry.name.isdigit():
+            try:
+                with open(f"/proc/{entry.name}/comm") as comm:
+                    if comm.read().startswith("kworker/u"):
+                        found.append(int(entry.name))
+            except OSError:
+                continue  # it ended meanwhile
+    return found
+
+
+def raise_kworkers(priority: int) -> int:
+    """Every kworker/u* thread at normal scheduling to SCHED_FIFO ``priority``; how many. Refused where
+    that is not permitted."""
+    raised = 0
+    for tid in unbound_kworkers():
+        try:
+            if os.sched_getscheduler(tid) != os.SCHED_OTHER:
+                continue
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+            raised += 1
+        except ProcessLookupError:
+            continue
+        except OSError as error:
+            raise Refused(f"kworker/u* threads at SCHED_FIFO {priority}: {_why(error)}") from None
+    return raised
+
+
+def lower_kworkers(priority: int) -> int:
+    """The kworker/u* threads still at SCHED_FIFO ``priority`` (ours: others' are left) back to normal; how many."""
+    lowered = 0
+    for tid in unbound_kworkers():
+        try:
+            if os.sched_getscheduler(tid) == os.SCHED_FIFO and os.sched_getparam(tid).sched_priority == priority:
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+                lowered += 1
+        except OSError:
+            continue
+    return lowered
 
 
 # -- a USB serial adapter's latency timer ----------------------------------------------------

@@ -6,9 +6,11 @@
 # for a USB serial adapter (the Arduino) alike. On a loaded machine that thread waits its turn
 # behind every busy process, and a status frame can reach a SCHED_FIFO actor several ms late
 # (measured here: device-side reply p99 7.5 ms, max 28-47 ms under a load of 12; with this
-# applied p99 0.43 ms). Real-time setups raise such threads above normal work; this does that.
+# applied p99 0.43 ms). Real-time setups raise such threads above normal work; this does that,
+# for a deployment; `dcmotor up` and `dcmotor actor` do it by themselves as root, at the same
+# priority (actor/partition/system.py: KWORKER_PRIORITY), and put it back at exit.
 #
-#   sudo deploy/realtime/kworker-priority.sh [PRIORITY]        # SCHED_FIFO PRIORITY (default 70)
+#   sudo deploy/realtime/kworker-priority.sh [PRIORITY]        # SCHED_FIFO PRIORITY (default 49: below the loop, 50)
 #   sudo deploy/realtime/kworker-priority.sh --watch [PRIORITY] # re-apply every 2 s (new kworkers)
 #   sudo deploy/realtime/kworker-priority.sh --restore          # back to SCHED_OTHER
 set -euo pipefail
@@ -21,6 +23,6 @@ apply() {
   done
 }
 if [ "${1:-}" = "--restore" ]; then apply restore; exit 0; fi
-priority="${1:-70}"
+priority="${1:-49}"
 apply "$priority"
 while [ "$watch" = 1 ]; do sleep 2; apply "$priority"; done

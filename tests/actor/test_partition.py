@@ -18,7 +18,7 @@ import pytest
 
 from actor.partition import CpuListError, Partition, choose, format_list, parse_list
 from actor.partition.cpus import from_mask, online, to_mask
-from actor.partition.system import WORKQUEUE_CPUMASK
+from actor.partition.system import KWORKER_PRIORITY, WORKQUEUE_CPUMASK, unbound_kworkers
 
 ROOT = Path(__file__).resolve().parents[2]
 USABLE = frozenset(os.sched_getaffinity(0))
@@ -106,8 +106,44 @@ def test_as_root_the_workqueue_and_cpusets_are_set_and_put_back(workqueue_kept, 
             child.wait()
         assert "the unbound workqueue (serial bytes) on CPU" in partition.line()
     assert WORKQUEUE_CPUMASK.read_text().strip() == workqueue_kept
+    assert not raised_kworkers()
     assert not any(Path(p).exists() for p in partition.cpusets.values())
     assert any("back to" in text for text in partition.restored)
+
+
+def raised_kworkers() -> list[int]:
+    """The kworker/u* threads at the partition's SCHED_FIFO priority."""
+    found = []
+    for tid in unbound_kworkers():
+        try:
+            if os.sched_getscheduler(tid) == os.SCHED_FIFO and os.sched_getparam(tid).sched_priority == KWORKER_PRIORITY:
+                found.append(tid)
+        except OSError:
+            pass
+    return found
+
+
+@needs_two
+@needs_root
+def test_as_root_the_workqueues_threads_run_above_normal_work_new_ones_too_and_go_back(workqueue_kept):
+    """A thread the kernel makes later starts at normal priority: one lowered by hand stands in for it."""
+    assert not raised_kworkers(), "kworker/u* threads at the partition's priority before it began"
+    with Partition("auto", who="test") as partition:
+        raised = raised_kworkers()
+        assert raised and set(raised) == set(unbound_kworkers()) - others_raised(), partition.line()
+        os.sched_setscheduler(raised[0], os.SCHED_OTHER, os.sched_param(0))
+        deadline = time.monotonic() + 3
+        while raised[0] not in raised_kworkers() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert raised[0] in raised_kworkers()  # the guard raised it again
+        assert "kworker/u*) at SCHED_FIFO 49, new ones as they come" in partition.line()
+    assert not raised_kworkers() and any("kworker/u* threads back to SCHED_OTHER" in text for text in partition.restored)
+
+
+def others_raised() -> set[int]:
+    """kworker/u* threads someone else set to another policy (left as they are)."""
+    return {tid for tid in unbound_kworkers() if os.sched_getscheduler(tid) != os.SCHED_OTHER
+            and os.sched_getparam(tid).sched_priority != KWORKER_PRIORITY}
 
 
 HOLDER = """
@@ -139,6 +175,10 @@ def test_the_settings_are_put_back_when_the_process_that_made_them_is_killed(wor
         while time.monotonic() < deadline and any(Path("/sys/fs/cgroup/cpuset").glob(f"dcmotor-{holder.pid}-*")):
             time.sleep(0.05)
         assert not list(Path("/sys/fs/cgroup/cpuset").glob(f"dcmotor-{holder.pid}-*"))
+        deadline = time.monotonic() + 5
+        while raised_kworkers() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not raised_kworkers()
     finally:
         if holder.poll() is None:
             holder.kill()
@@ -174,6 +214,7 @@ def test_without_root_it_places_its_own_processes_and_says_what_it_could_not(wor
     line, cpus = result.stdout.splitlines()
     assert "this process on CPU" in line
     refused = "could not: the unbound workqueue" in line and "not permitted (needs root)" in line
+    assert "the workqueue's threads (kworker/u*) at SCHED_FIFO 49 (as root" in line, line
     assert refused or "found so already: the unbound workqueue" in line, line  # (a run beside it may have set it)
     assert "placing the init: affinity of process 1" in line, line  # a process not its own: refused, said, not raised
     assert eval(cpus) == sorted(choose("auto", USABLE).rest)

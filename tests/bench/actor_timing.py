@@ -7,8 +7,8 @@ descheduled) on a pty (or a UNIX socket: ``--transport socket``), the hardware a
 learner refitting flat out and N free-running sim actors (default 4), all separate processes on
 this machine, for M minutes (default 10). The CPUs are partitioned as ``dcmotor up`` does it
 (``actor.partition``, by default): the virtual cart and the control loop on the last CPU (and,
-as root, the kernel's unbound workqueue), the learner, its fit and the sims on the others; put
-back at the end. Figures come from the virtual cart's own record of every status it sent and
+as root, the kernel's unbound workqueue, its threads above normal work), the learner, its fit
+and the sims on the others; put back at the end. Figures come from the virtual cart's own record of every status it sent and
 every command it received: reply times (status sent -> command received), replies that came
 after the firmware's 50 ms window (``late_replies``: firmware timeouts), and the cart's own
 status period (its lateness, reported beside so that it is not charged to the actor). The last
@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -63,9 +62,6 @@ def main() -> int:
     parser.add_argument("--minutes", type=float, default=10.0)
     parser.add_argument("--sims", type=int, default=4)
     parser.add_argument("--no-realtime-cart", action="store_true", help="the virtual cart at normal priority")
-    parser.add_argument("--tune-kworkers", action="store_true",
-                        help="raise the kernel's kworker/u* threads to SCHED_FIFO 70 for the run "
-                             "(deploy/realtime/kworker-priority.sh; restored afterwards; needs root)")
     parser.add_argument("--transport", choices=("pty", "socket"), default="pty",
                         help="the virtual cart on a pty (the real driver's path, default) or a UNIX socket")
     parser.add_argument("--partition", default="auto", help="auto (default), off, or the control loop's CPUs")
@@ -76,10 +72,6 @@ def main() -> int:
     processes = Processes(out / "logs", partition)
     endpoint, run = free_endpoint(), f"timing-{os.getpid()}"
     watcher = None
-    tuner = None
-    script = Path(__file__).resolve().parents[2] / "deploy" / "realtime" / "kworker-priority.sh"
-    if args.tune_kworkers:
-        tuner = subprocess.Popen([str(script), "--watch", "70"])
     try:
         cart = ["virtual-cart", "--seed", "1", "--record", str(out / "cart.jsonl"),
                 *(["--socket", str(out / "cart.sock")] if args.transport == "socket" else [])]
@@ -118,15 +110,12 @@ def main() -> int:
         if watcher is not None:
             watcher.close()
         processes.stop_all()
-        if tuner is not None:
-            tuner.terminate()
-            tuner.wait()
-            subprocess.run([str(script), "--restore"], check=False)
         line = partition.line()
         partition.restore()
     actor_line = next((entry.split(" INFO ", 1)[1] for entry in processes.log("actor").splitlines()
                        if " INFO dcmotor actor: " in entry), None)
-    report = {"transport": args.transport, "root": os.geteuid() == 0, "kworkers_raised": args.tune_kworkers,
+    report = {"transport": args.transport, "root": os.geteuid() == 0,
+              "kworkers_raised": any("kworker/u*" in done for done in partition.done),
               **device_figures(read_records(out / "cart.jsonl")), **figures, "minutes": args.minutes, "sims": args.sims,
               "realtime_cart": not args.no_realtime_cart, "actor_log_warnings": processes.log("actor").count("WARNING"),
               "partition": line, "actor_partition": actor_line, "put_back": partition.restored}

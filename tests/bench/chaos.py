@@ -121,9 +121,6 @@ def main() -> int:
     parser.add_argument("--minutes", type=float, default=10.0)
     parser.add_argument("--sims", type=int, default=4)
     parser.add_argument("--out", default="/tmp/dcmotor-chaos")
-    parser.add_argument("--tune-kworkers", action="store_true",
-                        help="raise the kernel's kworker/u* threads to SCHED_FIFO 70 for the run (serial bytes pass "
-                             "through them: deploy/realtime/kworker-priority.sh; restored afterwards)")
     parser.add_argument("--partition", default="auto", help="auto (default), off, or the control loop's CPUs")
     args = parser.parse_args()
     if os.geteuid() != 0:
@@ -137,8 +134,6 @@ def main() -> int:
     subprocess.run([sys.executable, "-m", "deploy.cli", "keys", "--out", str(keys), "--run", run, "--actors", "cart-0"],
                    check=True, capture_output=True, timeout=60)
     make_namespace()
-    script = Path(__file__).resolve().parents[2] / "deploy" / "realtime" / "kworker-priority.sh"
-    tuner = subprocess.Popen([str(script), "--watch", "70"]) if args.tune_kworkers else None
     partition = Partition(args.partition, who="chaos").__enter__()  # as dcmotor up does; put back in the finally
     processes = Processes(out / "logs", partition)
     router_port = free_endpoint().rsplit(":", 1)[1]
@@ -293,10 +288,6 @@ def main() -> int:
                 session.close()
         processes.stop_all()
         subprocess.run(["ip", "netns", "del", NS], capture_output=True)
-        if tuner is not None:
-            tuner.terminate()
-            tuner.wait()
-            subprocess.run([str(script), "--restore"], check=False)
         partition_line = partition.line()
         partition.restore()
     stored = stored_sequences(out / "learner" / "dataset.log")

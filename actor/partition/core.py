@@ -13,8 +13,8 @@ What it does, where permitted:
 |----------------------------------------|-----------------------------------------|----------------|
 | processes on the control core or the rest | affinity of every thread (``place``); children inherit it | nothing (own processes) |
 | the same, kept from drifting            | a cpuset cgroup per side (v1, or v2 with cpuset enabled) | root |
-| the kernel's unbound workqueue (every tty's received bytes) on the control core | ``/sys/devices/virtual/workqueue/cpumask`` | root |
-| its threads (``kworker/u*``) above normal work, new ones as they come | SCHED_FIFO 49 (``system.KWORKER_PRIORITY``), the guard re-applying it | root |
+| the threads of the kernel's unbound workqueue (``kworker/u*``: every tty's received bytes pass one) above normal work, new ones as they come | SCHED_FIFO 49 (``system.KWORKER_PRIORITY``), the guard re-applying it | root |
+| where they cannot be raised: the unbound workqueue on the control core | ``/sys/devices/virtual/workqueue/cpumask`` | root |
 | a USB serial adapter's latency timer at 1 ms | ``/sys/bus/usb-serial/devices/*/latency_timer`` | root |
 
 What it could not do it says, with how to grant it, and the system runs without it. System
@@ -95,8 +95,14 @@ class Partition:
         if not self.split.split:
             return self
         if self.system_settings:
-            self._workqueue()
-            self._kworkers()
+            # raised, the workqueue's threads win any CPU over normal work, so the workqueue stays on every
+            # CPU: confined to the control CPU, a tty's work waits behind any long work item there (writeback)
+            # at the same priority (actor_timing, 10 min: one reply 89 ms late, against none unconfined)
+            if system.workqueue_cpus() == self.control:  # confined by the deployment: its choice is kept
+                self.found.append(f"the unbound workqueue (serial bytes) on {describe(self.control)}, its threads "
+                                  "left at normal priority (raised beside it they would wait behind its long work)")
+            elif not self._kworkers():
+                self._workqueue()
             self._cpusets()
         if self.port:
             self._latency_timer(self.port)
@@ -122,11 +128,13 @@ class Partition:
         elif self._make(change, f"the unbound workqueue on {where} ({GRANT_ROOT.replace('CPU', _list(self.control))})"):
             self.done.append(f"the unbound workqueue (serial bytes) on {where}")
 
-    def _kworkers(self) -> None:
+    def _kworkers(self) -> bool:
         change = system.plan_kworkers()
         what = f"the workqueue's threads (kworker/u*) at SCHED_FIFO {change.value}"
         if self._make(change, f"{what} (as root; or the dcmotor-kworkers unit)"):
             self.done.append(f"{what}, new ones as they come")
+            return True
+        return False
 
     def _cpusets(self) -> None:
         tag = f"dcmotor-{os.getpid()}"

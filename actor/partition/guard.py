@@ -22,12 +22,24 @@ import threading
 from actor.partition.system import KWORKER_WATCH_S, Change, Refused, raise_kworkers, undo
 
 
-def watch_kworkers(priority: int, stop: threading.Event) -> None:
-    while not stop.wait(KWORKER_WATCH_S):
-        try:
-            raise_kworkers(priority)
-        except Refused:
-            return
+class Watch:
+    """Raises the kworker/u* threads the kernel makes later, every ``KWORKER_WATCH_S``, until stopped."""
+
+    def __init__(self, priority: int):
+        self.priority, self.stopping = priority, threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while not self.stopping.wait(KWORKER_WATCH_S):
+            try:
+                raise_kworkers(self.priority)
+            except Refused:
+                return
+
+    def stop(self) -> None:
+        self.stopping.set()
+        self.thread.join()
 
 
 def main() -> int:
@@ -35,7 +47,7 @@ def main() -> int:
         signal.signal(getattr(signal, name), signal.SIG_IGN)
     changes: list[Change] = []
     asked = False
-    stop, watchers = threading.Event(), []
+    watchers: dict[Change, Watch] = {}
     for line in sys.stdin:
         try:
             message = json.loads(line)
@@ -44,17 +56,17 @@ def main() -> int:
         if "change" in message:
             changes.append(Change(**message["change"]))
             if changes[-1].kind == "kworkers":
-                watchers.append(threading.Thread(target=watch_kworkers, args=(int(changes[-1].value), stop), daemon=True))
-                watchers[-1].start()
+                watchers[changes[-1]] = Watch(int(changes[-1].value))
         elif "refused" in message:  # the machine refused it: nothing to undo
             refused = Change(**message["refused"])
             changes = [change for change in changes if change != refused]
+            if refused in watchers:
+                watchers.pop(refused).stop()
         elif message.get("undo"):
             asked = True
             break
-    stop.set()
-    for watcher in watchers:  # none raises a thread after its undo
-        watcher.join()
+    for watch in watchers.values():  # none raises a thread after its undo
+        watch.stop()
     results = [undo(change) for change in reversed(changes)]
     out = sys.stdout if asked else sys.stderr
     try:

@@ -92,9 +92,9 @@ def test_processes_are_placed_and_this_one_put_back():
 
 @needs_two
 @needs_root
-def test_as_root_the_workqueue_and_cpusets_are_set_and_put_back(workqueue_kept, workqueue_elsewhere):
+def test_as_root_cpusets_are_made_and_removed_and_the_workqueue_stays_on_every_cpu(workqueue_kept):
     with Partition("auto", who="test") as partition:
-        assert from_mask(WORKQUEUE_CPUMASK.read_text()) == partition.control
+        assert WORKQUEUE_CPUMASK.read_text().strip() == workqueue_kept  # its threads are raised instead
         assert set(partition.cpusets) == {"control", "rest"} and all(Path(p).is_dir() for p in partition.cpusets.values())
         child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
         try:
@@ -104,11 +104,46 @@ def test_as_root_the_workqueue_and_cpusets_are_set_and_put_back(workqueue_kept, 
         finally:
             child.kill()
             child.wait()
-        assert "the unbound workqueue (serial bytes) on CPU" in partition.line()
+        assert "the unbound workqueue" not in partition.line()
     assert WORKQUEUE_CPUMASK.read_text().strip() == workqueue_kept
-    assert not raised_kworkers()
     assert not any(Path(p).exists() for p in partition.cpusets.values())
+    assert not raised_kworkers()
+
+
+@needs_two
+@needs_root
+def test_where_its_threads_cannot_be_raised_the_workqueue_goes_to_the_control_cpu_and_back(
+        monkeypatch, workqueue_kept, workqueue_elsewhere):
+    """A machine that lets this process write the workqueue's mask but not raise kernel threads (a
+    fault root cannot show: the refusal is made here); the guard, told of the refusal, raises nothing."""
+    from actor.partition import system
+
+    def refuse(priority):
+        raise system.Refused("kworker/u* threads: not permitted (made up by the test)")
+
+    monkeypatch.setattr(system, "raise_kworkers", refuse)
+    with Partition("auto", who="test") as partition:
+        assert from_mask(WORKQUEUE_CPUMASK.read_text()) == partition.control
+        time.sleep(3 * system.KWORKER_WATCH_S)
+        assert not raised_kworkers()
+        line = partition.line()
+    assert "set: the unbound workqueue (serial bytes) on CPU" in line and "could not: the workqueue's threads" in line
+    assert WORKQUEUE_CPUMASK.read_text().strip() == workqueue_kept
     assert any("back to" in text for text in partition.restored)
+
+
+@needs_two
+@needs_root
+def test_a_workqueue_the_deployment_confined_to_the_control_cpu_is_kept_and_its_threads_left_alone(
+        workqueue_kept, workqueue_elsewhere):
+    """deploy/realtime/partition.sh (or workqueue.unbound_cpus=) confined it: raised beside it, a tty's
+    work would wait behind the long work items there at the same priority."""
+    WORKQUEUE_CPUMASK.write_text(to_mask(choose("auto", USABLE).control) + "\n")
+    with Partition("auto", who="test") as partition:
+        assert not raised_kworkers()
+        line = partition.line()
+    assert "found so already: the unbound workqueue (serial bytes) on CPU" in line and "normal priority" in line, line
+    assert from_mask(WORKQUEUE_CPUMASK.read_text()) == partition.control  # the deployment's setting, not ours to undo
 
 
 def raised_kworkers() -> list[int]:
@@ -158,19 +193,15 @@ time.sleep(60)
 
 @needs_two
 @needs_root
-def test_the_settings_are_put_back_when_the_process_that_made_them_is_killed(workqueue_kept, workqueue_elsewhere):
+def test_the_settings_are_put_back_when_the_process_that_made_them_is_killed():
     holder = subprocess.Popen([sys.executable, "-c", HOLDER.format(root=str(ROOT))], stdout=subprocess.PIPE, text=True,
                               start_new_session=True)
     try:
         line = holder.stdout.readline()
-        assert "set: the unbound workqueue" in line, line
-        assert from_mask(WORKQUEUE_CPUMASK.read_text()) != from_mask(workqueue_kept)
+        assert "set: the workqueue's threads (kworker/u*) at SCHED_FIFO 49" in line, line
+        assert raised_kworkers()
         os.killpg(holder.pid, signal.SIGKILL)  # its whole process group: the guard is in a session of its own
         holder.wait()
-        deadline = time.monotonic() + 10
-        while WORKQUEUE_CPUMASK.read_text().strip() != workqueue_kept and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert WORKQUEUE_CPUMASK.read_text().strip() == workqueue_kept
         deadline = time.monotonic() + 5
         while time.monotonic() < deadline and any(Path("/sys/fs/cgroup/cpuset").glob(f"dcmotor-{holder.pid}-*")):
             time.sleep(0.05)
@@ -213,8 +244,8 @@ def test_without_root_it_places_its_own_processes_and_says_what_it_could_not(wor
     assert result.returncode == 0, result.stderr
     line, cpus = result.stdout.splitlines()
     assert "this process on CPU" in line
-    refused = "could not: the unbound workqueue" in line and "not permitted (needs root)" in line
-    assert "the workqueue's threads (kworker/u*) at SCHED_FIFO 49 (as root" in line, line
+    assert "could not: the workqueue's threads (kworker/u*) at SCHED_FIFO 49 (as root" in line, line
+    refused = "the unbound workqueue on CPU" in line and "cpumask: not permitted (needs root)" in line
     assert refused or "found so already: the unbound workqueue" in line, line  # (a run beside it may have set it)
     assert "placing the init: affinity of process 1" in line, line  # a process not its own: refused, said, not raised
     assert eval(cpus) == sorted(choose("auto", USABLE).rest)

@@ -6,9 +6,9 @@ A virtual cart (real-time priority: it stands in for a microcontroller, which is
 descheduled) on a pty (or a UNIX socket: ``--transport socket``), the hardware actor on it, a
 learner refitting flat out and N free-running sim actors (default 4), all separate processes on
 this machine, for M minutes (default 10). The CPUs are partitioned as ``dcmotor up`` does it
-(``actor.partition``, by default): the virtual cart and the control loop on the last CPU (and,
-as root, the kernel's unbound workqueue, its threads above normal work), the learner, its fit
-and the sims on the others; put back at the end. Figures come from the virtual cart's own record of every status it sent and
+(``actor.partition``, by default): the virtual cart and the control loop on the last CPU, the
+learner, its fit and the sims on the others, and as root the threads of the kernel's unbound
+workqueue above normal work; put back at the end. Figures come from the virtual cart's own record of every status it sent and
 every command it received: reply times (status sent -> command received), replies that came
 after the firmware's 50 ms window (``late_replies``: firmware timeouts), and the cart's own
 status period (its lateness, reported beside so that it is not charged to the actor). The last

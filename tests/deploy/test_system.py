@@ -142,8 +142,12 @@ def test_hostile_messages_are_refused_and_nothing_stops(system):
     watcher.wait(lambda w: w.get("sim-h-0", "refused_messages") >= 3
                  and w.get("learner", "refused_messages") >= len(hostile), 30, "hostile messages refused")
     assert max(watcher.in_use["sim-h-0"]) < 2**62
-    session.put(keys.snapshot, good)
-    watcher.wait(lambda w: w.get("sim-h-0", "snapshot_in_use") >= 2**62, 30, "the valid newer snapshot taken")
+
+    def good_taken(w) -> bool:  # latest-wins: the learner's next snapshot (13 a second) may replace it unread
+        session.put(keys.snapshot, good)
+        return w.get("sim-h-0", "snapshot_in_use") >= 2**62
+
+    watcher.wait(good_taken, 30, "the valid newer snapshot taken")
     session.put(keys.snapshot, wire.encode(snapshot(version=5)))   # a replayed old one: ignored
     time.sleep(1.0)
     watcher.wait(lambda w: w.get("sim-h-0", "snapshot_in_use") >= 2**62, 5, "the newer policy kept")

@@ -49,9 +49,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="with --port: greedy test of the final policy on the device from this many of the fixed "
                              "starts (default 20; 0: none)")
     parser.add_argument("--partition", default="auto", metavar="auto|off|CPUS",
-                        help="the control loop and the virtual cart (and, as root, the kernel's unbound workqueue) on a "
-                             "core of their own, everything else on the others; put back at exit (default auto: the "
-                             "highest-numbered CPU; off: none; or a CPU list)")
+                        help="the control loop and the virtual cart on a core of their own, everything else on the "
+                             "others, and as root the threads of the kernel's unbound workqueue (the serial bytes) above "
+                             "normal work; put back at exit (default auto: the highest-numbered CPU; off: none; or a "
+                             "CPU list)")
     return parser
 
 

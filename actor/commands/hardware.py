@@ -34,8 +34,9 @@ def build_parser() -> Parser:
                         help=f"SCHED_FIFO priority of the loop (0: none; default {DEFAULT_PRIORITY})")
     parser.add_argument("--partition", default="auto", metavar="auto|off|CPUS",
                         help="the control loop on a core of its own, its courier on the others, and (as root) the "
-                             "kernel's unbound workqueue, which delivers the serial bytes, on the loop's core; all put "
-                             "back at exit (default auto: the highest-numbered CPU; off: none; or a CPU list)")
+                             "threads of the kernel's unbound workqueue, which deliver the serial bytes, above normal "
+                             "work; all put back at exit (default auto: the highest-numbered CPU; off: none; or a CPU "
+                             "list)")
     common_options(parser)
     return parser
 

@@ -5,8 +5,11 @@
 # worker of the kernel's unbound workqueue; under load that worker, not the loop, sets the
 # tail of the reply times. This puts the unbound workqueue on the control CPU(s), where only the
 # SCHED_FIFO loop (dcmotor actor --partition CPUS) runs, and, with --isolate, keeps every
-# systemd slice but dcmotor-rt.slice (the actor's, see dcmotor-actor.service) off it. It is
-# what `dcmotor up` and `dcmotor actor` do by themselves when run as root (actor/partition/).
+# systemd slice but dcmotor-rt.slice (the actor's, see dcmotor-actor.service) off it. Run as
+# root without it, `dcmotor up` and `dcmotor actor` raise the workqueue's threads instead and
+# leave the workqueue on every CPU; with it applied they keep it, and leave its threads at normal
+# priority (actor/partition/; raised beside a confined workqueue, a tty's work waits behind its
+# long items: tests/bench/RESULTS.md, actor_timing).
 #
 #   sudo deploy/realtime/partition.sh apply CPUS [--isolate]   # e.g. apply 1 on a 2-core PC
 #   sudo deploy/realtime/partition.sh restore                  # as it was before apply

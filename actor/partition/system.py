@@ -164,14 +164,25 @@ def raise_kworkers(priority: int) -> int:
     return raised
 
 
-def lower_kworkers(priority: int) -> int:
-    """The kworker/u* threads still at SCHED_FIFO ``priority`` (ours: others' are left) back to normal; how many."""
-    lowered = 0
+def kworkers_at(priority: int) -> list[int]:
+    """The kworker/u* threads at SCHED_FIFO ``priority``."""
+    found = []
     for tid in unbound_kworkers():
         try:
             if os.sched_getscheduler(tid) == os.SCHED_FIFO and os.sched_getparam(tid).sched_priority == priority:
-                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
-                lowered += 1
+                found.append(tid)
+        except OSError:
+            continue  # it ended meanwhile
+    return found
+
+
+def lower_kworkers(priority: int) -> int:
+    """The kworker/u* threads still at SCHED_FIFO ``priority`` (ours: others' are left) back to normal; how many."""
+    lowered = 0
+    for tid in kworkers_at(priority):
+        try:
+            os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+            lowered += 1
         except OSError:
             continue
     return lowered

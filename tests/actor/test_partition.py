@@ -18,7 +18,7 @@ import pytest
 
 from actor.partition import CpuListError, Partition, choose, format_list, parse_list
 from actor.partition.cpus import from_mask, online, to_mask
-from actor.partition.system import KWORKER_PRIORITY, WORKQUEUE_CPUMASK, unbound_kworkers
+from actor.partition.system import KWORKER_PRIORITY, WORKQUEUE_CPUMASK, kworkers_at, unbound_kworkers
 
 ROOT = Path(__file__).resolve().parents[2]
 USABLE = frozenset(os.sched_getaffinity(0))
@@ -148,14 +148,7 @@ def test_a_workqueue_the_deployment_confined_to_the_control_cpu_is_kept_and_its_
 
 def raised_kworkers() -> list[int]:
     """The kworker/u* threads at the partition's SCHED_FIFO priority."""
-    found = []
-    for tid in unbound_kworkers():
-        try:
-            if os.sched_getscheduler(tid) == os.SCHED_FIFO and os.sched_getparam(tid).sched_priority == KWORKER_PRIORITY:
-                found.append(tid)
-        except OSError:
-            pass
-    return found
+    return kworkers_at(KWORKER_PRIORITY)
 
 
 @needs_two

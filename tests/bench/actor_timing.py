@@ -8,11 +8,12 @@ learner refitting flat out and N free-running sim actors (default 4), all separa
 this machine, for M minutes (default 10). The CPUs are partitioned as ``dcmotor up`` does it
 (``actor.partition``, by default): the virtual cart and the control loop on the last CPU, the
 learner, its fit and the sims on the others, and as root the threads of the kernel's unbound
-workqueue above normal work; put back at the end. Figures come from the virtual cart's own record of every status it sent and
-every command it received: reply times (status sent -> command received), replies that came
-after the firmware's 50 ms window (``late_replies``: firmware timeouts), and the cart's own
-status period (its lateness, reported beside so that it is not charged to the actor). The last
-line is one JSON object (``partition``: what was set and what could not be).
+workqueue above normal work; put back at the end. Figures come from the virtual cart's own
+record of every status it sent and every command it received: reply times (status sent ->
+command received), replies that came after the firmware's 50 ms window (``late_replies``:
+firmware timeouts), and the cart's own status period (its lateness, reported beside so that it
+is not charged to the actor). The last line is one JSON object (``partition``: what was set and
+what could not be).
 """
 
 from __future__ import annotations

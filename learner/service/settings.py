@@ -13,7 +13,8 @@ from msgspec import Meta
 
 from learner.core.settings import NFQSettings, parse_overrides
 
-ONLINE = {"reset_every": 0, "fit_rows": 20_000, "hidden": (16, 16), "weight_decay": 1e-6, "return_bound": False}
+ONLINE = {"reset_every": 0, "fit_rows": 20_000, "hidden": (16, 16), "weight_decay": 1e-6, "return_bound": False,
+          "population": 4}
 """What the learner process changes in a preset (unless ``--set`` says otherwise): no resets, whose
 clock (episodes received) races with many sims and whose fresh network the population's
 validation would not publish anyway; a bounded fit on a 16-16 network, so that an iteration
@@ -25,7 +26,12 @@ Rprop drove saturated units' weights past 10^5 within 500 of them: replayed in o
 one cart run's rows gave networks of greedy success 0.03-0.09 on the plant all along; with
 ``weight_decay`` 1e-6 the weights stay near 10 and the same rows give 0.18-0.91, mean 0.69 (RESULTS.md).
 No ``return_bound``: it needs an episode's rows whole and in order, and the wire brings them in
-batches from many actors (a learner process refuses it)."""
+batches from many actors (a learner process refuses it). A population of 4 lanes, each its own
+initialisation and draw of rows, that the learner validates side by side
+(``learner.service.choosing``): one lane's warm-started network swings from round to round and one
+run in three could end without having shown a good one (``make run`` greedy 0.49); four chances a
+round at about 0.4 s an iteration beside 2 sims (RESULTS.md: ``make run`` 4 seeds, 1.00 at 19.0
+steps against 0.985 at 22.3 with one lane)."""
 
 
 def online(nfq: NFQSettings, given: set[str] = frozenset()) -> NFQSettings:

@@ -102,13 +102,12 @@ class Feed:
         """Which stored batches a restart feeds in: every real one, and the newest simulated ones up
         to ``sim_window`` rows (older ones the window would evict at once: a replay that took them all
         grew with the run, 52-85 s after 10 minutes of 4 sims)."""
-        kept = [actor_source(h.actor) != "sim" for h in headers]
-        window, sim_rows = self.settings.sim_window, 0
-        for index in reversed(range(len(headers))):
-            if not kept[index] and (not window or sim_rows < window):
-                kept[index] = True
-                sim_rows += headers[index].count
-        return kept
+        return newest_sim_batches(headers, self.settings.sim_window)
+
+    def arriving(self, headers: list[wire.BatchHeader]) -> list[bool]:
+        """Which newly stored batches the next fit takes in: every real one, and the newest simulated
+        ones up to ``fit_intake_sim_rows`` (``LearnerSettings``)."""
+        return newest_sim_batches(headers, self.settings.fit_intake_sim_rows)
 
     def evict_sim_rows(self) -> None:
         """Keep the ``sim_window`` most recently seen simulated rows (once they are 20 % over)."""
@@ -144,3 +143,14 @@ class Feed:
         source = patterns.source[0, :used] if drawn is None else patterns.source[0][drawn]
         sims = torch.isin(source, self._sim_sources())
         return {"sim": int(sims.sum()), "hint": int((source == 0).sum()), "real": int((~sims & (source != 0)).sum())}
+
+
+def newest_sim_batches(headers: list[wire.BatchHeader], sim_rows: int) -> list[bool]:
+    """Every real batch, and the newest simulated ones up to ``sim_rows`` rows (0: all)."""
+    kept = [actor_source(h.actor) != "sim" for h in headers]
+    taken = 0
+    for index in reversed(range(len(headers))):
+        if not kept[index] and (not sim_rows or taken < sim_rows):
+            kept[index] = True
+            taken += headers[index].count
+    return kept

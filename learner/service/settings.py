@@ -64,6 +64,11 @@ class LearnerSettings:
     """Real transitions after which simulated rows weigh half as much again (0: never)."""
     sim_window: Annotated[int, Meta(ge=0)] = 200_000
     """Distinct simulated rows kept in the fit, the most recently seen (0: all)."""
+    fit_intake_sim_rows: Annotated[int, Meta(ge=0)] = 20_000
+    """Simulated rows the fit takes in between two iterations at most, the newest (0: all). Taking a
+    row in costs every lane (4 by default) its merge and eviction: under a flood of 8 free-running
+    sims (85k rows/s) that took the fit's whole CPU share, 11 iterations in 90 s. The rows it
+    passes over stay stored in the dataset and are counted (``sim_rows_skipped``)."""
     real_share: Annotated[float, Meta(gt=0, le=1)] = 0.25
     """Share of every fit's weight kept for the real (and hint) rows while simulated rows would take
     more: a flood of simulated rows never crowds the cart out."""
@@ -98,5 +103,5 @@ class LearnerSettings:
     a millisecond, and no actor can use more than one snapshot per 20 ms step."""
 
     def __post_init__(self) -> None:
-        if not self.sim_weight > 0 or self.sim_weight_halflife < 0 or self.sim_window < 0:
-            raise ValueError("sim_weight must be > 0, sim_weight_halflife and sim_window >= 0")
+        if not self.sim_weight > 0 or self.sim_weight_halflife < 0 or self.sim_window < 0 or self.fit_intake_sim_rows < 0:
+            raise ValueError("sim_weight must be > 0, sim_weight_halflife, sim_window and fit_intake_sim_rows >= 0")

@@ -88,6 +88,8 @@ class Trainer:
         self.validation_s = 0.0
         self._rate_mark = (time.monotonic(), 0)
         self.iterations_per_s = 0.0
+        self.sim_rows_skipped = 0
+        """Simulated rows that arrived while the fit could not take them in (``fit_intake_sim_rows``)."""
         self.drawn = {"real": 0, "sim": 0, "hint": 0}
         """Rows the last fit used, per kind (all of them, or its draw of ``fit_rows``)."""
         if config.data:
@@ -131,11 +133,20 @@ class Trainer:
         self.nfq.iterations = checkpoint.iteration
         self.nfq._episodes_at_fit[:] = self.nfq.episodes  # the resets due before the kill were done
 
-    def take_new_rows(self, max_batches: int = 100) -> int:
-        """Feed what the learner process stored since the last call (a backlog goes in over several
-        calls, each followed by an iteration and its snapshot)."""
-        return self.feed.batches([wire.decode(payload, expect="transitions", stored=True)
-                                  for payload in self.dataset.follow(max_batches)])
+    def take_new_rows(self, max_batches: int = 1000) -> int:
+        """Feed what the learner process stored since the last call: every real row, and the newest
+        ``fit_intake_sim_rows`` simulated ones; older simulated batches are counted, not decoded (they
+        stay in the dataset). A backlog goes in over several calls, each followed by an iteration."""
+        payloads = self.dataset.follow(max_batches)
+        headers = [wire.peek_transitions(payload) for payload in payloads]
+        taken = []
+        for payload, header, kept in zip(payloads, headers, self.feed.arriving(headers)):
+            if kept:
+                taken.append(wire.decode(payload, expect="transitions", stored=True))
+            else:
+                self.feed.skipped(header)
+                self.sim_rows_skipped += header.count
+        return self.feed.batches(taken)
 
     # -- the iteration ---------------------------------------------------------------------
 
@@ -223,6 +234,7 @@ class Trainer:
                   "episodes": int(self.nfq.episodes[0]), "cart_episodes": feed.episodes["real"],
                   "sim_episodes": feed.episodes["sim"], "iteration_s": self.iteration_s,
                   "validation_s": self.validation_s, "iterations_per_s": self.iterations_per_s, "epsilon": self.directions().epsilon, "real_rows": feed.real_rows,
+                  "sim_rows_skipped": self.sim_rows_skipped,
                   "fit_stored_rows": feed.stored_rows, "lanes": self.nfq.lanes, "model_version": self.model_version,
                   **{f"drawn_rows/{kind}": rows for kind, rows in self.drawn.items()}, **self.chooser.figures()}
         if report is not None:

@@ -56,3 +56,39 @@ def test_a_restart_decodes_the_carts_rows_and_only_the_newest_sim_window_and_cou
     assert feed.rows_by_kind()["real"] == 400 and feed.rows_by_kind()["sim"] == 3000
     assert np.array_equal(trainer.nfq.episodes, full.nfq.episodes)
     trainer.close(checkpoint=False)
+
+
+def test_a_flood_arriving_between_iterations_goes_in_as_every_cart_row_and_only_the_newest_sim_rows(tmp_path, monkeypatch):
+    """Taking a row in costs every lane; under a flood the fit takes the newest ``fit_intake_sim_rows``
+    simulated rows between two iterations, every real one, and counts the rest (still stored)."""
+    settings = LearnerSettings(nfq=NFQSettings.tuned(population=2, validate_every=10), fit_intake_sim_rows=2000)
+    store = DatasetStore(tmp_path)
+    trainer = Trainer(TrainerConfig(settings, "run", str(tmp_path), "learner-test"))
+    batches = stored_run()
+    for batch in batches:
+        store.add(batch, wire.encode(batch))
+    store.close()
+    decoded: list[str] = []
+    decode = wire.decode
+    monkeypatch.setattr(wire, "decode", lambda data, *a, **kw: decoded.append(decode(data, *a, **kw).actor) or
+                        decode(data, *a, **kw))
+    trainer.take_new_rows()
+    assert decoded.count("cart-0") == 400 and decoded.count("sim-a") == 4   # the newest 2,000 sim rows
+    feed = trainer.feed
+    assert feed.rows_by_actor == {"sim-a": 20_000, "cart-0": 400} and trainer.sim_rows_skipped == 18_000
+    assert feed.episodes == {"real": 40, "sim": 40 * 500}
+    assert feed.rows_by_kind()["real"] == 400 and feed.rows_by_kind()["sim"] == 2000
+    assert trainer.figures()["sim_rows_skipped"] == 18_000
+    trainer.close(checkpoint=False)
+
+
+def test_a_fit_intake_of_zero_takes_every_sim_row_in(tmp_path):
+    settings = LearnerSettings(nfq=NFQSettings.tuned(), fit_intake_sim_rows=0, sim_window=0)
+    store = DatasetStore(tmp_path)
+    trainer = Trainer(TrainerConfig(settings, "run", str(tmp_path), "learner-test"))
+    for batch in stored_run():
+        store.add(batch, wire.encode(batch))
+    store.close()
+    trainer.take_new_rows()
+    assert trainer.feed.rows_by_kind()["sim"] == 20_000 and trainer.sim_rows_skipped == 0
+    trainer.close(checkpoint=False)

@@ -33,17 +33,26 @@ def stored_run() -> list[wire.Transitions]:
     return batches
 
 
-def test_a_restart_decodes_the_carts_rows_and_only_the_newest_sim_window_and_counts_the_rest(tmp_path, monkeypatch):
-    settings = LearnerSettings(nfq=NFQSettings.tuned(), sim_window=3000)
-    batches = stored_run()
-    store = DatasetStore(tmp_path)
+def store_all(store: DatasetStore, batches: list[wire.Transitions]) -> None:
     for batch in batches:
         store.add(batch, wire.encode(batch))
     store.close()
+
+
+def decoded_actors(monkeypatch) -> list[str]:
+    """The actor of every batch ``wire.decode`` decodes from now on, in order."""
     decoded: list[str] = []
     decode = wire.decode
     monkeypatch.setattr(wire, "decode", lambda data, *a, **kw: decoded.append(decode(data, *a, **kw).actor) or
                         decode(data, *a, **kw))
+    return decoded
+
+
+def test_a_restart_decodes_the_carts_rows_and_only_the_newest_sim_window_and_counts_the_rest(tmp_path, monkeypatch):
+    settings = LearnerSettings(nfq=NFQSettings.tuned(), sim_window=3000)
+    batches = stored_run()
+    store_all(DatasetStore(tmp_path), batches)
+    decoded = decoded_actors(monkeypatch)
     trainer = Trainer(TrainerConfig(settings, "run", str(tmp_path), "learner-test"))
     assert decoded.count("cart-0") == 400 and decoded.count("sim-a") == 6   # the newest 3,000 sim rows
     full = Feed(NFQ([settings.nfq], TaskSettings()), settings)              # what a replay of everything counts
@@ -64,14 +73,8 @@ def test_a_flood_arriving_between_iterations_goes_in_as_every_cart_row_and_only_
     settings = LearnerSettings(nfq=NFQSettings.tuned(population=2, validate_every=10), fit_intake_sim_rows=2000)
     store = DatasetStore(tmp_path)
     trainer = Trainer(TrainerConfig(settings, "run", str(tmp_path), "learner-test"))
-    batches = stored_run()
-    for batch in batches:
-        store.add(batch, wire.encode(batch))
-    store.close()
-    decoded: list[str] = []
-    decode = wire.decode
-    monkeypatch.setattr(wire, "decode", lambda data, *a, **kw: decoded.append(decode(data, *a, **kw).actor) or
-                        decode(data, *a, **kw))
+    store_all(store, stored_run())
+    decoded = decoded_actors(monkeypatch)
     trainer.take_new_rows()
     assert decoded.count("cart-0") == 400 and decoded.count("sim-a") == 4   # the newest 2,000 sim rows
     feed = trainer.feed
@@ -86,9 +89,7 @@ def test_a_fit_intake_of_zero_takes_every_sim_row_in(tmp_path):
     settings = LearnerSettings(nfq=NFQSettings.tuned(), fit_intake_sim_rows=0, sim_window=0)
     store = DatasetStore(tmp_path)
     trainer = Trainer(TrainerConfig(settings, "run", str(tmp_path), "learner-test"))
-    for batch in stored_run():
-        store.add(batch, wire.encode(batch))
-    store.close()
+    store_all(store, stored_run())
     trainer.take_new_rows()
     assert trainer.feed.rows_by_kind()["sim"] == 20_000 and trainer.sim_rows_skipped == 0
     trainer.close(checkpoint=False)

@@ -66,9 +66,10 @@ class LearnerSettings:
     """Distinct simulated rows kept in the fit, the most recently seen (0: all)."""
     fit_intake_sim_rows: Annotated[int, Meta(ge=0)] = 20_000
     """Simulated rows the fit takes in between two iterations at most, the newest (0: all). Taking a
-    row in costs every lane (4 by default) its merge and eviction: under a flood of 8 free-running
-    sims (85k rows/s) that took the fit's whole CPU share, 11 iterations in 90 s. The rows it
-    passes over stay stored in the dataset and are counted (``sim_rows_skipped``)."""
+    row in costs every lane (4 by default) its merge and eviction, 1.1 s of CPU per 300k rows, so
+    without a bound a flood of sims (8 free-running ones make 85k rows/s) makes the intake between
+    two iterations grow with the flood, and the fit's rows fall behind. The rows it passes over stay
+    stored in the dataset and are counted (``sim_rows_skipped``)."""
     real_share: Annotated[float, Meta(gt=0, le=1)] = 0.25
     """Share of every fit's weight kept for the real (and hint) rows while simulated rows would take
     more: a flood of simulated rows never crowds the cart out."""

@@ -19,6 +19,7 @@ import sys
 import time
 from pathlib import Path
 
+from actor.commands.sim import sims_niceness
 from actor.partition import CpuListError, Partition, check_request, format_list
 from deploy.closing import closing_lines
 from deploy.supervise import Child, supervise
@@ -188,7 +189,8 @@ def plan_children(args, run: str, out: Path, endpoint: str, sim: str, partition:
     for index in range(args.sims):
         actor = f"sim-up-{index}"
         children.append(Child(f"sims:{index}", [*dcmotor, "sim-actor", "--id", actor, "--sim", sim, "--wheels",
-                                                str(args.wheels), *actor_net, "--connect", endpoint,
+                                                str(args.wheels), "--nice", str(sims_niceness(args.sims)),
+                                                *actor_net, "--connect", endpoint,
                                                 "--seed", str(args.seed + 1 + index),
                                                 "--state-dir", str(out / actor), *rerun(actor)], out / "logs" / f"{actor}.log",
                               label="sim actors"))

@@ -7,13 +7,16 @@ before any process starts. Simulators run at niceness 3 by default,
 their session's too (``protocol.commandline.lower_priority``): two of them get about as much CPU as
 the learner and its fit, whose iterations would otherwise take all of it (at niceness 10, once
 autogroups honoured it, a 3-minute ``dcmotor up`` ran 587 sim episodes and its greedy test fell
-from 0.89-0.99 to 0.63), and the cart's actor, at real-time priority, is ahead of them all.
+from 0.89-0.99 to 0.63), and the cart's actor, at real-time priority, is ahead of them all. More than two sims each take a
+higher niceness (``sims_niceness``), so that together they weigh as two: eight at niceness 3 left the
+fit about 6 % of its CPU (12 iterations in 90 s of ``tests/bench/transport.py``).
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import math
 import signal
 import socket
 import subprocess
@@ -30,6 +33,8 @@ from simulator.choice import add_simulator_options, build_simulator, choose_simu
 
 PROG = "dcmotor sim-actor"
 SIM_NICENESS = 3
+NICENESS_WEIGHT_RATIO = 1.25
+"""The kernel's CPU weight falls by this factor per niceness step (``sched_prio_to_weight``)."""
 
 log = logging.getLogger("dcmotor.actor")
 
@@ -41,13 +46,22 @@ def build_parser() -> Parser:
     add_simulator_options(parser, default="physics")
     parser.add_argument("--wheels", type=whole(1), default=1, help="wheels per actor, stepped together (default 1)")
     settings_options(parser, LoopSettings, ["pace", "episodes_per_snapshot"])
-    parser.add_argument("--nice", type=whole(), default=SIM_NICENESS,
-                        help=f"scheduling niceness (default {SIM_NICENESS}): two sims take about as much CPU as the "
-                             "learner, the cart's actor comes first")
+    parser.add_argument("--nice", type=whole(0, 19), default=None,
+                        help=f"scheduling niceness (default {SIM_NICENESS}, with --count N above 2 higher: "
+                             "sims_niceness): two sims take about as much CPU as the learner, the cart's actor comes first")
     parser.add_argument("--id", help="actor id (default sim-<host>-0); with --count N the ids are <id>-0 .. <id>-(N-1) "
                                      "(default prefix sim-<host>)")
     common_options(parser)
     return parser
+
+
+def sims_niceness(count: int) -> int:
+    """The niceness each of ``count`` sims runs at so that together they weigh on the CPU as two at
+    ``SIM_NICENESS`` (about as much as the learner and its fit); never below ``SIM_NICENESS``."""
+    if count < 1:
+        raise ValueError(f"sims_niceness: {count} sims; at least 1")
+    steps = math.log(max(count, 2) / 2) / math.log(NICENESS_WEIGHT_RATIO)
+    return min(SIM_NICENESS + round(steps), 19)
 
 
 def actor_ids(args: argparse.Namespace) -> list[str]:
@@ -74,11 +88,13 @@ def main(argv: list[str]) -> int:
         fail(PROG, f"--sim {args.sim}: {error}")
     seed = args.seed if args.seed is not None else 0
     if args.count > 1:
-        return supervise(argv, ids, seed)
+        nice = sims_niceness(args.count) if args.nice is None else args.nice
+        return supervise([*argv, "--nice", str(nice)], ids, seed)
     from actor.environments import SimEnvironment
 
-    if args.nice:
-        lower_priority(args.nice)
+    nice = SIM_NICENESS if args.nice is None else args.nice
+    if nice:
+        lower_priority(nice)
     sys.setswitchinterval(0.001)  # the courier thread gets its turn beside a busy loop
     actor = ids[0]
     env = SimEnvironment(dynamics, args.wheels, TaskSettings(), choice.kind, seed=seed)

@@ -41,9 +41,11 @@ from protocol.task import TaskSettings
 
 log = logging.getLogger("dcmotor.learner")
 
-FIT_NICENESS = 5
-"""The fit yields the CPU to the learner's intake (latency) and the cart's actor: it has throughput
-to give, they have deadlines."""
+FIT_NICENESS = 0
+"""The fit weighs as much as the learner's intake, which shares its session's CPU (the cart's actor
+runs apart, at real-time priority). At niceness 5 beside the flood of ``tests/bench/transport.py``
+(8 sims, 85k rows/s) the intake took most of it and an iteration took 1.5 s of the wall clock; the
+intake's latency did not move at 0 (the cart's transition p99 15.8 -> 16.7 ms)."""
 REPLAY_CHUNK = 2000
 """Stored batches the replay at start-up adds at once (then the sim window is enforced)."""
 
@@ -153,7 +155,7 @@ class Trainer:
     def iterate(self) -> wire.Snapshot | None:
         """New rows, one NFQ iteration on every lane, a validation round when due; the snapshot of the
         network to publish, unsigned (None without data or if not valid). The learner process stamps,
-        signs and publishes it: at niceness 5 beside the sims this process can wait tens of ms for the
+        signs and publishes it: beside a flood of sims this process can wait tens of ms for the
         CPU between two lines, which would count in every snapshot's latency."""
         self.take_new_rows()
         if self.nfq.patterns.rows[0] == 0:

@@ -70,3 +70,29 @@ def test_a_killed_actors_ring_is_removed_by_the_next_actor_and_a_live_ones_kept(
         path.write_bytes(b"ring")
     assert remove_stale_rings(tmp_path) == [dead]
     assert not dead.exists() and live.exists() and other.exists()
+
+
+def test_more_than_two_sims_each_yield_so_that_together_they_weigh_as_two():
+    # the kernel's CPU weight falls 1.25x per niceness step: 8 sims at 3 left the fit 6 % of its CPU
+    from actor.commands.sim import SIM_NICENESS, sims_niceness
+
+    assert sims_niceness(1) == sims_niceness(2) == SIM_NICENESS
+    for count in range(2, 40):
+        together = count * 1.25 ** -(sims_niceness(count) - SIM_NICENESS)
+        assert 2 / 1.12 <= together <= 2 * 1.12, (count, sims_niceness(count), together)
+    assert sims_niceness(10_000) == 19
+    with pytest.raises(ValueError, match="0 sims"):
+        sims_niceness(0)
+
+
+def test_dcmotor_up_gives_its_sims_the_niceness_of_their_count(tmp_path):
+    from actor.commands.sim import sims_niceness
+    from actor.partition import Partition
+    from deploy.up import build_parser, plan_children
+
+    for count in (2, 8):
+        args = build_parser().parse_args(["--sims", str(count)])
+        planned = plan_children(args, "up-x", tmp_path, "tcp/127.0.0.1:1", "physics", Partition("off", who="test"))
+        sims = [c.command for c in planned if c.name.startswith("sims:")]
+        assert len(sims) == count
+        assert all(command[command.index("--nice") + 1] == str(sims_niceness(count)) for command in sims), count

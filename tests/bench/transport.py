@@ -15,6 +15,9 @@ and the learner must hold every sequence number each of them sent, once. Figures
 - snapshot latency: a snapshot published -> the first step acting on it, at an actor, ms (the
   cart's steps are 20 ms apart, so up to 20 ms of it is waiting for the next step);
 - ingest: transitions stored per second over the measured part, all actors together;
+- the fit: the wall-clock seconds per learner iteration over the measured part (the learning issue's
+  bound: 1 s), and the last iteration's NFQ part (``iteration_s``). The load sims run at the
+  niceness ``dcmotor up`` gives that many (``actor.commands.sim.sims_niceness``);
 - ring_overruns: rows a loop overwrote in its ring before its courier numbered them (so counted
   nowhere in ``lost``), every actor together: target 0.
 
@@ -34,6 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 import numpy as np  # noqa: E402
 
+from actor.commands.sim import sims_niceness  # noqa: E402
 from actor.partition import Partition, format_list  # noqa: E402
 from tests.system import Processes, Watcher, free_endpoint, lost_and_duplicates, stored_sequences  # noqa: E402
 
@@ -66,20 +70,23 @@ def main() -> int:
         for index, actor in enumerate(actors):
             processes.start(actor, "sim-actor", "--run", run, "--connect", endpoint, "--id", actor, "--sim", "physics",
                             "--wheels", str(args.wheels), "--pace", "free", "--state-dir", str(out / actor),
-                            "--seed", str(index), side="rest")
+                            "--seed", str(index), "--nice", str(sims_niceness(args.sims)), side="rest")
         processes.start("sim-rt-0", "sim-actor", "--run", run, "--connect", endpoint, "--id", "sim-rt-0", "--sim", "physics",
                         "--pace", "realtime", "--nice", "0", "--state-dir", str(out / "sim-rt-0"), side="rest")
         partition.place_self("rest", "this benchmark")
         time.sleep(WARM_UP_S)
         watcher.poll()
         stored_before, began = watcher.get("learner", "stored_rows"), time.monotonic()
+        iterations_before = watcher.get("learner", "iteration")
         while time.monotonic() - began < args.seconds - WARM_UP_S:
             time.sleep(5)
             watcher.poll()
             print(f"stored {watcher.get('learner', 'stored_rows'):,.0f}  iteration {watcher.get('learner', 'iteration'):.0f}"
                   f"  load {os.getloadavg()[0]:.1f}", file=sys.stderr, flush=True)
         watcher.poll()
-        rate = (watcher.get("learner", "stored_rows") - stored_before) / (time.monotonic() - began)
+        measured_s = time.monotonic() - began
+        rate = (watcher.get("learner", "stored_rows") - stored_before) / measured_s
+        iterations = watcher.get("learner", "iteration") - iterations_before
         learner = dict(watcher.status.get("learner", {}))
         rt = dict(watcher.status.get("sim-rt-0", {}))
         cart = dict(watcher.status.get("cart-0", {}))
@@ -114,6 +121,8 @@ def main() -> int:
         "lost": lost, "ring_overruns": sum(overruns.values()), "ring_overruns_by_actor": overruns,
         "duplicates_stored": duplicates, "drained": drained,
         "duplicates_dropped_by_learner": int(learner.get("duplicates", 0)), "learner_iterations": int(learner.get("iteration", 0)),
+        "learner_seconds_per_iteration": round(measured_s / iterations, 3) if iterations > 0 else None,
+        "learner_nfq_iteration_s": _round(learner.get("iteration_s")), "sims_niceness": sims_niceness(args.sims),
         "sims": args.sims, "wheels": args.wheels, "seconds": args.seconds, "partition": partition_line,
     }
     print(json.dumps(report))

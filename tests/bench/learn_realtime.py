@@ -42,6 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 import zenoh  # noqa: E402
 
 from protocol import wire  # noqa: E402
+from actor.commands.sim import sims_niceness  # noqa: E402
 from actor.partition import Partition, format_list  # noqa: E402
 from tests.system import Processes, Watcher, free_endpoint  # noqa: E402
 
@@ -75,7 +76,7 @@ def _one_run(args, out: Path, sims: int, partition: Partition) -> dict:
         for index in range(sims):
             processes.start(f"sim-{index}", "sim-actor", "--run", run, "--connect", endpoint, "--id", f"sim-l-{index}",
                             "--sim", args.sim, "--wheels", str(args.wheels), "--state-dir", str(out / f"sim-{index}"),
-                            "--seed", str(args.seed + 1 + index), side="rest")
+                            "--seed", str(args.seed + 1 + index), "--nice", str(sims_niceness(sims)), side="rest")
         placement = format_list(partition.control) if partition.split.split else "off"
         processes.start("actor", "actor", "--port", port, "--run", run, "--connect", endpoint, "--seed", str(args.seed),
                         "--state-dir", str(out / "cart-0"), "--partition", placement)

@@ -64,6 +64,11 @@ def sims_niceness(count: int) -> int:
     return min(SIM_NICENESS + round(steps), 19)
 
 
+def chosen_niceness(args: argparse.Namespace) -> int:
+    """``--nice``, or for ``--count`` sims the niceness that many take (``sims_niceness``)."""
+    return sims_niceness(args.count) if args.nice is None else args.nice
+
+
 def actor_ids(args: argparse.Namespace) -> list[str]:
     if args.count > 1:
         prefix = args.id or f"sim-{_host()}"
@@ -88,11 +93,10 @@ def main(argv: list[str]) -> int:
         fail(PROG, f"--sim {args.sim}: {error}")
     seed = args.seed if args.seed is not None else 0
     if args.count > 1:
-        nice = sims_niceness(args.count) if args.nice is None else args.nice
-        return supervise([*argv, "--nice", str(nice)], ids, seed)
+        return supervise([*argv, "--nice", str(chosen_niceness(args))], ids, seed)
     from actor.environments import SimEnvironment
 
-    nice = SIM_NICENESS if args.nice is None else args.nice
+    nice = chosen_niceness(args)
     if nice:
         lower_priority(nice)
     sys.setswitchinterval(0.001)  # the courier thread gets its turn beside a busy loop

@@ -21,7 +21,9 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def test_the_sim_actor_s_flags_default_to_its_settings():
     args = sim.build_parser().parse_args([])
-    assert (args.sim, args.count, args.wheels, args.nice) == ("physics", 1, 1, sim.SIM_NICENESS)
+    assert (args.sim, args.count, args.wheels, sim.chosen_niceness(args)) == ("physics", 1, 1, sim.SIM_NICENESS)
+    assert sim.chosen_niceness(sim.build_parser().parse_args(["--count", "8"])) == sim.sims_niceness(8) == 9
+    assert sim.chosen_niceness(sim.build_parser().parse_args(["--count", "8", "--nice", "1"])) == 1
     assert settings_from(args, LoopSettings, LoopSettings(block_when_full=True)) == LoopSettings(
         pace="snapshot", episodes_per_snapshot=1, block_when_full=True)
     launch = courier_launch(args, "sim-c-0", "physics", gathers=True)

@@ -45,6 +45,7 @@ def bad_config(tmp_path) -> Path:
     (("actor", "--port", "/dev/null", "--run", "a b"), "run name 'a b'"),
     (("sim-actor", "--id", "robot"), "actor id 'robot'"),
     (("sim-actor", "--wheels", "0"), "must be >= 1"),
+    (("sim-actor", "--nice", "25"), "--nice: must lie in 0..19, got 25"),
     (("sim-actor", "--params", "/nonexistent.json"), "--params"),
     (("sim-actor", "--sim", "knn", "--data", "/nonexistent"), "--sim knn"),
     (("router", "--listen", "nonsense"), "router"),

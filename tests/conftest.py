@@ -9,7 +9,6 @@ from __future__ import annotations
 import gc
 import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Callable
 
@@ -25,23 +24,12 @@ NO_DATA = f"the shared golf-cart recordings are not at {DEFAULT_DATA_DIR} (proto
 @pytest.fixture(scope="session", autouse=True)
 def no_ring_left_behind():
     """A hardware actor a test kills (SIGKILL) cannot unlink its 9 MB ring in /dev/shm; the next actor's
-    start would remove it, but after the suite none comes: the suite removes its dead actors' rings.
-    A process with a Zenoh session that a test kills leaves ``/dev/shm/<pid>.zenoh`` too (one a run):
-    those the suite made, of processes that are gone, go as well."""
-    began = time.time()
+    start would remove it, but after the suite none comes: the suite removes its dead actors' rings."""
     yield
-    from actor.commands.running import process_alive, remove_stale_rings
+    from actor.commands.running import remove_stale_rings
 
-    shm = Path("/dev/shm")
-    if not shm.is_dir():
-        return
-    remove_stale_rings(shm)
-    for path in shm.glob("*.zenoh"):
-        try:
-            if path.stem.isdigit() and not process_alive(int(path.stem)) and path.stat().st_mtime >= began:
-                path.unlink()
-        except OSError:
-            pass  # removed meanwhile, or another user's
+    if Path("/dev/shm").is_dir():
+        remove_stale_rings(Path("/dev/shm"))
 
 
 def real_data_files() -> list[Path]:

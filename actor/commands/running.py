@@ -101,7 +101,7 @@ def remove_stale_rings(folder: Path) -> list[Path]:
     removed = []
     for path in folder.glob("dcmotor-*.ring"):
         pid = path.stem.rsplit("-", 1)[-1]
-        if not pid.isdigit() or process_alive(int(pid)):
+        if not pid.isdigit() or _alive(int(pid)):
             continue
         try:
             path.unlink()
@@ -111,8 +111,7 @@ def remove_stale_rings(folder: Path) -> list[Path]:
     return removed
 
 
-def process_alive(pid: int) -> bool:
-    """Whether process ``pid`` exists (another user's counts as alive)."""
+def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
     except ProcessLookupError:

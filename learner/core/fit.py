@@ -11,6 +11,7 @@ on its own when its loss has converged.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -188,8 +189,10 @@ class FitReport:
 
 
 def fit(net: StackedMLP, optimizer: StackedRprop, x: torch.Tensor, target: torch.Tensor,
-        row_weight: torch.Tensor, settings: RpropSettings, max_epochs: np.ndarray | None = None) -> FitReport:
-    """Full-batch Rprop on every lane until it converges or reaches its epoch budget."""
+        row_weight: torch.Tensor, settings: RpropSettings, max_epochs: np.ndarray | None = None,
+        deadline: float | None = None) -> FitReport:
+    """Full-batch Rprop on every lane until it converges or reaches its epoch budget, or, past
+    ``min_epochs``, until ``time.monotonic()`` reaches ``deadline``."""
     lanes = net.lanes
     budget = np.full(lanes, settings.max_epochs) if max_epochs is None else np.asarray(max_epochs)
     active = torch.ones(lanes, dtype=torch.bool)
@@ -210,6 +213,8 @@ def fit(net: StackedMLP, optimizer: StackedRprop, x: torch.Tensor, target: torch
         if settings.tolerance > 0 and epoch + 1 >= max(settings.min_epochs, settings.window + 1):
             before = history[-1 - settings.window]
             stop |= (before - loss_np) <= settings.tolerance * np.maximum(before, 1e-12)
+        if deadline is not None and epoch + 1 >= settings.min_epochs and time.monotonic() >= deadline:
+            stop[:] = True
         still = live & ~stop
         if not still.any():
             break

@@ -270,9 +270,10 @@ class NFQ:
                          and crossed <= s.reset_until * s.episodes)
         return due
 
-    def iterate(self) -> IterationReport:
+    def iterate(self, deadline: float | None = None) -> IterationReport:
         """``iterations`` NFQ iterations on every row so far: targets from the current network,
-        a reset where due (after the first targets, as the authors do), then Rprop."""
+        a reset where due (after the first targets, as the authors do), then Rprop (which stops at
+        ``deadline``, a ``time.monotonic()`` value, once ``min_epochs`` have run)."""
         first = self.settings[0]
         self.last_draw = None
         inputs, next_states, costs, bootstrap, row_weight = self.patterns.view(self.source_weights, first.weigh_repeats)
@@ -292,7 +293,8 @@ class NFQ:
                 self.net.set_lanes(index, _fresh_layers(self.sizes, self._init_rngs, index, self.lanes))
                 self.optimizer.reset_lanes(index)
             epochs_now = np.where(restart, self._reset_epochs, self._budget)
-            report: FitReport = fit(self.net, self.optimizer, inputs, targets, row_weight, self.rprop, epochs_now)
+            report: FitReport = fit(self.net, self.optimizer, inputs, targets, row_weight, self.rprop, epochs_now,
+                                    deadline)
             epochs_run += report.epochs
         self._episodes_at_fit = self.episodes.copy()
         self.iterations += 1

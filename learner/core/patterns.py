@@ -18,8 +18,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from learner.core.rowindex import RowIndex
 
-_PER_ROW = ("inputs", "next_states", "costs", "bootstrap", "bound", "counts", "source", "last_seen")
+
+_PER_ROW = ("inputs", "next_states", "costs", "bootstrap", "bound", "counts", "source", "last_seen", "hashes")
 """The per-row tensors of a ``PatternSet`` (the row is their last axis): grown and evicted together."""
 
 
@@ -38,6 +40,7 @@ class PatternSet:
         self.counts = torch.zeros(lanes, capacity)         # how often each distinct row occurred
         self.source = torch.zeros(lanes, capacity, dtype=torch.long)
         self.last_seen = torch.zeros(lanes, capacity, dtype=torch.long)  # the append call that last brought it
+        self.hashes = torch.zeros(lanes, capacity, dtype=torch.long)  # each row's hash (uint64 bits), to re-index
         self._calls = 0
         self.rows = np.zeros(lanes, dtype=np.int64)
         """Distinct rows per lane (the length the fit runs over)."""
@@ -46,7 +49,7 @@ class PatternSet:
         self.hints = np.zeros(lanes, dtype=np.int64)
         self.evicted = np.zeros(lanes, dtype=np.int64)
         """Transitions (repeats included) whose rows ``evict`` dropped."""
-        self._seen: list[dict[int, int]] = [{} for _ in range(lanes)]  # row hash -> row
+        self._seen = [RowIndex() for _ in range(lanes)]  # row hash -> row
 
     def _grow(self, needed: int) -> None:
         if needed <= self.capacity:
@@ -69,28 +72,19 @@ class PatternSet:
         leaves the loss unchanged: merging is only a saving."""
         rows = np.concatenate([inputs, next_states, costs[:, None], bootstrap[:, None]], axis=1).astype(np.float32)
         bound = np.full(len(rows), np.inf, np.float32) if bound is None else np.asarray(bound, np.float32)
-        seen = self._seen[lane]
-        fresh: list[int] = []
-        repeats: list[int] = []
-        where: list[int] = []
         self._calls += 1
-        start = int(self.rows[lane])
-        for i, key in enumerate(_row_hashes(rows, source).tolist()):
-            row = seen.get(key)
-            if row is None:
-                seen[key] = start + len(fresh)
-                fresh.append(i)
-            else:
-                repeats.append(row)
-                where.append(i)
-        self._store(lane, rows[fresh], source, bound[fresh])
-        if repeats:  # after the fresh rows are written: a repeat may be of a row new in this call
-            index = torch.as_tensor(repeats)
+        hashes = _row_hashes(rows, source)
+        found, new = self._seen[lane].merge(hashes, int(self.rows[lane]))
+        fresh, where = np.flatnonzero(new), np.flatnonzero(~new)
+        self._store(lane, rows[fresh], source, bound[fresh], hashes[fresh])
+        if len(where):  # after the fresh rows are written: a repeat may be of a row new in this call
+            index = torch.from_numpy(found[where])
             same = (self._stored_rows(lane, index).view(np.uint32) == rows[where].view(np.uint32)).all(axis=1)
             if not same.all():  # a hash collision: keep those rows as rows of their own
-                self._store(lane, rows[np.asarray(where)[~same]], source, bound[np.asarray(where)[~same]])
+                other = where[~same]
+                self._store(lane, rows[other], source, bound[other], hashes[other])
                 index = index[torch.from_numpy(same)]
-                where = list(np.asarray(where)[same])
+                where = where[same]
             self.counts[lane].index_add_(0, index, torch.ones(len(index)))
             self.bound[lane].scatter_reduce_(0, index, torch.from_numpy(bound[where]), reduce="amin")
             self.last_seen[lane, index] = self._calls
@@ -99,7 +93,7 @@ class PatternSet:
         else:
             self.transitions[lane] += len(rows)
 
-    def _store(self, lane: int, rows: np.ndarray, source: int, bound: np.ndarray) -> None:
+    def _store(self, lane: int, rows: np.ndarray, source: int, bound: np.ndarray, hashes: np.ndarray) -> None:
         """Write new distinct rows at the end of a lane."""
         if not len(rows):
             return
@@ -116,6 +110,7 @@ class PatternSet:
         self.bound[lane, span] = torch.from_numpy(np.ascontiguousarray(bound))
         self.source[lane, span] = source
         self.last_seen[lane, span] = self._calls
+        self.hashes[lane, span] = torch.from_numpy(hashes.view(np.int64))
         self.rows[lane] += len(rows)
 
     def _stored_rows(self, lane: int, index: torch.Tensor) -> np.ndarray:
@@ -141,16 +136,23 @@ class PatternSet:
         return (self.inputs[..., :used], self.next_states[..., :used], self.costs[:, :used],
                 self.bootstrap[:, :used], weight)
 
+    def of_sources(self, lane: int, sources: torch.Tensor, drawn: torch.Tensor | None = None) -> torch.Tensor:
+        """Which of ``lane``'s rows (or of the rows at ``drawn``) come from one of ``sources``: a lookup
+        in a table over the source indices (``torch.isin`` took 2 ms on 240k rows)."""
+        source = self.source[lane, :int(self.rows[lane])] if drawn is None else self.source[lane][drawn]
+        table = torch.zeros(1 + max(_largest(source), _largest(sources)), dtype=torch.bool)
+        table[sources] = True
+        return table[source]
+
     def source_rows(self, lane: int, sources: torch.Tensor) -> int:
         """Distinct rows of ``lane`` whose source is one of ``sources``."""
-        used = int(self.rows[lane])
-        return int(torch.isin(self.source[lane, :used], sources).sum())
+        return int(self.of_sources(lane, sources).sum())
 
     def evict(self, lane: int, sources: torch.Tensor, keep: int) -> int:
         """Keep at most ``keep`` distinct rows of ``sources`` in ``lane``, the most recently seen;
         returns how many were dropped. The other rows and the order of the kept ones stay."""
         used = int(self.rows[lane])
-        mine = torch.isin(self.source[lane, :used], sources)
+        mine = self.of_sources(lane, sources)
         excess = int(mine.sum()) - keep
         if excess <= 0:
             return 0
@@ -164,10 +166,13 @@ class PatternSet:
             tensor[lane, ..., :kept] = tensor[lane, ..., :used][..., keep_mask].clone()
             tensor[lane, ..., kept:used] = 0
         self.evicted[lane] += int(self.counts[lane, oldest].sum())
-        keep_list, new_index = keep_mask.tolist(), (torch.cumsum(keep_mask, 0) - 1).tolist()
-        self._seen[lane] = {key: new_index[row] for key, row in self._seen[lane].items() if keep_list[row]}
+        self._seen[lane].rebuild(self.hashes[lane, :kept].numpy().view(np.uint64))
         self.rows[lane] = kept
         return excess
+
+
+def _largest(values: torch.Tensor) -> int:
+    return int(values.max()) if values.numel() else 0
 
 
 _FNV_OFFSET, _FNV_PRIME = np.uint64(0xCBF29CE484222325), np.uint64(0x100000001B3)

@@ -1,7 +1,7 @@
 """Which network the learner publishes: the population validated in the learner's model of the cart.
 
-Every ``validate_every_s`` the fit runs each lane's current network, and the network it publishes
-now, greedily from the same validation starts in the model the sims run (the learner's model of
+Every ``validate_every_s``, and at most once in ``validate_every_iterations`` iterations, the fit runs
+each lane's current network, and the network it publishes now, greedily from the same validation starts in the model the sims run (the learner's model of
 the cart: the shipped plant until a recalibrated one exists), and publishes the one of lowest mean
 cost (the task's measure: failures, stalls and slow approaches alike). The published network is
 validated again each round, so a model that changed, or a lane that got better, takes over; a
@@ -32,8 +32,8 @@ from simulator.evaluation import Evaluation, evaluations_of, greedy_episodes
 class Chooser:
     """Keeps the network to publish, chosen by validation in a model (see the module doc)."""
 
-    def __init__(self, nfq: NFQ, every_s: float, task: TaskSettings = TaskSettings()):
-        self.nfq, self.every_s, self.task = nfq, every_s, task
+    def __init__(self, nfq: NFQ, every_s: float, task: TaskSettings = TaskSettings(), every_iterations: int = 1):
+        self.nfq, self.every_s, self.every_iterations, self.task = nfq, every_s, every_iterations, task
         self.starts = validation_starts(nfq.settings[0], task)
         self.chosen: Weights | None = None
         self.chosen_lane = 0
@@ -41,13 +41,16 @@ class Chooser:
         self.lane_figures: list[Evaluation] = []
         self.rounds = 0
         self._last = -np.inf
+        self._last_iteration = -every_iterations
 
     def due(self) -> bool:
-        return time.monotonic() - self._last >= self.every_s
+        """A round is due: ``every_s`` since the last, and ``every_iterations`` iterations of the fit."""
+        return (time.monotonic() - self._last >= self.every_s
+                and self.nfq.iterations - self._last_iteration >= self.every_iterations)
 
     def consider(self, dynamics: Dynamics) -> bool:
         """One validation round in ``dynamics``; True if the network to publish changed."""
-        self._last = time.monotonic()
+        self._last, self._last_iteration = time.monotonic(), self.nfq.iterations
         nfq, lanes = self.nfq, self.nfq.lanes
         candidates = [nfq.layers(lane) for lane in range(lanes)] + ([self.chosen] if self.chosen is not None else [])
         played = greedy_episodes(candidates, dynamics, self.task, self.starts, [nfq.scale[0]] * len(candidates),

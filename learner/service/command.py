@@ -33,9 +33,9 @@ from simulator.plant import ParamsError, load_params
 
 log = logging.getLogger("dcmotor.learner")
 
-FEEDING = ("sim_weight", "sim_weight_halflife", "sim_window", "fit_intake_sim_rows", "real_share")
-CART = ("cart_epsilon", "cart_epsilon_final", "cart_epsilon_episodes", "validate_every_s", "model_every_s",
-        "model_min_episodes", "model_window_episodes")
+FEEDING = ("sim_weight", "sim_weight_halflife", "sim_window", "fit_intake_sim_rows", "real_share", "iteration_budget_s")
+CART = ("cart_epsilon", "cart_epsilon_final", "cart_epsilon_episodes", "validate_every_s", "validate_every_iterations",
+        "model_every_s", "model_min_episodes", "model_window_episodes")
 """``LearnerSettings`` fields a user sets from the command line."""
 
 

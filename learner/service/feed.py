@@ -128,10 +128,10 @@ class Feed:
         sims = self._sim_sources()
         if len(sims):
             weights[sims] = sim_weight
-            used = int(self.nfq.patterns.rows[0])
-            counts, source = self.nfq.patterns.counts[0, :used], self.nfq.patterns.source[0, :used]
-            sim_mass = float(counts[torch.isin(source, sims)].sum()) * sim_weight
-            real_mass = float(counts[~torch.isin(source, sims)].sum())
+            counts = self.nfq.patterns.counts[0, :int(self.nfq.patterns.rows[0])]
+            simulated = self.nfq.patterns.of_sources(0, sims)
+            sim_mass = float(counts[simulated].sum()) * sim_weight
+            real_mass = float(counts[~simulated].sum())
             if real_mass > 0 and sim_mass > 0 and sim_mass / (sim_mass + real_mass) > 1 - s.real_share:
                 weights[sims] *= (1 - s.real_share) / s.real_share * real_mass / sim_mass
         self.nfq.source_weights = None if bool((weights == 1).all()) else weights
@@ -141,7 +141,7 @@ class Feed:
         the row indices of lane 0's last draw (``NFQ.last_draw[0]``), the rows that draw took, per kind."""
         patterns, used = self.nfq.patterns, int(self.nfq.patterns.rows[0])
         source = patterns.source[0, :used] if drawn is None else patterns.source[0][drawn]
-        sims = torch.isin(source, self._sim_sources())
+        sims = patterns.of_sources(0, self._sim_sources(), drawn)
         return {"sim": int(sims.sum()), "hint": int((source == 0).sum()), "real": int((~sims & (source != 0)).sum())}
 
 

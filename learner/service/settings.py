@@ -75,6 +75,17 @@ class LearnerSettings:
     more: a flood of simulated rows never crowds the cart out."""
     validate_every_s: Annotated[float, Meta(gt=0)] = 2.0
     """Seconds between validation rounds of the population (``learner.service.choosing``)."""
+    iteration_budget_s: Annotated[float, Meta(ge=0)] = 0.75
+    """Wall-clock seconds after which an iteration's Rprop stops (once ``NFQSettings.min_epochs`` have
+    run; 0: never), counted from the iteration's start, so that with the intake and validation it
+    stays within a second however many rows and sims there are. Beside 2 sims an iteration of 150
+    epochs takes about 0.4 s and the budget never binds; beside 8 free-running sims the fit gets a
+    third of a CPU and 150 epochs took 1.5 s (``tests/bench/transport.py``)."""
+    validate_every_iterations: Annotated[int, Meta(ge=1)] = 4
+    """Iterations between validation rounds at least. A round costs about 0.1 s of CPU (5 networks
+    from 100 starts in the model); beside 2 sims an iteration takes about 0.4 s, so ``validate_every_s``
+    decides, but beside a flood of sims (``tests/bench/transport.py``: 1.5 s an iteration) a round
+    every 2 s took a fifth of the fit's time."""
     model_prior: str | None = None
     """The parameter file the learner's model of the cart starts from (None: the shipped plant)."""
     model_every_s: Annotated[float, Meta(gt=0)] = 30.0
@@ -106,3 +117,7 @@ class LearnerSettings:
     def __post_init__(self) -> None:
         if not self.sim_weight > 0 or self.sim_weight_halflife < 0 or self.sim_window < 0 or self.fit_intake_sim_rows < 0:
             raise ValueError("sim_weight must be > 0, sim_weight_halflife, sim_window and fit_intake_sim_rows >= 0")
+        if self.iteration_budget_s < 0:
+            raise ValueError(f"iteration_budget_s must be >= 0, got {self.iteration_budget_s}")
+        if self.validate_every_iterations < 1:
+            raise ValueError(f"validate_every_iterations must be >= 1, got {self.validate_every_iterations}")

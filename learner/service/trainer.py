@@ -75,7 +75,7 @@ class Trainer:
         self.nfq = NFQ([nfq.replace(seed=member_seed(nfq.seed, m), population=1) for m in range(nfq.population)],
                        task, capacity=100_000)
         self.feed = Feed(self.nfq, self.settings)
-        self.chooser = Chooser(self.nfq, self.settings.validate_every_s, task)
+        self.chooser = Chooser(self.nfq, self.settings.validate_every_s, task, self.settings.validate_every_iterations)
         self.model = None
         """The learner's model of the cart, which the population is validated in (``learner.service.modeller``;
         the prior plant until the modeller has made one); built at the first validation, off the start-up."""
@@ -153,16 +153,19 @@ class Trainer:
     # -- the iteration ---------------------------------------------------------------------
 
     def iterate(self) -> wire.Snapshot | None:
-        """New rows, one NFQ iteration on every lane, a validation round when due; the snapshot of the
-        network to publish, unsigned (None without data or if not valid). The learner process stamps,
-        signs and publishes it: beside a flood of sims this process can wait tens of ms for the
-        CPU between two lines, which would count in every snapshot's latency."""
+        """New rows, one NFQ iteration on every lane (within ``iteration_budget_s``), a validation round
+        when due; the snapshot of the network to publish, unsigned (None without data or if not
+        valid). The learner process stamps, signs and publishes it: beside a flood of sims this
+        process can wait tens of ms for the CPU between two lines, which would count in every
+        snapshot's latency."""
+        budget = self.settings.iteration_budget_s
+        deadline = time.monotonic() + budget if budget else None
         self.take_new_rows()
         if self.nfq.patterns.rows[0] == 0:
             return None
         self.feed.weigh()
         began = time.perf_counter()
-        self.report = self.nfq.iterate()
+        self.report = self.nfq.iterate(deadline)
         self.iteration_s = time.perf_counter() - began
         draw = self.nfq.last_draw
         self.drawn = self.feed.rows_by_kind(None if draw is None else draw[0])

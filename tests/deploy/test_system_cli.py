@@ -39,6 +39,8 @@ def bad_config(tmp_path) -> Path:
     (("learner", "--set", "hidden=(16,40)"), "hidden widths must lie in 1..32"),
     (("learner", "--set", "population=3", "validate_every=0"), "population = 3 needs validate_every > 0"),
     (("learner", "--real-share", "0"), "--real-share: must be > 0"),
+    (("learner", "--iteration-budget-s", "-1"), "--iteration-budget-s: must be >= 0"),
+    (("learner", "--validate-every-iterations", "0"), "--validate-every-iterations: must be >= 1, got 0"),
     (("learner", "--model-params", "/nonexistent.json"), "/nonexistent.json"),
     (("actor", "--port", "/dev/nonexistent-cart"), "--port /dev/nonexistent-cart: no such serial device"),
     (("actor", "--port", "/dev/null", "--id", "sim-1"), "a hardware actor's id starts with 'cart-'"),

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 import torch
@@ -99,6 +101,18 @@ def test_convergence_stops_a_lane_early():
     fixed = RpropSettings(max_epochs=25)
     report = fit(net, StackedRprop(net, fixed), x, target, row_weight, fixed)
     np.testing.assert_array_equal(report.epochs, [25, 25])  # tolerance 0: exactly max_epochs
+
+
+def test_a_fit_past_its_deadline_stops_every_lane_after_min_epochs_and_one_without_runs_its_budget():
+    layers = init_weights(ARCHITECTURES[39], np.random.default_rng(7), lanes=2)
+    x, target, row_weight = regression_problem(2, [60, 60], seed=7)
+    settings = RpropSettings(max_epochs=40, min_epochs=6)
+    net = StackedMLP(layers)
+    late = fit(net, StackedRprop(net, settings), x, target, row_weight, settings, deadline=time.monotonic() - 1.0)
+    np.testing.assert_array_equal(late.epochs, [6, 6])
+    net = StackedMLP(layers)
+    ahead = fit(net, StackedRprop(net, settings), x, target, row_weight, settings, deadline=time.monotonic() + 60.0)
+    np.testing.assert_array_equal(ahead.epochs, [40, 40])
 
 
 def test_a_frozen_lane_does_not_change():

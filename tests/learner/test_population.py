@@ -171,6 +171,22 @@ def test_the_learner_publishes_the_network_that_validates_best_and_keeps_it_agai
     assert chooser.figures()["validation_rounds"] == 2
 
 
+def test_a_validation_round_waits_for_its_seconds_and_for_its_iterations():
+    nfq = filled(NFQSettings.tuned(validation_starts=5, max_epochs=1), rows=100)
+    chooser = Chooser(nfq, every_s=0.0, every_iterations=3)
+    assert chooser.due()                        # before any round
+    chooser.consider(PlantDynamics(load_params()))
+    for _ in range(2):
+        nfq.iterate()
+        assert not chooser.due()                # the seconds have passed, not the iterations
+    nfq.iterate()
+    assert chooser.due()
+    slow = Chooser(nfq, every_s=3600.0, every_iterations=1)
+    slow.consider(PlantDynamics(load_params()))
+    nfq.iterate()
+    assert not slow.due()                       # the iterations have passed, not the seconds
+
+
 def cart_episodes(path, episodes: int = 6, steps: int = 80, speed: float = 1.0) -> None:
     """A learner's dataset.log holding ``episodes`` of a cart whose motor is ``speed`` times the shipped one."""
     from protocol.recordlog import RecordLog

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -248,6 +249,16 @@ def stored_sequences(dataset: Path) -> dict[str, np.ndarray]:
             batch = wire.decode(payload)
             seqs.setdefault(batch.actor, []).append(batch.seqs)
     return {actor: np.concatenate(parts) for actor, parts in seqs.items()}
+
+
+def remove_run_folder(out: Path, keep: bool) -> None:
+    """A benchmark's run folder (datasets, journals, logs: about 1 GB for ``transport.py``) goes once its
+    figures are read, unless ``keep``; one line on stderr says which."""
+    if keep or not out.exists():
+        return
+    size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
+    shutil.rmtree(out, ignore_errors=True)
+    print(f"removed {out} ({size / 1e9:.2f} GB; --keep keeps it)", file=sys.stderr)
 
 
 def lost_and_duplicates(sent: dict[str, int], stored: dict[str, np.ndarray]) -> tuple[int, int]:

@@ -74,3 +74,15 @@ def test_each_hostile_message_is_accounted_for_at_every_receiver_and_none_by_its
             intruder.close()
         watcher.close()
         processes.stop_all()
+
+
+@pytest.mark.parametrize("keep", [False, True])
+def test_a_benchmarks_run_folder_goes_once_read_unless_kept(tmp_path, keep, capsys):
+    from tests.system import remove_run_folder
+
+    out = tmp_path / "20261224-101500"
+    (out / "learner").mkdir(parents=True)
+    (out / "learner" / "dataset.log").write_bytes(b"x" * 1000)
+    remove_run_folder(out, keep)
+    assert out.exists() == keep
+    assert ("removed" in capsys.readouterr().err) != keep

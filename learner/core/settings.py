@@ -280,10 +280,13 @@ TUNED: dict = {
     # (plant, 4 seeds, starts of seeds 1001 and 777: mean steps to goal 22.1/22.7 -> 21.3/20.4)
     "explore_run": 8,
     # a break-away that once reached the goal keeps its cost as a ceiling on its target (1-NN model, 8
-    # seeds, tuning starts of seeds 7 / 1001: greedy success 0.895 / 0.887 -> 0.946 / 0.947), and of the
-    # validated networks within 0.02 of the best success the fastest is the run's (without it one seed
-    # in 8 published a network that crawled in at 64 steps); RESULTS.md "the cost a run went on to pay"
+    # seeds, tuning starts of seeds 7 / 1001: greedy success 0.895 / 0.887 -> 0.946 / 0.947);
+    # RESULTS.md "the cost a run went on to pay"
     "return_bound": True,
-    "select_margin": 0.02,
+    # 100 validation starts cannot see a network that fails from 1 start in 200 (the plant's stalls
+    # just outside the goal): of every network a run validated, chosen by mean cost on 500 starts,
+    # 1,000 fresh starts per seed on the plant, 8 seeds: success 0.9980 -> 0.9992 at 19.3 -> 19.5
+    # steps; 1-NN 4 seeds 0.935 -> 0.944 at the same steps (RESULTS.md "validation that sees 1 in 200")
+    "validation_starts": 500,
 }
 """What the ``tuned`` preset changes from the paper's settings (each change's share: README ablation)."""

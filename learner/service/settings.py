@@ -14,7 +14,7 @@ from msgspec import Meta
 from learner.core.settings import NFQSettings, parse_overrides
 
 ONLINE = {"reset_every": 0, "fit_rows": 20_000, "hidden": (16, 16), "weight_decay": 1e-6, "return_bound": False,
-          "population": 4}
+          "population": 4, "validation_starts": 100}
 """What the learner process changes in a preset (unless ``--set`` says otherwise): no resets, whose
 clock (episodes received) races with many sims and whose fresh network the population's
 validation would not publish anyway; a bounded fit on a 16-16 network, so that an iteration
@@ -31,7 +31,8 @@ initialisation and draw of rows, that the learner validates side by side
 (``learner.service.choosing``): one lane's warm-started network swings from round to round and one
 run in three could end without having shown a good one (``make run`` greedy 0.49); four chances a
 round at about 0.4 s an iteration beside 2 sims (RESULTS.md: ``make run`` 4 seeds, 1.00 at 19.0
-steps against 0.985 at 22.3 with one lane)."""
+steps against 0.985 at 22.3 with one lane); validated from 100 starts, not the offline preset's 500
+(a round every 2 s would cost the fit five times as much)."""
 
 
 def online(nfq: NFQSettings, given: set[str] = frozenset()) -> NFQSettings:

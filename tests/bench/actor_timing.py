@@ -31,7 +31,7 @@ import numpy as np  # noqa: E402
 
 from actor.partition import Partition, format_list  # noqa: E402
 from simulator.virtual_cart import read_records  # noqa: E402
-from tests.system import Processes, Watcher, free_endpoint  # noqa: E402
+from tests.system import Processes, Watcher, free_endpoint, remove_run_folder  # noqa: E402
 
 
 def device_figures(records: list[dict]) -> dict:
@@ -67,6 +67,7 @@ def main() -> int:
                         help="the virtual cart on a pty (the real driver's path, default) or a UNIX socket")
     parser.add_argument("--partition", default="auto", help="auto (default), off, or the control loop's CPUs")
     parser.add_argument("--out", default="/tmp/dcmotor-actor-timing")
+    parser.add_argument("--keep", action="store_true", help="keep the run folder (datasets, journals, logs) once its figures are read")
     args = parser.parse_args()
     out = Path(args.out) / time.strftime("%Y%m%d-%H%M%S")
     partition = Partition(args.partition, who="actor_timing").__enter__()
@@ -120,6 +121,7 @@ def main() -> int:
               **device_figures(read_records(out / "cart.jsonl")), **figures, "minutes": args.minutes, "sims": args.sims,
               "realtime_cart": not args.no_realtime_cart, "actor_log_warnings": processes.log("actor").count("WARNING"),
               "partition": line, "actor_partition": actor_line, "put_back": partition.restored}
+    remove_run_folder(out, args.keep)
     print(json.dumps(report))
     return 0
 

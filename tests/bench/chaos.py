@@ -50,7 +50,7 @@ from protocol import wire  # noqa: E402
 from simulator.virtual_cart import read_records  # noqa: E402
 from tests.bench.chaos_hostile import OLD_VERSION, HostileProbe  # noqa: E402
 from tests.system import (Processes, Watcher, free_endpoint, loopback_session, lost_and_duplicates,  # noqa: E402
-                          stored_sequences, veth_namespace)
+                          remove_run_folder, stored_sequences, veth_namespace)
 from tests.protocol.test_wire import snapshot  # noqa: E402
 
 _TAG = os.getpid() % 250 + 1   # a namespace and a subnet of this run's own: another soak may be running
@@ -121,6 +121,7 @@ def main() -> int:
     parser.add_argument("--minutes", type=float, default=10.0)
     parser.add_argument("--sims", type=int, default=4)
     parser.add_argument("--out", default="/tmp/dcmotor-chaos")
+    parser.add_argument("--keep", action="store_true", help="keep the run folder (datasets, journals, logs) once its figures are read")
     parser.add_argument("--partition", default="auto", help="auto (default), off, or the control loop's CPUs")
     args = parser.parse_args()
     if os.geteuid() != 0:
@@ -308,6 +309,7 @@ def main() -> int:
         "forged_snapshots_refused": int(forged),
         "minutes": args.minutes, "sims": args.sims, "sent_by_actor": sent, "partition": partition_line,
     }
+    remove_run_folder(out, args.keep)
     print(json.dumps(report))
     return 0
 

@@ -44,7 +44,7 @@ import zenoh  # noqa: E402
 from protocol import wire  # noqa: E402
 from actor.commands.sim import sims_niceness  # noqa: E402
 from actor.partition import Partition, format_list  # noqa: E402
-from tests.system import Processes, Watcher, free_endpoint  # noqa: E402
+from tests.system import Processes, Watcher, free_endpoint, remove_run_folder  # noqa: E402
 
 PAPER = {"successes": 24, "episodes": 150, "steps": 31_751, "minutes": 10 + 35 / 60}
 CHECKPOINTS = (1, 2, 3, 5, 10)
@@ -152,6 +152,7 @@ def main() -> int:
     parser.add_argument("--learner-set", nargs="*", default=[], metavar="KEY=VALUE")
     parser.add_argument("--only", choices=("alone", "with_sim"), help="one of the two runs only")
     parser.add_argument("--out", default="/tmp/dcmotor-learn-realtime")
+    parser.add_argument("--keep", action="store_true", help="keep the run folder (datasets, journals, logs) once its figures are read")
     args = parser.parse_args()
     out = Path(args.out) / time.strftime("%Y%m%d-%H%M%S")
     alone = one_run(args, out / "alone", 0) if args.only in (None, "alone") else {}
@@ -165,6 +166,7 @@ def main() -> int:
         report["with_sim_at_least_alone"] = all(
             (with_sim["greedy_by_minute"].get(m) or 0) >= (alone["greedy_by_minute"].get(m) or 0)
             for m in alone["greedy_by_minute"])
+    remove_run_folder(out, args.keep)
     print(json.dumps(report))
     return 0
 

@@ -39,7 +39,7 @@ import numpy as np  # noqa: E402
 
 from actor.commands.sim import sims_niceness  # noqa: E402
 from actor.partition import Partition, format_list  # noqa: E402
-from tests.system import Processes, Watcher, free_endpoint, lost_and_duplicates, stored_sequences  # noqa: E402
+from tests.system import Processes, Watcher, free_endpoint, lost_and_duplicates, remove_run_folder, stored_sequences  # noqa: E402
 
 WARM_UP_S = 20.0
 
@@ -50,6 +50,7 @@ def main() -> int:
     parser.add_argument("--sims", type=int, default=8)
     parser.add_argument("--wheels", type=int, default=16)
     parser.add_argument("--out", default="/tmp/dcmotor-transport")
+    parser.add_argument("--keep", action="store_true", help="keep the run folder (datasets, journals, logs) once its figures are read")
     parser.add_argument("--learner-set", nargs="*", default=[], metavar="KEY=VALUE", help="NFQSettings for the learner")
     parser.add_argument("--partition", default="auto", help="auto (default), off, or the control loop's CPUs")
     args = parser.parse_args()
@@ -125,6 +126,7 @@ def main() -> int:
         "learner_nfq_iteration_s": _round(learner.get("iteration_s")), "sims_niceness": sims_niceness(args.sims),
         "sims": args.sims, "wheels": args.wheels, "seconds": args.seconds, "partition": partition_line,
     }
+    remove_run_folder(out, args.keep)
     print(json.dumps(report))
     return 0
 

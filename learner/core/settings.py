@@ -284,9 +284,9 @@ TUNED: dict = {
     # RESULTS.md "the cost a run went on to pay"
     "return_bound": True,
     # 100 validation starts cannot see a network that fails from 1 start in 200 (the plant's stalls
-    # just outside the goal): of every network a run validated, chosen by mean cost on 500 starts,
-    # 1,000 fresh starts per seed on the plant, 8 seeds: success 0.9980 -> 0.9992 at 19.3 -> 19.5
-    # steps; 1-NN 4 seeds 0.935 -> 0.944 at the same steps (RESULTS.md "validation that sees 1 in 200")
+    # just outside the goal): chosen by mean cost on 500 starts, 1,000 fresh starts per seed, 8 seeds
+    # (tests/bench/selection.py): plant 0.9980 -> 0.9987 at 19.30 -> 19.35 steps, 1-NN 0.937 both ways
+    # (RESULTS.md "validation that sees 1 in 200")
     "validation_starts": 500,
 }
 """What the ``tuned`` preset changes from the paper's settings (each change's share: README ablation)."""

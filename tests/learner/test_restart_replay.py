@@ -93,3 +93,19 @@ def test_a_fit_intake_of_zero_takes_every_sim_row_in(tmp_path):
     trainer.take_new_rows()
     assert trainer.feed.rows_by_kind()["sim"] == 20_000 and trainer.sim_rows_skipped == 0
     trainer.close(checkpoint=False)
+
+
+def test_an_iteration_past_its_budget_stops_its_fit_at_min_epochs_and_one_within_it_runs_its_epochs(tmp_path):
+    """The learner's fit bounds an iteration's wall clock (``iteration_budget_s``), not its rows: a budget
+    already spent leaves ``min_epochs``; a generous one the preset's full ``max_epochs``."""
+    nfq = NFQSettings.tuned(population=2, validate_every=10, min_epochs=5, max_epochs=30, tolerance=0.0)
+    epochs = {}
+    for budget in (1e-9, 600.0):
+        folder = tmp_path / str(budget)
+        store = DatasetStore(folder)
+        store_all(store, stored_run())
+        trainer = Trainer(TrainerConfig(LearnerSettings(nfq=nfq, iteration_budget_s=budget), "run", str(folder), "learner-test"))
+        trainer.iterate()
+        epochs[budget] = trainer.report.epochs.tolist()
+        trainer.close(checkpoint=False)
+    assert epochs == {1e-9: [5, 5], 600.0: [30, 30]}

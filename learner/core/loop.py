@@ -117,9 +117,17 @@ class Selection:
         by_cost, margin = min(shown, key=lambda c: c["mean_cost"]), self.runs[run].select_margin
         if not margin:
             return by_cost
-        floor = max(c["success_rate"] for c in shown) - margin
-        return min((c for c in shown if c["success_rate"] >= floor and c["success_rate"] > 0),
-                   key=lambda c: c["mean_steps_to_goal"], default=by_cost)
+        fastest = fastest_within(shown, margin)
+        return by_cost if fastest is None else shown[fastest]
+
+
+def fastest_within(figures: list[dict], margin: float) -> int | None:
+    """The index of the fewest mean steps to goal among ``figures`` (evaluations as dicts) whose success
+    is within ``margin`` of the best (0: the best itself) and above 0; None if none succeeded. Success
+    rates are fractions of the starts, compared with a tolerance of 1e-9 (0.99 - 0.02 is not 0.97)."""
+    floor = max(f["success_rate"] for f in figures) - margin - 1e-9
+    near = [i for i, f in enumerate(figures) if f["success_rate"] >= floor and f["success_rate"] > 0]
+    return min(near, key=lambda i: figures[i]["mean_steps_to_goal"]) if near else None
 
 
 def train_lanes(lane_settings: list[NFQSettings], dynamics: Dynamics, task: TaskSettings = TaskSettings(),

@@ -1,12 +1,13 @@
 """Which network the learner publishes: the population validated in the learner's model of the cart.
 
-Every ``validate_every_s``, and at most once in ``validate_every_iterations`` iterations, the fit runs
-each lane's current network, and the network it publishes now, greedily from the same validation starts in the model the sims run (the learner's model of
-the cart: the shipped plant until a recalibrated one exists), and publishes the one of lowest mean
-cost (the task's measure: failures, stalls and slow approaches alike). The published network is
-validated again each round, so a model that changed, or a lane that got better, takes over; a
-lane's fresh network never replaces a better one. The validation starts come from the run's own
-seed, never from the evaluation's (``learner.core.loop.validation_starts``).
+Every ``validate_every_s``, and at most once in ``validate_every_iterations`` iterations, the fit
+runs each lane's current network, and the network it publishes now, greedily from the same
+validation starts in the model the sims run (the learner's model of the cart: the shipped plant
+until a recalibrated one exists), and publishes the one of lowest mean cost (the task's measure:
+failures, stalls and slow approaches alike). The published network is validated again each round, so
+a model that changed, or a lane that got better, takes over; a lane's fresh network never replaces a
+better one. The validation starts come from the run's own seed, never from the evaluation's
+(``learner.core.loop.validation_starts``).
 
 | figure            | meaning                                                    |
 |-------------------|------------------------------------------------------------|

@@ -61,22 +61,18 @@ def figures(networks: list, dynamics, starts: np.ndarray, settings: NFQSettings)
     return [e.as_dict() for e in evaluations_of(played, len(networks), TASK)]
 
 
-def fastest_near_best(candidates: list[dict], figures_key: str, margin: float) -> int:
-    best = max(c[figures_key]["success_rate"] for c in candidates)
-    near = [i for i, c in enumerate(candidates)
-            if c[figures_key]["success_rate"] >= best - margin - 1e-9 and c[figures_key]["success_rate"] > 0]
-    return min(near, key=lambda i: candidates[i][figures_key]["mean_steps_to_goal"])
-
-
 def choices(candidates: list[dict]) -> dict[str, int]:
-    return {"margin_100": fastest_near_best(candidates, "v100", 0.02),
-            "margin_500": fastest_near_best(candidates, "v500", 0.02),
-            "margin_500_005": fastest_near_best(candidates, "v500", 0.005),
-            "cost_500": min(range(len(candidates)), key=lambda i: candidates[i]["v500"]["mean_cost"]),
-            "best_500": fastest_near_best(candidates, "v500", 0.0),
-            "last": len(candidates) - 1,
-            "ceiling": max(range(len(candidates)), key=lambda i: (candidates[i]["eval"]["success_rate"],
-                                                                  -candidates[i]["eval"]["mean_steps_to_goal"]))}
+    v100, v500 = [c["v100"] for c in candidates], [c["v500"] for c in candidates]
+    by_cost = min(range(len(candidates)), key=lambda i: v500[i]["mean_cost"])
+    rules = {"margin_100": loop.fastest_within(v100, 0.02),
+             "margin_500": loop.fastest_within(v500, 0.02),
+             "margin_500_005": loop.fastest_within(v500, 0.005),
+             "cost_500": by_cost,
+             "best_500": loop.fastest_within(v500, 0.0),
+             "last": len(candidates) - 1,
+             "ceiling": max(range(len(candidates)), key=lambda i: (candidates[i]["eval"]["success_rate"],
+                                                                   -candidates[i]["eval"]["mean_steps_to_goal"]))}
+    return {rule: by_cost if index is None else index for rule, index in rules.items()}  # none succeeded: by cost
 
 
 def main() -> int:

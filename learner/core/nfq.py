@@ -31,7 +31,10 @@ fitting changes):
   to pay, where that episode ended in the goal or the forbidden set (over a repeated row, the lowest
   such cost): any run of actions bounds the optimal cost-to-go from above (exactly in a deterministic
   simulator, nearly on the noisy plant), so a manoeuvre that once reached the goal keeps a target
-  the fit's errors elsewhere cannot raise (one half of He et al. 2017, "optimality tightening").
+  the fit's errors elsewhere cannot raise (one half of He et al. 2017, "optimality tightening");
+- with ``goal_margin`` (the tuned preset: 0.1) a landing in the goal set's outer band costs a step
+  and hint rows lie inside it: the network's values are smooth across the goal's edge, and on the
+  plant a greedy policy settled at rest a hair outside it, below the command that breaks it away.
 
 Off by default, for experiments (measured in the README; none raised greedy success):
 ``iterations`` NFQ iterations per episode, ``action_gap`` (advantage learning), ``reset_until``.
@@ -46,7 +49,7 @@ above, and the learner process (``learner.service.process``) drives the same obj
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -61,7 +64,7 @@ from learner.core.schedules import (
 )
 from learner.core.settings import NFQSettings, from_network, to_network
 from protocol.policy import GreedyPolicy, feature_columns
-from protocol.task import TaskSettings
+from protocol.task import TaskSettings, classify
 
 
 @torch.no_grad()
@@ -133,6 +136,9 @@ class NFQ:
                 raise ValueError(f"lanes trained together must share {', '.join(shared)}; '{name}' differs")
         self.settings = list(lane_settings)
         self.task = task
+        # the goal set each lane learns towards: the task's, ``goal_margin`` inside its edges
+        self.goals = [replace(task, goal_pos=task.goal_pos * (1 - s.goal_margin), goal_vel=task.goal_vel * (1 - s.goal_margin))
+                      for s in lane_settings]
         self.lanes = len(lane_settings)
         self.sizes = first.sizes
         self.features = tuple(first.features)
@@ -199,6 +205,8 @@ class NFQ:
         """
         states, next_states = self._select(states), self._select(next_states)
         costs = np.asarray(costs, np.float64)
+        if self.settings[lane].goal_margin > 0:
+            costs, finished = self._inner_goal_costs(lane, next_states, costs, terminal, finished)
         factor = self.settings[lane].step_cost_factor
         if factor != 1.0:  # step costs only: goal rows cost 0, failures the task's forbidden cost
             costs = np.where((costs > 0) & (costs < self.task.forbidden_cost), costs * factor, costs)
@@ -221,6 +229,16 @@ class NFQ:
         self.patterns.append(lane, inputs, next_states * scale, costs, bootstrap, source=source, bound=bound)
         self._top_up_hints(lane)
 
+    def _inner_goal_costs(self, lane: int, next_states: np.ndarray, costs: np.ndarray, terminal: np.ndarray,
+                          finished: bool) -> tuple[np.ndarray, bool]:
+        """Landings in the goal set's outer band cost a step (``goal_margin``); an episode that ended
+        there did not end in the lane's goal set, so its costs to go bound nothing."""
+        columns = [self.features.index(name) for name in ("pos", "vel", "voltage")]
+        pos, vel, voltage = (next_states[:, c] for c in columns)
+        costs = np.where(costs == 0, classify(pos, vel, voltage, self.goals[lane])[0], costs)
+        ended_inside = len(costs) > 0 and (bool(np.asarray(terminal, bool)[-1]) or costs[-1] == 0)
+        return costs, finished and ended_inside
+
     def _select(self, rows: np.ndarray) -> np.ndarray:
         rows = np.asarray(rows, dtype=np.float64)
         if rows.ndim != 2 or rows.shape[1] not in (3, 4) or rows.shape[1] <= self._columns.max():
@@ -234,7 +252,7 @@ class NFQ:
         self.episodes[lane] += count
 
     def _top_up_hints(self, lane: int) -> None:
-        settings, task, rng = self.settings[lane], self.task, self.rngs[lane]
+        settings, task, rng = self.settings[lane], self.goals[lane], self.rngs[lane]
         live = self.patterns.transitions[lane] - self.patterns.evicted[lane]
         wanted = int(round(settings.hint_percent / 100.0 * live))
         missing = wanted - int(self.patterns.hints[lane])

@@ -98,6 +98,11 @@ class NFQSettings:
     step_cost_factor: float = 1.0
     """The learner weighs each step's cost (0.001, 0.002 moving away) by this factor; failure stays 1. Above 1
     a long stall costs as much as a failure, so stalling below the breakaway command stops being the safe choice."""
+    goal_margin: Annotated[float, Meta(ge=0, lt=1)] = 0.0
+    """The learner counts a landing as in the goal set only this fraction of ``goal_pos`` and
+    ``goal_vel`` inside its edges (a landing in the band between costs a step; hint rows lie inside).
+    A Q network is smooth across the goal's edge, so a greedy policy may settle a hair outside it,
+    below the command that breaks the wheel away, and sit there (0: the task's goal set, the paper)."""
     mirror: bool = False
     """Also learn from every transition's mirror image (all features negated, the other action): the task is
     symmetric about the target, so the network sees both directions of every manoeuvre."""
@@ -159,6 +164,9 @@ class NFQSettings:
                              f"got {len(self.input_scale)}")
         if not 0 < self.step_cost_factor <= 100:
             raise ValueError(f"NFQSettings.step_cost_factor must lie in (0, 100], got {self.step_cost_factor}")
+        if self.goal_margin > 0 and not {"pos", "vel", "voltage"} <= set(self.features):
+            raise ValueError(f"NFQSettings.goal_margin = {self.goal_margin} needs the features pos, vel and voltage "
+                             f"(the goal set and the step cost read them), got {', '.join(self.features)}")
         if self.explore_run < 1:
             raise ValueError(f"NFQSettings.explore_run must be >= 1, got {self.explore_run}")
         if any(not 1 <= int(width) <= MAX_WIDTH for width in self.hidden):  # the fit kernel's widest layer
@@ -288,5 +296,11 @@ TUNED: dict = {
     # (tests/bench/selection.py): plant 0.9980 -> 0.9987 at 19.30 -> 19.35 steps, 1-NN 0.937 both ways
     # (RESULTS.md "validation that sees 1 in 200")
     "validation_starts": 500,
+    # the plant's last failures were stalls at rest a hair outside the goal (the network is smooth across
+    # its edge, stiction holds the wheel): learning towards a goal set 10 % narrower, 8 seeds
+    # (controllers.py): plant 0.9988 / 0.9938 -> 0.9988 / 1.00 at 1.22x -> 1.12x the oracle's steps (fewer
+    # than bang-bang's 1.18x), 1-NN 0.95 / 0.949 at 2.20x -> 0.93 / 0.928 at 1.75x, within its seeds'
+    # spread (RESULTS.md "a goal set narrower for the learner")
+    "goal_margin": 0.1,
 }
 """What the ``tuned`` preset changes from the paper's settings (each change's share: README ablation)."""

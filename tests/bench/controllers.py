@@ -2,6 +2,7 @@
 
     python tests/bench/controllers.py [--seeds 0 1 ... 7] [--starts-seed S ...] [--sims knn physics]
                                       [--sb3-seeds 0 1] [--cart-starts 20] [--cart-seeds 0 1] [--episodes N] [--data DIR]
+                                      [--tuned-set KEY=VALUE ...]
 
 Per simulator and controller: success rate, mean steps to the goal, failures (entered the
 forbidden set), mean cost, through ``simulator.evaluation`` (success = in the goal set at step 250).
@@ -9,7 +10,7 @@ forbidden set), mean cost, through ``simulator.evaluation`` (success = in the go
 ``bang_bang`` are tuned by search on the physics plant (on starts of their own seed); ``authors_nets``
 are the authors' final hardware networks (mean, min and max over the 8 sessions); ``sb3_dqn`` is
 Stable-Baselines3 DQN with default settings and 75,000 steps (where installed, means over
-``--sb3-seeds``); ``nfq_paper`` and ``nfq_tuned`` train 300 episodes per seed (lanes of one run, means
+``--sb3-seeds``); ``nfq_paper`` and ``nfq_tuned`` (the preset with any ``--tuned-set`` changes) train 300 episodes per seed (lanes of one run, means
 and standard deviations over ``--seeds``; training never sees the evaluation's starts). For
 ``nfq_*`` also the steps ratio to the oracle on the starts both solve. ``cart`` runs the classical
 controllers on the virtual cart in real time from the first ``--cart-starts`` starts (0: skip).
@@ -42,7 +43,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from learner.core.loop import train_lanes  # noqa: E402
-from learner.core.settings import NFQSettings  # noqa: E402
+from learner.core.settings import NFQSettings, parse_overrides  # noqa: E402
 from learner.references.command import authors_networks, oracle_for, tuned_classical  # noqa: E402
 from learner.references.sb3_baseline import available as sb3_available  # noqa: E402
 from protocol.golfcart import DEFAULT_DATA_DIR  # noqa: E402
@@ -97,6 +98,11 @@ def nfq(results: list, training: dict, dynamics, starts: np.ndarray, oracle_step
     return mean_over(rows, {"steps_ratio_to_oracle": ratio_to_oracle(steps, oracle_steps), **training})
 
 
+def tuned_settings(args: argparse.Namespace) -> NFQSettings:
+    """The ``nfq_tuned`` row's settings: the preset, ``--tuned-set`` pairs on top."""
+    return parse_overrides(args.tuned_set, NFQSettings.tuned(episodes=args.episodes))
+
+
 def make_simulator(name: str, args: argparse.Namespace):
     if name == "knn":
         from simulator.knn import KnnDynamics
@@ -112,7 +118,7 @@ def simulator(name: str, dynamics, args: argparse.Namespace, classical: dict, st
     report = {}
     trained = {}
     for key, settings in (("nfq_paper", NFQSettings.paper(episodes=args.episodes)),
-                          ("nfq_tuned", NFQSettings.tuned(episodes=args.episodes))):
+                          ("nfq_tuned", tuned_settings(args))):
         trained[key] = train_nfq(settings, args.seeds, dynamics)
     tuned_networks.extend(r.layers for r in trained["nfq_tuned"][0])
     for index, starts in enumerate(start_sets):
@@ -168,9 +174,15 @@ def main() -> int:
     parser.add_argument("--episodes", type=int, default=300, help="NFQ training episodes (300: the issue's budget)")
     parser.add_argument("--save-networks", metavar="DIR", help="write the nfq_tuned networks as policy files here "
                         "(for tests/bench/cart_loop.py, which runs them on the cart at normal priority)")
+    parser.add_argument("--tuned-set", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="changes to the tuned preset for the nfq_tuned row (e.g. goal_margin=0.1)")
     parser.add_argument("--beam", type=int, default=256)
     parser.add_argument("--data", default=str(DEFAULT_DATA_DIR))
     args = parser.parse_args()
+    try:
+        tuned_settings(args)
+    except ValueError as error:
+        parser.error(f"--tuned-set: {error}")
     if "knn" in args.sims and not Path(args.data).exists():
         print(f"no golf-cart data at {args.data}: the 1-NN simulator is left out", file=sys.stderr)
         args.sims = [s for s in args.sims if s != "knn"]
@@ -186,7 +198,7 @@ def main() -> int:
         halves = {name: pool.submit(simulator_half, name, args, classical, start_sets) for name in args.sims}
         for name, half in halves.items():
             report[name], tuned[name] = half.result()
-    settings = NFQSettings.tuned()
+    settings = tuned_settings(args)
     if args.save_networks:
         folder = Path(args.save_networks)
         folder.mkdir(parents=True, exist_ok=True)

@@ -161,7 +161,7 @@ def test_a_finished_episode_caps_its_rows_targets_by_the_cost_it_went_on_to_pay(
     states = rng.uniform(-0.3, 0.3, (5, 4))
     next_states = np.concatenate([states[1:], rng.uniform(-0.3, 0.3, (1, 4))])
     costs, terminal = np.array([0.001, 0.002, 0.001, 0.0, 1.0]), np.array([0, 0, 0, 0, 1], bool)
-    learner = NFQ([NFQSettings.tuned(return_bound=True, hint_percent=0.0)])
+    learner = NFQ([NFQSettings.tuned(return_bound=True, hint_percent=0.0, goal_margin=0.0)])  # random rows: the task's goal
     learner.add_transitions(0, states, np.array([1, 0, 1, 1, 0]), costs, next_states, terminal, finished=True)
     # each row's bound is the cost paid from it to the episode's end (gamma 1)
     np.testing.assert_allclose(learner.patterns.bound[0, :5].numpy(), [1.004, 1.003, 1.001, 1.0, 1.0], rtol=1e-6)
@@ -375,3 +375,37 @@ def test_the_learner_draws_its_q_function_for_any_features():
     for settings in (NFQSettings.paper(episodes=3), NFQSettings.tuned(episodes=3)):
         q, greedy = q_maps(NFQ([settings]), size=8)
         assert q.shape == greedy.shape == (8, 8, 3) and q.dtype == greedy.dtype == np.uint8
+
+
+def test_a_goal_margin_makes_landings_at_the_goals_edge_cost_a_step_and_leaves_the_episode_unbounded():
+    # next states: deep in the goal, in the goal's outer band (pos 0.048 > 0.9 * 0.05), outside it
+    next_states = np.array([[0.01, 0.0, 0.1, 0.2], [0.048, 0.0, 0.3, 0.2], [0.06, 0.0, 0.2, 0.1]])
+    states = next_states + 0.001
+    costs, terminal = np.array([0.0, 0.0, 0.001]), np.zeros(3, bool)
+    plain = NFQ([NFQSettings.tuned(hint_percent=0.0, goal_margin=0.0)])
+    edged = NFQ([NFQSettings.tuned(hint_percent=0.0, goal_margin=0.1)])
+    for learner in (plain, edged):
+        learner.add_transitions(0, states, np.array([1, 0, 1]), costs, next_states, terminal, finished=True)
+    np.testing.assert_allclose(plain.patterns.costs[0, :3].numpy(), [0.0, 0.0, 0.001])
+    # the band row drives the wheel away (pos and voltage of one sign): the task's doubled step cost
+    np.testing.assert_allclose(edged.patterns.costs[0, :3].numpy(), [0.0, 0.002, 0.001])
+    # the episode ended outside the lane's goal set: no row's target is capped by what it went on to pay
+    assert np.isfinite(plain.patterns.bound[0, :3].numpy()).all()
+    assert np.isinf(edged.patterns.bound[0, :3].numpy()).all()
+
+
+def test_a_goal_margin_draws_hint_rows_inside_the_narrower_goal():
+    learner = NFQ([NFQSettings.tuned(hint_percent=50.0, goal_margin=0.4)])
+    rows = np.random.default_rng(3).uniform(-0.3, 0.3, (200, 4))
+    learner.add_transitions(0, rows, np.zeros(200), np.full(200, 0.001), rows, np.zeros(200, bool))
+    inputs, _, costs, bootstrap, _ = (part[0].numpy() for part in learner.patterns.view())
+    hints = (costs == 0) & (bootstrap == 0)  # the transitions all cost a step and bootstrap
+    assert hints.sum() == 100
+    assert np.abs(inputs[0, hints]).max() < 0.6 * 0.05 and np.abs(inputs[1, hints]).max() < 0.6 * 0.01  # feature-major
+
+
+def test_a_goal_margin_without_the_features_it_reads_is_refused():
+    with pytest.raises(ValueError, match="goal_margin = 0.1 needs the features pos, vel and voltage"):
+        NFQSettings.tuned(goal_margin=0.1, features=("pos", "vel", "pending"), input_scale=(1.0, 1.0, 1.0))
+    with pytest.raises(ValueError, match="goal_margin"):
+        NFQSettings.tuned(goal_margin=1.0)

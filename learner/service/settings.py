@@ -14,7 +14,7 @@ from msgspec import Meta
 from learner.core.settings import NFQSettings, parse_overrides
 
 ONLINE = {"reset_every": 0, "fit_rows": 20_000, "hidden": (16, 16), "weight_decay": 1e-6, "return_bound": False,
-          "population": 4, "validation_starts": 100}
+          "population": 4, "validation_starts": 100, "goal_margin": 0.0}
 """What the learner process changes in a preset (unless ``--set`` says otherwise): no resets, whose
 clock (episodes received) races with many sims and whose fresh network the population's
 validation would not publish anyway; a bounded fit on a 16-16 network, so that an iteration
@@ -32,7 +32,10 @@ initialisation and draw of rows, that the learner validates side by side
 run in three could end without having shown a good one (``make run`` greedy 0.49); four chances a
 round at about 0.4 s an iteration beside 2 sims (RESULTS.md: ``make run`` 4 seeds, 1.00 at 19.0
 steps against 0.985 at 22.3 with one lane); validated from 100 starts, not the offline preset's 500
-(a round every 2 s would cost the fit five times as much)."""
+(a round every 2 s would cost the fit five times as much). The task's own goal set: with the offline
+preset's narrower one (``goal_margin`` 0.1) ``dcmotor up --minutes 3`` ended at 1.00 in 23 and 32
+steps (two runs), against 20 without it (one run; 18-22 in the runs before): the 16-16 lanes settle
+deeper and slower, where the offline 32-32 network got faster."""
 
 
 def online(nfq: NFQSettings, given: set[str] = frozenset()) -> NFQSettings:

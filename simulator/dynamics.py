@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from simulator.noise import WheelNoise
+
 
 @dataclass
 class StepResult:
@@ -34,8 +36,9 @@ class Dynamics(ABC):
     addressed by ``index``.
     """
 
-    def reset(self, index: np.ndarray, pos: np.ndarray, rng: np.random.Generator) -> None:
-        """Put the wheels in slots ``index`` at rest at absolute positions ``pos``."""
+    def reset(self, index: np.ndarray, pos: np.ndarray, noise: WheelNoise) -> None:
+        """Put the wheels in slots ``index`` at rest at absolute positions ``pos``; a stochastic model
+        draws for slot ``i`` from ``noise``'s stream of wheel ``i`` from now on."""
 
     @abstractmethod
     def step(self, states: np.ndarray, actions: np.ndarray, index: np.ndarray) -> StepResult:

@@ -26,18 +26,30 @@ import numpy as np
 
 from protocol.task import TaskSettings, classify, classify_one, ramp, ramp_one
 from simulator.dynamics import Dynamics
+from simulator.noise import WheelNoise
 
 
 class GolfCartVecEnv:
-    """``n`` independent wheels stepped together; finished wheels stay put until reset."""
+    """``n`` independent wheels stepped together; finished wheels stay put until reset.
 
-    def __init__(self, dynamics: Dynamics, n: int = 1, task: TaskSettings = TaskSettings(), seed: int | None = None):
+    ``rng`` draws the starts ``reset`` is not given; a stochastic simulator draws wheel ``i``'s noise
+    from its own stream (``simulator.noise``), seeded by ``(seed, noise_keys[i])`` (default: ``i``), so
+    a wheel's episode never depends on the wheels beside it.
+    """
+
+    def __init__(self, dynamics: Dynamics, n: int = 1, task: TaskSettings = TaskSettings(), seed: int | None = None,
+                 noise_keys: np.ndarray | None = None):
         if n < 1:
             raise ValueError(f"GolfCartVecEnv needs n >= 1 wheels, got {n}")
         self.dynamics = dynamics
         self.n = n
         self.task = task
+        self._noise_keys = np.arange(n) if noise_keys is None else np.asarray(noise_keys)
+        if self._noise_keys.shape != (n,):
+            raise ValueError(f"GolfCartVecEnv: noise_keys must hold one key per wheel ({n}), got shape "
+                             f"{self._noise_keys.shape}")
         self.rng = np.random.default_rng(seed)
+        self.noise = WheelNoise(seed, self._noise_keys)
         self._index = np.arange(n)
         self.state = np.zeros((n, 3))
         """(n, 3) observation: error to target, velocity, applied voltage."""
@@ -50,6 +62,7 @@ class GolfCartVecEnv:
         """Every wheel at rest with zero command, at ``starts`` (errors to target) or uniform ones."""
         if seed is not None:
             self.rng = np.random.default_rng(seed)
+            self.noise = WheelNoise(seed, self._noise_keys)
         if starts is None:
             starts = self.rng.uniform(-self.task.start_range, self.task.start_range, self.n)
         starts = np.broadcast_to(np.asarray(starts, dtype=np.float64), (self.n,))
@@ -58,7 +71,7 @@ class GolfCartVecEnv:
         self.pending = np.zeros(self.n)
         self.steps = np.zeros(self.n, dtype=np.int64)
         self.done = np.zeros(self.n, dtype=bool)
-        self.dynamics.reset(self._index, starts + self.task.target, self.rng)
+        self.dynamics.reset(self._index, starts + self.task.target, self.noise)
         return self.state.copy()
 
     def reset_wheels(self, index: np.ndarray, starts: np.ndarray) -> np.ndarray:
@@ -70,7 +83,7 @@ class GolfCartVecEnv:
         self.pending[index] = 0.0
         self.steps[index] = 0
         self.done[index] = False
-        self.dynamics.reset(self._index[index], starts + self.task.target, self.rng)
+        self.dynamics.reset(self._index[index], starts + self.task.target, self.noise)
         return self.state[index].copy()
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:

@@ -79,7 +79,8 @@ def greedy_episodes(policies: list[Weights], dynamics: Dynamics, task: TaskSetti
     stacked = [(np.stack([p[layer][0] for p in policies]), np.stack([p[layer][1] for p in policies])[:, None, :])
                for layer in range(len(policies[0]))]
     policy = GreedyPolicy(stacked, None if scales is None else np.asarray(scales, np.float32), features)
-    env = GolfCartVecEnv(dynamics, lanes * k, task, seed=EVAL_SEED)  # the same noise for every evaluation
+    # the same noise for every evaluation, and from start j the same for every policy beside it
+    env = GolfCartVecEnv(dynamics, lanes * k, task, seed=EVAL_SEED, noise_keys=np.tile(np.arange(k), lanes))
     if tuple(features) == DEFAULT_FEATURES:  # the paper's state: no column selection on the acting path
         return run_episodes(env, lambda states, t: policy(states.reshape(lanes, k, 3)).reshape(-1), np.tile(starts, lanes))
     width = len(policy.columns)

@@ -30,7 +30,8 @@ class Episodes:
 
     @property
     def total_cost(self) -> np.ndarray:
-        return (self.costs * self.live).sum(axis=0)
+        # summed along each wheel's own contiguous row: the rounding is that of one wheel alone
+        return np.ascontiguousarray((self.costs * self.live).T).sum(axis=1)
 
     def success(self, steps: int, task) -> np.ndarray:
         """The paper's success: the wheel is in the goal set at the last of ``steps`` steps."""

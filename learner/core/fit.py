@@ -159,7 +159,8 @@ class StackedRprop:
         self.previous[index] = 0.0
 
     def update(self, grad: torch.Tensor, active: torch.Tensor) -> None:
-        """One Rprop step from the flat gradient; lanes where ``active`` is false are left untouched."""
+        """One Rprop step from the flat gradient; lanes where ``active`` is false are left untouched,
+        their sign memory included, so that a lane's fit never depends on how long the others run."""
         s = self.settings
         kernel = fused.kernel()
         if kernel is not None:  # the same float32 operations in one call
@@ -171,13 +172,15 @@ class StackedRprop:
     @torch.no_grad()
     def _torch_update(self, grad: torch.Tensor, active: torch.Tensor) -> None:
         s = self.settings
-        grad = grad * active.view(-1, 1).to(grad.dtype)
-        agreement = grad * self.previous
+        lanes = torch.nonzero(active).flatten()  # a stopped lane keeps its whole state (see ``update``)
+        grad, previous, steps = grad[lanes], self.previous[lanes], self.steps[lanes]
+        agreement = grad * previous
         factor = torch.where(agreement > 0, s.eta_plus, torch.where(agreement < 0, s.eta_minus, 1.0))
-        self.steps.mul_(factor).clamp_(s.min_step, s.max_step)
+        steps = (steps * factor).clamp_(s.min_step, s.max_step)
         grad = torch.where(agreement < 0, torch.zeros_like(grad), grad)  # iRprop-: skip after a sign change
-        self.net.flat.sub_(torch.sign(grad) * self.steps)
-        self.previous.copy_(grad)
+        self.net.flat[lanes] -= torch.sign(grad) * steps
+        self.steps[lanes] = steps
+        self.previous[lanes] = grad
 
 
 @dataclass

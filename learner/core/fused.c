@@ -354,10 +354,12 @@ int fused_forward(int lanes, long rows, int layers, const int *widths,
 void fused_rprop(int lanes, int parameters, const float *grad, const uint8_t *active, float *previous,
                  float *steps, float *flat, float eta_plus, float eta_minus, float min_step, float max_step) {
     for (int lane = 0; lane < lanes; lane++) {
-        const float on = active[lane] ? 1.0f : 0.0f;
+        /* a lane that has stopped keeps its whole state, the sign memory too: lanes are
+           independent, and a lane's fit must not depend on how long the others run */
+        if (!active[lane]) continue;
         const long base = (long)lane * parameters;
         for (int p = 0; p < parameters; p++) {
-            float g = grad[base + p] * on;
+            float g = grad[base + p];
             const float agreement = g * previous[base + p];
             const float factor = agreement > 0.0f ? eta_plus : agreement < 0.0f ? eta_minus : 1.0f;
             float step = steps[base + p] * factor;

@@ -4,7 +4,8 @@ simulator, its transitions added, one NFQ iteration (``learner.core.nfq.NFQ``), 
 ``train_lanes`` runs lanes that share the network size side by side (one batched network pass);
 ``train`` is one lane; ``learn_policy`` is the policy learner the gap diagnosis is handed
 (``simulator.evaluation.PolicyLearner``). Each lane's generator seeds its starts, exploration and
-hint rows, and the simulator's noise is seeded from the lanes' seeds, so a run replays exactly.
+hint rows, and the simulator's noise is drawn per lane from the lane's seed, so a run replays exactly
+and a seed's run does not depend on the lanes trained beside it.
 """
 
 from __future__ import annotations
@@ -144,8 +145,9 @@ def train_lanes(lane_settings: list[NFQSettings], dynamics: Dynamics, task: Task
     members = [s.replace(seed=member_seed(s.seed, m)) for s in lane_settings for m in range(population)]
     learner = NFQ(members, task)
     lanes, episodes = learner.lanes, lane_settings[0].episodes
-    # seeded from the lanes' seeds: a stochastic simulator (the plant's sensor noise) replays too
-    env = GolfCartVecEnv(dynamics, lanes, task, seed=int(np.random.SeedSequence([s.seed for s in members]).generate_state(1)[0]))
+    # a stochastic simulator's noise (the plant's sensor) is drawn per lane, keyed by the lane's seed: a
+    # run replays, and a seed's run is the same alone or beside any others
+    env = GolfCartVecEnv(dynamics, lanes, task, seed=0, noise_keys=np.array([s.seed for s in members]))
     results = [LaneResult(s) for s in lane_settings]
     selection = Selection(lane_settings, task)
     uses_pending = "pending" in learner.features

@@ -106,7 +106,7 @@ def _evaluate_settings(make, candidates: list[dict], dynamics: Dynamics, starts:
     names = candidates[0].keys()
     gains = {name: np.repeat([c[name] for c in candidates], k).astype(np.float64) for name in names}
     controller = make(**gains)
-    env = GolfCartVecEnv(dynamics, len(candidates) * k, task, seed=EVAL_SEED + 1)
+    env = GolfCartVecEnv(dynamics, len(candidates) * k, task, seed=EVAL_SEED + 1, noise_keys=np.tile(np.arange(k), len(candidates)))
     controller.reset(env.n)
     played = run_episodes(env, lambda states, t: controller.act(states), np.tile(starts, len(candidates)),
                           with_pending=True)

@@ -20,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from protocol.task import TaskSettings, classify, ramp
+from simulator.noise import WheelNoise
 from simulator.plant import PlantDynamics, PlantParams
 
 
@@ -77,7 +78,7 @@ class PlantPlanner:
         plant = PlantDynamics(self.params, n=n * width)
         slots = np.arange(n * width)
         owner = slots // width                                          # which start a slot plans for
-        plant.reset(slots, np.repeat(starts, width) + task.target, np.random.default_rng(0))
+        plant.reset(slots, np.repeat(starts, width) + task.target, WheelNoise(0, len(slots)))  # the copy has no sensor noise
         pos = np.repeat(starts, width)
         vel, voltage, pending = np.zeros(n * width), np.zeros(n * width), np.zeros(n * width)
         valid = np.zeros((n, width), dtype=bool)

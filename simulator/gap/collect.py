@@ -24,6 +24,7 @@ import numpy as np
 from protocol.golfcart import Recording
 from protocol.policy import QNetwork
 from protocol.task import TaskSettings
+from simulator.noise import WheelNoise
 from simulator.dynamics import Dynamics, StepResult
 from simulator.env import GolfCartVecEnv
 from simulator.plant import PlantDynamics, PlantParams
@@ -98,12 +99,12 @@ class Repositioning(Dynamics):
         self.inner, self.settle_steps, self.max_steps = inner, settle_steps, max_steps
         self.started = np.zeros(inner.n, dtype=bool)
 
-    def reset(self, index: np.ndarray, pos: np.ndarray, rng: np.random.Generator) -> None:
+    def reset(self, index: np.ndarray, pos: np.ndarray, noise: WheelNoise) -> None:
         index = np.asarray(index, dtype=np.int64).reshape(-1)
         pos = np.broadcast_to(np.asarray(pos, dtype=np.float64), index.shape)
         fresh = ~self.started[index]
         if fresh.any():
-            self.inner.reset(index[fresh], pos[fresh], rng)
+            self.inner.reset(index[fresh], pos[fresh], noise)
         if (~fresh).any():
             self._approach(index[~fresh], pos[~fresh])
         self.started[index] = True

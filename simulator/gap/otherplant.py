@@ -24,6 +24,7 @@ import math
 
 import numpy as np
 
+from simulator.noise import WheelNoise
 from simulator.dynamics import Dynamics, StepResult
 
 COUNTS = 11208
@@ -64,7 +65,7 @@ class OtherPlant(Dynamics):
 
     def __init__(self, values: dict, n: int = 1, seed: int | None = None):
         self.values, self.n = values, n
-        self.rng = np.random.default_rng(seed)
+        self.noise = WheelNoise(seed, n)
         self._delay = int(round(values.get("latency", {}).get("delay", 0.0) / DT))
         self._state = np.zeros((n, 6))  # motor pos, motor vel, wheel pos, wheel vel, coil drive, bristle twist
         self._history = np.zeros((n, self._delay + int(PERIOD / DT) + 1))
@@ -73,9 +74,9 @@ class OtherPlant(Dynamics):
     def wheel_positions(self, index: np.ndarray) -> np.ndarray:
         return self._state[np.asarray(index, dtype=np.int64), 2].copy()
 
-    def reset(self, index: np.ndarray, pos: np.ndarray, rng: np.random.Generator) -> None:
+    def reset(self, index: np.ndarray, pos: np.ndarray, noise: WheelNoise) -> None:
         index = np.asarray(index, dtype=np.int64).reshape(-1)
-        self.rng = rng
+        self.noise = noise
         self._state[index] = 0.0
         self._state[index, 0] = self._state[index, 2] = np.broadcast_to(pos, index.shape)
         self._history[index] = 0.0
@@ -97,7 +98,7 @@ class OtherPlant(Dynamics):
             self._substep(s, history[:, -1 - self._delay])
         self._state[index], self._history[index] = s, history
         true = s[:, 2]
-        reading = np.round(true * COUNTS + self.rng.normal(0.0, 0.15, len(true))) / COUNTS
+        reading = np.round(true * COUNTS + 0.15 * self.noise.normal(index)) / COUNTS
         self._remainder[index] = true - reading
         return StepResult(reading, reading - reading_before, np.zeros(len(index)))
 

@@ -11,6 +11,7 @@ from collections import deque
 
 import numpy as np
 
+from simulator.noise import WheelNoise
 from simulator.dynamics import Dynamics, StepResult
 from simulator.plant import kernel
 from simulator.plant.effects import PlantParams
@@ -66,7 +67,7 @@ class Plant:
 
     def encoder_counts(self) -> int:
         """The encoder's reading in counts (rounded to whole counts even with ``quantization`` off)."""
-        reading = read_encoder(self._state.wheel_pos, self._co, self._rng)[0]
+        reading = read_encoder(self._state.wheel_pos, self._co, lambda: self._rng.standard_normal(1))[0]
         return int(round(reading * self._co.counts_per_rev))
 
     def advance(self, voltage: float, duration_s: float) -> None:
@@ -110,7 +111,7 @@ class PlantDynamics(Dynamics):
         self.n = n
         self._co = Coefficients.from_params(params)
         kernel.warm_up()
-        self._rng = np.random.default_rng(seed)
+        self._noise = WheelNoise(seed, n)
         self._state = WheelState(n)
         self._buffer = np.zeros((n, self._co.latency_steps + 2))
         self._remainder = np.zeros(n)  # true wheel position minus what the encoder last read
@@ -137,15 +138,15 @@ class PlantDynamics(Dynamics):
         self._remainder = np.r_[self._remainder, np.zeros(needed - self.n)]
         self.n = needed
 
-    def reset(self, index: np.ndarray, pos: np.ndarray, rng: np.random.Generator) -> None:
-        """Wheels at rest at ``pos``; from now on their noise comes from ``rng``, the environment's
-        generator, so a seeded environment replays exactly whatever ran before it."""
-        self._rng = rng
+    def reset(self, index: np.ndarray, pos: np.ndarray, noise: WheelNoise) -> None:
+        """Wheels at rest at ``pos``; from now on slot ``i``'s noise comes from wheel ``i``'s stream of
+        ``noise`` (the environment's), so a seeded environment replays exactly, wheel by wheel."""
+        self._noise = noise
         index = np.asarray(index)
         self._ensure_slots(index)
         pos = np.broadcast_to(np.asarray(pos, dtype=np.float64), index.shape)
         half = 0.5 * self._co.backlash
-        gap = rng.uniform(-half, half, index.shape) if half > 0 else 0.0
+        gap = noise.uniform(index, -half, half) if half > 0 else 0.0
         self._state.reset(index, pos, gap)
         self._buffer[index] = 0.0
         self._remainder[index] = 0.0
@@ -172,6 +173,6 @@ class PlantDynamics(Dynamics):
             data[index, column] += shift
         integrate_step(self._state, buffer[:, 0], buffer[:, 1], self._co, index)
         wheel = data[index, WHEEL_POS]
-        reading = read_encoder(wheel, self._co, self._rng)
+        reading = read_encoder(wheel, self._co, lambda: self._noise.normal(index))
         self._remainder[index] = wheel - reading
         return StepResult(reading, reading - states[:, 0], np.zeros(len(index)))

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import time
 
 import numpy as np
 import pytest
 import torch
 
+from learner.core import fused
 from learner.core.fit import RpropSettings, StackedMLP, StackedRprop, fit
 from learner.core.network import ARCHITECTURES, init_weights
 from tests.autograd_reference import autograd_reference
@@ -133,29 +135,38 @@ def test_a_frozen_lane_does_not_change():
     assert (flat(optimizer.steps)[1] == RpropSettings().initial_step).all() and (flat(optimizer.previous)[1] == 0).all()
 
 
-def test_lanes_are_independent():
+@pytest.mark.parametrize("path", ["fused", "torch"])
+def test_a_lane_fits_the_same_bit_for_bit_alone_and_beside_a_longer_lane_over_warm_started_fits(path):
+    # lane B runs three times A's epochs: after A stops, B's Rprop steps must leave A's state (its sign
+    # memory too) as it was, or A's next warm-started fit starts elsewhere (seeds then coupled runs)
     sizes = ARCHITECTURES[91]
     lane_a = init_weights(sizes, np.random.default_rng(8), lanes=1)
     lane_b = init_weights(sizes, np.random.default_rng(9), lanes=1)
     x_a, t_a, w_a = regression_problem(1, [70], seed=8)
     x_b, t_b, w_b = regression_problem(1, [120], seed=9)
     settings = RpropSettings(max_epochs=60)
-
-    alone = StackedMLP(lane_a)
-    fit(alone, StackedRprop(alone, settings), x_a, t_a, w_a, settings)
-
-    # lane A beside lane B, padded to B's length
-    both = StackedMLP([(np.concatenate([wa, wb]), np.concatenate([ba, bb])) for (wa, ba), (wb, bb) in zip(lane_a, lane_b)])
     pad = 120 - 70
     x = torch.cat([torch.nn.functional.pad(x_a, (0, pad)), x_b])
     target = torch.cat([torch.nn.functional.pad(t_a, (0, pad)), t_b])
     weight = torch.cat([torch.nn.functional.pad(w_a, (0, pad)), w_b])
-    fit(both, StackedRprop(both, settings), x, target, weight, settings)
+    with contextlib.nullcontext() if path == "fused" else fused.torch_path():
+        alone = StackedMLP(lane_a)
+        both = StackedMLP([(np.concatenate([wa, wb]), np.concatenate([ba, bb])) for (wa, ba), (wb, bb) in zip(lane_a, lane_b)])
+        alone_rprop, both_rprop = StackedRprop(alone, settings), StackedRprop(both, settings)
+        for _ in range(3):  # warm-started fits, as NFQ iterations run them
+            fit(alone, alone_rprop, x_a, t_a, w_a, settings, np.array([20]))
+            fit(both, both_rprop, x, target, weight, settings, np.array([20, 60]))
 
-    for (w_alone, b_alone), (w_both, b_both) in zip(alone.numpy_layers(), both.numpy_layers()):
-        np.testing.assert_allclose(w_both[0], w_alone[0], atol=1e-5)
-        np.testing.assert_allclose(b_both[0], b_alone[0], atol=1e-5)
-        assert not np.allclose(w_both[1], w_alone[0])
+    assert not torch.equal(both.flat[1], alone.flat[0])
+    if path == "torch":  # torch's sums over the padded row axis round differently in the last bit
+        torch.testing.assert_close(both.flat[0], alone.flat[0], atol=1e-5, rtol=0)
+        assert torch.equal(torch.sign(both_rprop.previous[0]), torch.sign(alone_rprop.previous[0]))
+        return
+    if fused.kernel() is None:
+        pytest.skip("the fused kernel is not built here ('python -m learner.core.fused')")
+    assert torch.equal(both.flat[0], alone.flat[0])
+    assert torch.equal(both_rprop.previous[0], alone_rprop.previous[0])
+    assert torch.equal(both_rprop.steps[0], alone_rprop.steps[0])
 
 
 def test_set_lanes_and_reset_lanes_touch_only_those_lanes():

@@ -18,7 +18,7 @@ from learner.core.settings import VALUE_TRANSFORMS, NFQSettings, from_network, t
 from protocol.policy import q_values_numpy
 from protocol.task import TaskSettings
 from simulator.env import GolfCartVecEnv
-from simulator.evaluation import evaluate, fixed_starts
+from simulator.evaluation import evaluate, fixed_starts, greedy_episodes
 from simulator.rollout import run_episodes
 
 torch.set_num_threads(1)
@@ -260,6 +260,31 @@ def test_a_seeded_run_on_the_noisy_plant_reproduces_itself():
     plant = PlantDynamics(load_params())
     once, again = evaluate([first.layers], plant)[0], evaluate([first.layers], plant)[0]
     assert once == again  # the evaluation's noise is its own, whatever ran before
+
+
+def test_a_seeds_run_on_the_noisy_plant_is_the_same_alone_and_beside_other_seeds():
+    # the plant's sensor noise is drawn per lane and a stopped lane's fit state is left alone, so a
+    # seed's run does not depend on the lanes trained beside it (nor on its place among them)
+    from simulator.plant import PlantDynamics, load_params
+    settings = SMALL.replace(episodes=5, tolerance=1e-3, min_epochs=2, window=2)  # lanes stop at their own epochs
+    alone = train_lanes([settings.replace(seed=3)], PlantDynamics(load_params()))[0]
+    among = train_lanes([settings.replace(seed=s) for s in (1, 3, 2)], PlantDynamics(load_params()))
+    assert comparable_log(among[1]) == comparable_log(alone)
+    for (w, b), (w2, b2) in zip(among[1].layers, alone.layers):
+        np.testing.assert_array_equal(w, w2)
+        np.testing.assert_array_equal(b, b2)
+    assert len({entry.epochs for result in among for entry in result.log}) > 1  # the lanes did stop apart
+
+
+def test_a_network_meets_the_same_noise_from_a_start_alone_and_beside_other_networks():
+    from simulator.plant import PlantDynamics, load_params
+    networks = [train(SMALL.replace(seed=s, episodes=2), PlantDynamics(load_params())).layers for s in (4, 5)]
+    starts = fixed_starts(task=TASK)[:20]
+    alone = greedy_episodes([networks[1]], PlantDynamics(load_params()), TASK, starts)
+    beside = greedy_episodes(networks, PlantDynamics(load_params()), TASK, starts)
+    np.testing.assert_array_equal(beside.next_states[:, 20:], alone.next_states)  # wheels 20-39: network 1
+    assert evaluate([networks[1]], PlantDynamics(load_params()), starts=starts)[0] == \
+        evaluate(networks, PlantDynamics(load_params()), starts=starts)[1]
 
 
 def test_the_log_follows_the_run(knn):

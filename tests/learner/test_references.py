@@ -11,6 +11,7 @@ from learner.references.plant_planner import PlantPlanner, copy_slots
 from protocol.task import TaskSettings, ramp
 from simulator.env import GolfCartVecEnv
 from simulator.evaluation import controller_episodes, evaluate_controller, fixed_starts
+from simulator.noise import WheelNoise
 
 SHORT = TaskSettings(episode_steps=40)
 
@@ -83,7 +84,7 @@ def test_a_copied_plant_wheel_moves_exactly_as_its_original(plant_params):
     from simulator.plant import PlantDynamics
     params = plant_params.with_effects(off=["sensor_noise"])
     plant = PlantDynamics(params, n=3)
-    plant.reset(np.arange(3), np.array([0.3, -0.2, 0.0]), np.random.default_rng(0))
+    plant.reset(np.arange(3), np.array([0.3, -0.2, 0.0]), WheelNoise(0, 3))
     rng = np.random.default_rng(1)
     states = np.array([[0.3, 0.0, 0.0], [-0.2, 0.0, 0.0], [0.0, 0.0, 0.0]])
     for _ in range(15):  # wind the first wheel up: moving, warm, twisted tyres

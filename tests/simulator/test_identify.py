@@ -13,6 +13,7 @@ from simulator.plant import PlantDynamics, PlantParams, load_params
 from simulator.plant.fidelity import LinearModel, build_episodes, evaluate, knn_rollout, physics_rollout
 from simulator.plant.fitting import Objective, fit
 from simulator.plant.identify import identify, main
+from simulator.noise import WheelNoise
 
 SESSION = DEFAULT_DATA_DIR / "session_20210506_191611.npz"
 HELD_OUT = ("session_20210506_195602", "session_20210506_201740", "session_20210506_203442")
@@ -38,7 +39,7 @@ def synthesize(recorded, params: PlantParams):
     lengths = np.diff(np.r_[first, len(recorded)])
     count = len(first)
     dynamics = PlantDynamics(params, n=count, seed=0)
-    dynamics.reset(np.arange(count), recorded.pos[first], np.random.default_rng(0))
+    dynamics.reset(np.arange(count), recorded.pos[first], WheelNoise(0, count))
     pos, vel = recorded.pos[first].copy(), np.zeros(count)
     new_pos, new_vel, new_next = np.empty(len(recorded)), np.empty(len(recorded)), np.empty(len(recorded))
     for step in range(lengths.max()):

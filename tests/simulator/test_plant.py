@@ -13,6 +13,7 @@ from simulator.env import GolfCartEnv, GolfCartVecEnv
 from simulator.plant import EFFECTS, ParamsError, Plant, PlantDynamics, PlantParams, load_params
 from simulator.plant.effects import OLD_FORMAT, upgrade_v1
 from simulator.plant.model import Coefficients, WheelState, integrate
+from simulator.noise import WheelNoise
 
 COUNTS = 11208
 
@@ -224,8 +225,8 @@ def test_thermal_sag_never_reverses_the_drive():
 def test_quantization_gives_whole_counts():
     quantised = bare().with_effects(on=["quantization"])
     dynamics = PlantDynamics(quantised, n=4, seed=0)
-    rng = np.random.default_rng(0)
-    dynamics.reset(np.arange(4), np.zeros(4), rng)
+    noise = WheelNoise(0, 4)
+    dynamics.reset(np.arange(4), np.zeros(4), noise)
     state = np.array([[0.0, 0.0, v] for v in (0.3, 0.5, -0.7, 1.0)])
     for _ in range(5):
         result = dynamics.step(state, np.zeros(4, dtype=int), np.arange(4))
@@ -233,7 +234,7 @@ def test_quantization_gives_whole_counts():
         np.testing.assert_allclose(counts, np.round(counts), atol=1e-9)
         state[:, 0], state[:, 1] = result.next_pos, result.next_vel
     raw = PlantDynamics(bare(), n=1, seed=0)
-    raw.reset(np.arange(1), np.zeros(1), rng)
+    raw.reset(np.arange(1), np.zeros(1), WheelNoise(1))
     counts = raw.step(np.array([[0.0, 0.0, 0.37]]), np.zeros(1, dtype=int), np.arange(1)).next_pos * COUNTS
     assert abs(counts[0] - np.round(counts[0])) > 1e-6
     plant = Plant(quantised, seed=0)
@@ -248,7 +249,7 @@ def test_latency_shifts_the_response_by_whole_steps():
     for steps in (0, 1, 2):
         params = bare().with_effects(on=["latency"] if steps else []).with_values(latency={"steps": steps})
         dynamics = PlantDynamics(params, n=1, seed=0)
-        dynamics.reset(np.arange(1), np.zeros(1), np.random.default_rng(0))
+        dynamics.reset(np.arange(1), np.zeros(1), WheelNoise(0, 1))
         pos, track = 0.0, []
         for command in commands:
             result = dynamics.step(np.array([[pos, 0.0, command]]), np.zeros(1, dtype=int), np.arange(1))
@@ -305,7 +306,7 @@ def test_plant_and_dynamics_agree_step_by_step(latency, wheels):
     plant = Plant(params, seed=0)
     plant.reset(0.2)
     dynamics = PlantDynamics(params, n=wheels, seed=0)
-    dynamics.reset(np.arange(wheels), np.full(wheels, 0.2), np.random.default_rng(0))
+    dynamics.reset(np.arange(wheels), np.full(wheels, 0.2), WheelNoise(0, wheels))
     pos, excursion = np.full(wheels, 0.2), 0.0
     for command in [0.3, 0.5, 0.8, 0.8, 0.4, 0.0, -0.5, -0.9, -0.9, 0.0, 0.0, 0.0]:
         plant.advance(command, 0.02)

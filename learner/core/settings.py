@@ -302,5 +302,10 @@ TUNED: dict = {
     # than bang-bang's 1.18x), 1-NN 0.95 / 0.949 at 2.20x -> 0.93 / 0.928 at 1.75x, within its seeds'
     # spread (RESULTS.md "a goal set narrower for the learner")
     "goal_margin": 0.1,
+    # seeds spread most in the 1-NN model (0.79-1.00 greedy success over 8): two members per run, the
+    # validation choosing between their networks; a member's run is its own, so the first member's is
+    # the run without a population (8 seeds, evaluation starts, fixed / seed 2612's: 1-NN 0.929 / 0.918 ->
+    # 0.97 / 0.953 at 25.3 -> 23.0 steps; RESULTS.md "seeds that do not depend on their neighbours")
+    "population": 2,
 }
 """What the ``tuned`` preset changes from the paper's settings (each change's share: README ablation)."""

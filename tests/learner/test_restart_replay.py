@@ -49,7 +49,7 @@ def decoded_actors(monkeypatch) -> list[str]:
 
 
 def test_a_restart_decodes_the_carts_rows_and_only_the_newest_sim_window_and_counts_the_rest(tmp_path, monkeypatch):
-    settings = LearnerSettings(nfq=NFQSettings.tuned(), sim_window=3000)
+    settings = LearnerSettings(nfq=NFQSettings.tuned(population=1), sim_window=3000)
     batches = stored_run()
     store_all(DatasetStore(tmp_path), batches)
     decoded = decoded_actors(monkeypatch)
@@ -86,7 +86,7 @@ def test_a_flood_arriving_between_iterations_goes_in_as_every_cart_row_and_only_
 
 
 def test_a_fit_intake_of_zero_takes_every_sim_row_in(tmp_path):
-    settings = LearnerSettings(nfq=NFQSettings.tuned(), fit_intake_sim_rows=0, sim_window=0)
+    settings = LearnerSettings(nfq=NFQSettings.tuned(population=1), fit_intake_sim_rows=0, sim_window=0)
     store = DatasetStore(tmp_path)
     trainer = Trainer(TrainerConfig(settings, "run", str(tmp_path), "learner-test"))
     store_all(store, stored_run())

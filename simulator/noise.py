@@ -38,6 +38,9 @@ class WheelNoise:
         self._generators: dict[int, np.random.Generator] = {}
         self._normals = np.empty((0, BLOCK))
         self._cursor = np.empty(0, dtype=np.int64)
+        self._even: int | None = BLOCK
+        """While every wheel has drawn as often as every other (a simulator whose wheels all step every
+        step): their common cursor, and ``_cursor`` is stale; else None."""
 
     def __len__(self) -> int:
         return len(self._keys)
@@ -48,19 +51,45 @@ class WheelNoise:
             self._generators[wheel] = np.random.default_rng([self._root, key])
         return self._generators[wheel]
 
+    def _refill(self, wheels: np.ndarray) -> None:
+        for wheel in wheels:  # once every BLOCK draws per wheel
+            self._normals[wheel] = self._generator(int(wheel)).standard_normal(BLOCK)
+
     def normal(self, index: np.ndarray) -> np.ndarray:
         """One standard normal for each wheel in ``index`` (distinct wheels)."""
         index = np.asarray(index, dtype=np.int64)
-        needed = int(index.max()) + 1 if index.size else 0
-        if needed > len(self._cursor):  # buffers for wheels not seen yet: empty, filled below
-            grow = needed - len(self._cursor)
+        if not len(self._cursor):  # the first draw: buffers for the keyed wheels, all empty
+            self._grow(max(len(self._keys), int(index.max()) + 1 if index.size else 0))
+        if self._even is not None and index.size == len(self._cursor):  # every wheel draws: one gather
+            if self._even >= BLOCK:
+                self._refill(range(len(self._cursor)))
+                self._even = 0
+            try:
+                draws = self._normals[index, self._even]
+            except IndexError:  # a wheel past the buffers: the general path grows them
+                pass
+            else:
+                self._even += 1
+                return draws
+        return self._normal_each(index)
+
+    def _grow(self, wheels: int) -> None:
+        grow = wheels - len(self._cursor)
+        if grow > 0:
             self._normals = np.vstack([self._normals, np.empty((grow, BLOCK))])
             self._cursor = np.r_[self._cursor, np.full(grow, BLOCK)]
-        for wheel in index[self._cursor[index] >= BLOCK]:  # once every BLOCK draws per wheel
-            self._normals[wheel] = self._generator(int(wheel)).standard_normal(BLOCK)
-            self._cursor[wheel] = 0
-        draws = self._normals[index, self._cursor[index]]
-        self._cursor[index] += 1
+
+    def _normal_each(self, index: np.ndarray) -> np.ndarray:
+        if self._even is not None:  # from now on each wheel keeps its own cursor
+            self._cursor[:] = self._even
+            self._even = None
+        self._grow(int(index.max()) + 1 if index.size else 0)
+        at = self._cursor[index]
+        if index.size and at.max() >= BLOCK:
+            self._refill(index[at >= BLOCK])
+            at = np.where(at >= BLOCK, 0, at)
+        draws = self._normals.reshape(-1)[index * BLOCK + at]
+        self._cursor[index] = at + 1
         return draws
 
     def uniform(self, index: np.ndarray, low: float, high: float) -> np.ndarray:

@@ -21,6 +21,16 @@ def test_a_wheels_draws_are_the_same_whichever_wheels_draw_beside_it_and_when():
     assert alone.uniform(np.array([0]), -1.0, 1.0) == crowd.uniform(np.array([1]), -1.0, 1.0)
 
 
+def test_wheels_that_all_draw_every_step_draw_what_each_would_alone_and_then_apart():
+    # the path for a simulator whose wheels all step (one gather) against one wheel alone, past refills,
+    # then the wheels drawing apart
+    alone, crowd = WheelNoise(7, [3]), WheelNoise(7, [9, 3, 5])
+    mine = [alone.normal(np.array([0]))[0] for _ in range(2 * BLOCK + 10)]
+    together = [crowd.normal(np.array([0, 1, 2]))[1] for _ in range(2 * BLOCK)]
+    apart = [crowd.normal(np.array([1]))[0] for _ in range(10)]
+    assert together + apart == mine
+
+
 def test_wheels_with_other_keys_or_seeds_draw_other_numbers():
     draws = [WheelNoise(seed, [key]).normal(np.array([0]))[0] for seed, key in ((7, 3), (7, 4), (8, 3))]
     assert len(set(draws)) == 3

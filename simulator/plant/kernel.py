@@ -63,6 +63,50 @@ def advance(state: np.ndarray, rows: np.ndarray, earlier: np.ndarray, applied: n
             _hold(state, rows[i], applied[i], duration - split, co)
 
 
+@njit(cache=True)
+def encoder_reading(wheel_pos: float, normal: float, noise_counts: float, counts_per_rev: float,
+                    quantize: bool) -> float:
+    """What the encoder reports, in rev: the wheel position plus ``noise_counts`` times a standard
+    normal, rounded to whole counts (half to even, as numpy rounds) where ``quantize``."""
+    counts = wheel_pos * counts_per_rev
+    if noise_counts > 0:
+        counts = counts + noise_counts * normal
+    if quantize:
+        counts = np.rint(counts)
+    return counts / counts_per_rev
+
+
+@njit(cache=True)
+def control_step(state: np.ndarray, buffer: np.ndarray, remainder: np.ndarray, rows: np.ndarray,
+                 pos: np.ndarray, command: np.ndarray, normals: np.ndarray, noise_counts: float,
+                 counts_per_rev: float, quantize: bool, split: float, period: float, co: np.ndarray,
+                 reading: np.ndarray) -> None:
+    """One 20 ms step of wheel ``rows[i]``, whose last reading was ``pos[i]``, given ``command[i]``
+    (``PlantDynamics.step``): the command joins the wheel's latency buffer (oldest first; the motor
+    holds column 0 for ``split`` s, then column 1), the wheel moves, the encoder reads it (with
+    ``normals[i]`` where the plant has noise) into ``reading[i]``, and the remainder between the
+    true position and the reading is kept."""
+    width = buffer.shape[1]
+    for i in range(rows.shape[0]):
+        row = rows[i]
+        for k in range(width - 1):
+            buffer[row, k] = buffer[row, k + 1]
+        buffer[row, width - 1] = min(max(command[i], -1.0), 1.0)
+        # the caller's position is the encoder's last reading; the true wheel is a remainder away
+        shift = pos[i] + remainder[row] - state[row, WHEEL_POS]
+        state[row, WHEEL_POS] += shift
+        state[row, MOTOR_POS] += shift
+        state[row, GRIP] += shift
+        if split > 0:
+            _hold(state, row, buffer[row, 0], split, co)
+        if period - split > 0:
+            _hold(state, row, buffer[row, 1], period - split, co)
+        wheel = state[row, WHEEL_POS]
+        reading[i] = encoder_reading(wheel, normals[i] if noise_counts > 0 else 0.0, noise_counts,
+                                     counts_per_rev, quantize)
+        remainder[row] = wheel - reading[i]
+
+
 def warm_up() -> None:
     """Compile the kernel (or load it from numba's cache) now, not in the middle of a real-time loop:
     a cold compile takes a few seconds, a cached load a few tenths."""
@@ -72,6 +116,9 @@ def warm_up() -> None:
     co[SPEED] = co[TAU] = co[SUBSTEP] = co[SATURATION] = co[THERMAL_TAU] = co[LIMIT_TAU] = 1.0
     co.setflags(write=False)  # as Coefficients.vector is: numba compiles read-only arrays apart
     advance(state, rows, command, command, 0.0, 1e-3, co)
+    control_step(state, np.zeros((1, 3)), np.zeros(1), rows, command, command, command, 0.0, 1.0, False, 0.0,
+                 1e-3, co, np.zeros(1))
+    encoder_reading(0.0, 0.0, 0.0, 1.0, False)
 
 
 @njit(cache=True)

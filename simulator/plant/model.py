@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields
-from typing import Callable
 
 import numpy as np
 
@@ -195,14 +194,3 @@ def integrate(state: WheelState, command: np.ndarray | float, duration: float, c
 def _commands(command: np.ndarray | float, n: int) -> np.ndarray:
     command = np.asarray(command, dtype=np.float64)
     return np.ascontiguousarray(command) if command.shape == (n,) else np.full(n, float(command))
-
-
-def read_encoder(wheel_pos: np.ndarray, co: Coefficients, normals: Callable[[], np.ndarray]) -> np.ndarray:
-    """What the encoder reports, in rev: the wheel position plus noise (``normals()``: one standard
-    normal per wheel, asked for only when the plant has noise), quantised to counts."""
-    counts = wheel_pos * co.counts_per_rev
-    if co.noise_counts > 0:
-        counts = counts + co.noise_counts * normals()
-    if co.quantize:
-        counts = np.round(counts)
-    return counts / co.counts_per_rev

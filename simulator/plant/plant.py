@@ -15,14 +15,8 @@ from simulator.noise import WheelNoise
 from simulator.dynamics import Dynamics, StepResult
 from simulator.plant import kernel
 from simulator.plant.effects import PlantParams
-from simulator.plant.kernel import GRIP, MOTOR_POS, WHEEL_POS
-from simulator.plant.model import (
-    Coefficients,
-    WheelState,
-    integrate,
-    integrate_step,
-    read_encoder,
-)
+from simulator.plant.kernel import WHEEL_POS
+from simulator.plant.model import Coefficients, WheelState, integrate
 
 
 class Plant:
@@ -67,8 +61,11 @@ class Plant:
 
     def encoder_counts(self) -> int:
         """The encoder's reading in counts (rounded to whole counts even with ``quantization`` off)."""
-        reading = read_encoder(self._state.wheel_pos, self._co, lambda: self._rng.standard_normal(1))[0]
-        return int(round(reading * self._co.counts_per_rev))
+        co = self._co
+        normal = float(self._rng.standard_normal()) if co.noise_counts > 0 else 0.0
+        reading = kernel.encoder_reading(float(self._state.wheel_pos[0]), normal, co.noise_counts, co.counts_per_rev,
+                                         co.quantize)
+        return int(round(reading * co.counts_per_rev))
 
     def advance(self, voltage: float, duration_s: float) -> None:
         """Hold normalised command ``voltage`` in [-1, 1] for ``duration_s`` seconds."""
@@ -159,20 +156,14 @@ class PlantDynamics(Dynamics):
         states = np.asarray(states, dtype=np.float64)
         index = np.asarray(index, dtype=np.int64)
         self._ensure_slots(index)
-        command = np.clip(states[:, 2], -1.0, 1.0)
-        # The commands of the last latency_steps + 2 steps, oldest first: the motor gets the one
-        # latency_steps back (column 1), and the one before it (column 0) for the latency fraction.
-        buffer = self._buffer[index]
-        buffer[:, :-1] = buffer[:, 1:]
-        buffer[:, -1] = command
-        self._buffer[index] = buffer
-        # The caller's position is the encoder's last reading; the true wheel is a remainder away.
-        data = self._state.data
-        shift = states[:, 0] + self._remainder[index] - data[index, WHEEL_POS]
-        for column in (WHEEL_POS, MOTOR_POS, GRIP):
-            data[index, column] += shift
-        integrate_step(self._state, buffer[:, 0], buffer[:, 1], self._co, index)
-        wheel = data[index, WHEEL_POS]
-        reading = read_encoder(wheel, self._co, lambda: self._noise.normal(index))
-        self._remainder[index] = wheel - reading
+        co = self._co
+        normals = self._noise.normal(index) if co.noise_counts > 0 else _NO_NORMALS
+        reading = np.empty(len(index))
+        # one compiled call: the latency buffer, the motion, the encoder (``kernel.control_step``)
+        kernel.control_step(self._state.data, self._buffer, self._remainder, index, np.ascontiguousarray(states[:, 0]),
+                            np.ascontiguousarray(states[:, 2]), normals, co.noise_counts, float(co.counts_per_rev),
+                            co.quantize, co.latency_fraction * co.period, co.period, co.vector, reading)
         return StepResult(reading, reading - states[:, 0], np.zeros(len(index)))
+
+
+_NO_NORMALS = np.zeros(0)

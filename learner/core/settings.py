@@ -130,7 +130,8 @@ class NFQSettings:
     that an iteration's cost stays bounded however many rows arrive (None: every row, the paper)."""
     population: Annotated[int, Meta(ge=1, le=64)] = 1
     """Networks learned side by side from one seed (each its own initialisation, hint rows and
-    episodes); with ``validate_every`` the best any of them showed is the run's."""
+    episodes); with ``validate_every`` the best any of them showed is the run's. Member 0's run is
+    the run of a population of 1, bit for bit (lanes never couple)."""
     validate_every: Annotated[int, Meta(ge=0)] = 0
     """Every this many episodes each network is run greedily from validation starts of the run's own
     (never the evaluation's) and the best seen so far kept as the run's network (0: no validation,

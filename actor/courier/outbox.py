@@ -57,16 +57,18 @@ class Outbox:
         return pending >= s.min_batch_rows or time.monotonic() - self._last_batch_at >= s.max_batch_wait_s
 
     def take(self, reader: RingReader) -> list[tuple[np.ndarray, wire.Transitions]]:
-        """Send what the ring holds, in batches of ``batch_rows`` at most; the rows and batches sent."""
+        """Send what the ring held when called, in batches of ``batch_rows`` at most; the rows and batches
+        sent. Rows written meanwhile wait for the next tick: a loop that refills the ring as fast as
+        batches go out would otherwise keep the courier from its heartbeat and the snapshots."""
         self._last_batch_at = time.monotonic()
         sent = []
-        while True:
-            rows = reader.take(self.settings.batch_rows)
+        left = reader.pending
+        while left > 0:
+            rows = reader.take(min(self.settings.batch_rows, left))
             if len(rows) == 0:
                 break
+            left -= len(rows)
             sent.append((rows, self.send(rows)))
-            if len(rows) < self.settings.batch_rows:
-                break
         return sent
 
     def send(self, rows: np.ndarray) -> wire.Transitions:

@@ -13,7 +13,7 @@ from actor.courier.outbox import Outbox
 from actor.courier.publisher import PutFailures
 from actor.courier.settings import CourierSettings, preset
 from actor.journal import Journal
-from actor.ring import RingReader
+from actor.ring import RingReader, RingWriter
 from protocol import wire
 from protocol.keys import RunKeys
 from tests.actor.courier_parts import RUN, block_with, decoded, identity, ring_rows, settle
@@ -51,6 +51,30 @@ def test_rows_are_numbered_journalled_published_and_forgotten_once_acknowledged(
     box.journal.close()
     again = Journal(tmp_path / "journal")                              # a restart: numbering goes on
     assert again.next_seq == 180 and again.next_episode == 9 and again.unacked_rows == 80
+
+
+class RefillingReader(RingReader):
+    """A ring whose loop writes as many rows again each time the courier takes some (20 times: a
+    courier that takes until the ring is empty fails the test instead of hanging)."""
+
+    refills = 20
+
+    def take(self, limit: int) -> np.ndarray:
+        rows = super().take(limit)
+        if len(rows) and self.refills:
+            self.refills -= 1
+            RingWriter(self.block).write(ring_rows(len(rows), episode=0))
+        return rows
+
+
+def test_a_loop_that_refills_the_ring_as_fast_as_batches_go_out_does_not_hold_the_courier_in_one_take(sessions, tmp_path):
+    actor_session, _ = sessions
+    box = outbox(actor_session, tmp_path, dataclasses.replace(CourierSettings(), batch_rows=100))
+    reader = RefillingReader(block_with(ring_rows(250)))
+    sent = box.take(reader)
+    assert [len(rows) for rows, _ in sent] == [100, 100, 50]  # what the ring held when the take began
+    assert reader.pending == 250                               # the refill waits for the next tick
+    box.close()
 
 
 def test_an_ack_for_another_actor_or_a_hostile_one_is_refused(sessions, tmp_path):

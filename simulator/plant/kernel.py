@@ -57,10 +57,17 @@ def advance(state: np.ndarray, rows: np.ndarray, earlier: np.ndarray, applied: n
             duration: float, co: np.ndarray) -> None:
     """Wheel ``rows[i]`` holds ``earlier[i]`` for ``split`` s, then ``applied[i]`` until ``duration`` s."""
     for i in range(rows.shape[0]):
-        if split > 0:
-            _hold(state, rows[i], earlier[i], split, co)
-        if duration - split > 0:
-            _hold(state, rows[i], applied[i], duration - split, co)
+        _hold_two(state, rows[i], earlier[i], applied[i], split, duration, co)
+
+
+@njit(cache=True, inline="always")
+def _hold_two(state: np.ndarray, row: int, earlier: float, applied: float, split: float, duration: float,
+              co: np.ndarray) -> None:
+    """Hold ``earlier`` for ``split`` s, then ``applied`` until ``duration`` s (the latency's fraction)."""
+    if split > 0:
+        _hold(state, row, earlier, split, co)
+    if duration - split > 0:
+        _hold(state, row, applied, duration - split, co)
 
 
 @njit(cache=True)
@@ -97,10 +104,7 @@ def control_step(state: np.ndarray, buffer: np.ndarray, remainder: np.ndarray, r
         state[row, WHEEL_POS] += shift
         state[row, MOTOR_POS] += shift
         state[row, GRIP] += shift
-        if split > 0:
-            _hold(state, row, buffer[row, 0], split, co)
-        if period - split > 0:
-            _hold(state, row, buffer[row, 1], period - split, co)
+        _hold_two(state, row, buffer[row, 0], buffer[row, 1], split, period, co)
         wheel = state[row, WHEEL_POS]
         reading[i] = encoder_reading(wheel, normals[i] if noise_counts > 0 else 0.0, noise_counts,
                                      counts_per_rev, quantize)

@@ -12,8 +12,10 @@ are the authors' final hardware networks (mean, min and max over the 8 sessions)
 Stable-Baselines3 DQN with default settings and 75,000 steps (where installed, means over
 ``--sb3-seeds``); ``nfq_paper`` and ``nfq_tuned`` (the preset with any ``--tuned-set`` changes) train 300 episodes per seed (lanes of one run, means
 and standard deviations over ``--seeds``; training never sees the evaluation's starts). For
-``nfq_*`` also the steps ratio to the oracle on the starts both solve. ``cart`` runs the classical
-controllers on the virtual cart in real time from the first ``--cart-starts`` starts (0: skip).
+``nfq_*`` also the steps ratio to the oracle on the starts both solve, and to bang-bang on the starts
+NFQ and bang-bang both solve (``steps_ratio_to_bang_bang``: head to head, where each one's own mean
+steps are over the starts it solves, so the one that fails more keeps only its easier starts).
+``cart`` runs the classical controllers on the virtual cart in real time from the first ``--cart-starts`` starts (0: skip).
 ``cart``: the classical controllers and the ``nfq_tuned`` networks of ``--cart-seeds`` on the virtual
 cart. A real-time run must not be starved of the CPU: with the learning under ``nice``, run the cart
 part on its own (``--cart-starts 0 --save-networks DIR``, then ``cart_loop.py DIR``); ``transfer.py
@@ -72,12 +74,13 @@ def mean_over(rows: list[dict], extra: dict | None = None) -> dict:
     return {**out, **(extra or {})}
 
 
-def ratio_to_oracle(steps: np.ndarray, oracle_steps: np.ndarray) -> float | None:
-    """Mean steps over the starts both solve, divided by the oracle's mean there (pooled over lanes)."""
-    both = np.isfinite(steps) & np.isfinite(oracle_steps)[None, :]
+def steps_ratio(steps: np.ndarray, reference_steps: np.ndarray) -> float | None:
+    """Mean steps over the starts both solve, divided by the reference's mean there (pooled over
+    lanes): ``steps`` per (lane, start), ``reference_steps`` per start, NaN where one failed."""
+    both = np.isfinite(steps) & np.isfinite(reference_steps)[None, :]
     if not both.any():
         return None
-    return round(float(steps[both].mean() / np.broadcast_to(oracle_steps, steps.shape)[both].mean()), 3)
+    return round(float(steps[both].mean() / np.broadcast_to(reference_steps, steps.shape)[both].mean()), 3)
 
 
 def train_nfq(settings: NFQSettings, seeds: list[int], dynamics) -> tuple[list, dict]:
@@ -88,14 +91,16 @@ def train_nfq(settings: NFQSettings, seeds: list[int], dynamics) -> tuple[list, 
                      "parameters": settings.parameter_count}
 
 
-def nfq(results: list, training: dict, dynamics, starts: np.ndarray, oracle_steps: np.ndarray) -> dict:
+def nfq(results: list, training: dict, dynamics, starts: np.ndarray, oracle_steps: np.ndarray,
+        bang_bang_steps: np.ndarray) -> dict:
     """The trained networks run greedily from ``starts``."""
     played = greedy_episodes([r.layers for r in results], dynamics, TASK, starts,
                              [r.settings.input_scale for r in results], results[0].settings.features)
     rows, steps = figures(played, len(results))
     for row, result in zip(rows, results):
         row["train_successes"] = result.train_successes
-    return mean_over(rows, {"steps_ratio_to_oracle": ratio_to_oracle(steps, oracle_steps), **training})
+    return mean_over(rows, {"steps_ratio_to_oracle": steps_ratio(steps, oracle_steps),
+                            "steps_ratio_to_bang_bang": steps_ratio(steps, bang_bang_steps), **training})
 
 
 def tuned_settings(args: argparse.Namespace) -> NFQSettings:
@@ -128,13 +133,16 @@ def simulator(name: str, dynamics, args: argparse.Namespace, classical: dict, st
         figures_here["oracle"] = {**rows[0], "wall_s": round(time.perf_counter() - started, 1),
                                   "solvable_starts": int(np.isfinite(oracle_steps).sum())}
         oracle_steps = oracle_steps[0]
+        classical_steps = {}
         for key, (controller, tuning) in classical.items():
             rows, steps = figures(controller_episodes(controller, dynamics, TASK, starts), 1)
-            figures_here[key] = {**rows[0], "steps_ratio_to_oracle": ratio_to_oracle(steps, oracle_steps), **tuning}
+            figures_here[key] = {**rows[0], "steps_ratio_to_oracle": steps_ratio(steps, oracle_steps), **tuning}
+            classical_steps[key] = steps[0]
         for key, (results, training) in trained.items():
-            figures_here[key] = nfq(results, training, dynamics, starts, oracle_steps)
+            figures_here[key] = nfq(results, training, dynamics, starts, oracle_steps, classical_steps["bang_bang"])
             print(f"{name} starts {args.starts_seed[index]} {key}: {figures_here[key]['success_rate']} "
-                  f"+- {figures_here[key]['success_rate_std']}, steps x{figures_here[key]['steps_ratio_to_oracle']}",
+                  f"+- {figures_here[key]['success_rate_std']}, steps x{figures_here[key]['steps_ratio_to_oracle']} "
+                  f"(x{figures_here[key]['steps_ratio_to_bang_bang']} bang-bang's on the starts both solve)",
                   file=sys.stderr)
         if index == 0:
             report.update(figures_here)

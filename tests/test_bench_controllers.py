@@ -3,23 +3,12 @@ steps compared only on the starts both controllers solve."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def controllers_module():
-    spec = importlib.util.spec_from_file_location("controllers_bench", ROOT / "tests" / "bench" / "controllers.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from tests.bench.controllers import steps_ratio
 
 
 def test_a_steps_ratio_leaves_out_the_starts_either_controller_fails_and_pools_the_lanes():
-    steps_ratio = controllers_module().steps_ratio
     steps = np.array([[10.0, np.nan, 30.0],
                       [20.0, 40.0, np.nan]])      # two lanes (seeds), three starts; NaN: failed
     reference = np.array([5.0, 10.0, np.nan])     # the reference fails start 2

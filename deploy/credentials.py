@@ -177,6 +177,8 @@ def zenoh_config(role: str, directory: Path, mode: str, listen: list[str], conne
             # slow one is waited for (Zenoh's default is 10 s), and one that fails is tried again
             # (protocol.transport.open_session)
             "unicast": {"open_timeout": HANDSHAKE_TIMEOUT_MS, "accept_timeout": HANDSHAKE_TIMEOUT_MS},
+            # msgpack bytes only: a killed process would leave its segment in /dev/shm
+            "shared_memory": {"enabled": False},
             "link": {"tls": {
                 "root_ca_certificate": str(directory / "ca.pem"),
                 "listen_private_key": str(directory / f"{role}.key"),

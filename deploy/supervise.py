@@ -4,7 +4,6 @@ a progress bar, stop when the time is up, the cart has run its episodes, a child
 
 from __future__ import annotations
 
-import json
 import signal
 import subprocess
 import time
@@ -73,10 +72,7 @@ def supervise(args, run: str, endpoint: str, children: list[Child], partition: P
 
     watch = Watch()
     interrupted = stop_event()
-    config = zenoh.Config()
-    for key, value in (("mode", "peer"), ("scouting/multicast/enabled", False), ("connect/endpoints", [endpoint]),
-                       ("listen/endpoints", ["tcp/127.0.0.1:0"])):
-        config.insert_json5(key, json.dumps(value))
+    config = transport.local_config(["tcp/127.0.0.1:0"], [endpoint])
     keys = RunKeys(run)
     began = time.monotonic()
     with transport.open_session(config, "watcher of dcmotor up") as session:

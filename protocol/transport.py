@@ -1,8 +1,9 @@
 """Opening a Zenoh session for one role of the system, from a config file or the defaults.
 
 The defaults are the one-machine set-up: peer mode over TCP on loopback, multicast scouting
-off (it does not work on loopback here), the learner listening on ``DEFAULT_ENDPOINT`` and
-every other role connecting to it. ``--zenoh-config FILE`` (JSON5, Zenoh's own format; see
+off (it does not work on loopback here), Zenoh's shared-memory transport off (every payload is
+a few kB of msgpack bytes, and a process killed with a segment open leaves it in /dev/shm), the
+learner listening on ``DEFAULT_ENDPOINT`` and every other role connecting to it (``local_config``). ``--zenoh-config FILE`` (JSON5, Zenoh's own format; see
 ``deploy/zenoh/``) replaces the defaults; ``--connect`` and ``--listen`` override its endpoints.
 
 ``NetworkOptions`` is those four options as one typed value: what a command's parsed arguments
@@ -69,6 +70,16 @@ def add_options(parser: argparse.ArgumentParser, listens_by_default: bool = Fals
                        f"; this role {where} {DEFAULT_ENDPOINT} by default")
 
 
+def local_config(listen: list[str], connect: list[str], mode: str = "peer") -> zenoh.Config:
+    """The one-machine defaults with these endpoints: multicast scouting and shared memory off."""
+    config = zenoh.Config()
+    for key, value in (("mode", mode), ("scouting/multicast/enabled", False),
+                       ("transport/shared_memory/enabled", False),
+                       ("listen/endpoints", list(listen)), ("connect/endpoints", list(connect))):
+        config.insert_json5(key, json.dumps(value))
+    return config
+
+
 def config_from_options(args: argparse.Namespace | NetworkOptions, listens_by_default: bool = False,
                         mode: str | None = None) -> zenoh.Config:
     """The session config the options ask for (parsed arguments or ``NetworkOptions``); errors name
@@ -85,17 +96,10 @@ def config_from_options(args: argparse.Namespace | NetworkOptions, listens_by_de
             raise TransportError(f"--zenoh-config {path}: not a valid Zenoh configuration: {error}") from None
         defaults = False
     else:
-        config = zenoh.Config()
-        defaults = True
+        listen = [DEFAULT_ENDPOINT] if listens_by_default else ["tcp/127.0.0.1:0"]
+        config = local_config(listen, [] if listens_by_default else [DEFAULT_ENDPOINT], mode or "peer")
     try:
-        if defaults:
-            config.insert_json5("mode", json.dumps(mode or "peer"))
-            config.insert_json5("scouting/multicast/enabled", "false")
-            listen = [DEFAULT_ENDPOINT] if listens_by_default else ["tcp/127.0.0.1:0"]
-            connect = [] if listens_by_default else [DEFAULT_ENDPOINT]
-            config.insert_json5("listen/endpoints", json.dumps(listen))
-            config.insert_json5("connect/endpoints", json.dumps(connect))
-        elif mode is not None:
+        if options.zenoh_config and mode is not None:
             config.insert_json5("mode", json.dumps(mode))
         if options.connect is not None:
             config.insert_json5("connect/endpoints", json.dumps(list(options.connect)))

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from protocol import wire
+from protocol import transport, wire
 from protocol.keys import RunKeys
 from protocol.recordlog import RecordLog
 
@@ -66,11 +66,7 @@ def free_endpoint() -> str:
 
 def loopback_session(connect: list[str] = (), listen: list[str] = ("tcp/127.0.0.1:0",)) -> zenoh.Session:
     """A peer session on loopback: multicast scouting off, explicit endpoints."""
-    config = zenoh.Config()
-    for key, value in (("mode", "peer"), ("scouting/multicast/enabled", False), ("connect/endpoints", list(connect)),
-                       ("listen/endpoints", list(listen))):
-        config.insert_json5(key, json.dumps(value))
-    return zenoh.open(config)
+    return zenoh.open(transport.local_config(list(listen), list(connect)))
 
 
 def received(subscriber, count: int = 1, timeout_s: float = 5.0) -> list:

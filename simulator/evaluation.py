@@ -70,10 +70,16 @@ class Evaluation:
         return asdict(self)
 
 
+Chooser = Callable[[GreedyPolicy, np.ndarray], np.ndarray]
+"""How networks that do not act greedily choose: ``(policy, rows) -> actions``, rows (lanes, k, 4) in
+``protocol.policy.FEATURES`` order, actions (lanes, k) (the learner's lookahead)."""
+
+
 def greedy_episodes(policies: list[Weights], dynamics: Dynamics, task: TaskSettings = TaskSettings(),
                     starts: np.ndarray | None = None, scales: list | None = None,
-                    features: Sequence[str] = DEFAULT_FEATURES) -> Episodes:
-    """Every policy run greedily from every start in one batch; wheel i*k + j is policy i, start j."""
+                    features: Sequence[str] = DEFAULT_FEATURES, chooser: Chooser | None = None) -> Episodes:
+    """Every policy run greedily (or as ``chooser`` says) from every start in one batch; wheel i*k + j
+    is policy i, start j."""
     starts = fixed_starts(task=task) if starts is None else np.asarray(starts, dtype=np.float64)
     lanes, k = len(policies), len(starts)
     stacked = [(np.stack([p[layer][0] for p in policies]), np.stack([p[layer][1] for p in policies])[:, None, :])
@@ -81,6 +87,9 @@ def greedy_episodes(policies: list[Weights], dynamics: Dynamics, task: TaskSetti
     policy = GreedyPolicy(stacked, None if scales is None else np.asarray(scales, np.float32), features)
     # the same noise for every evaluation, and from start j the same for every policy beside it
     env = GolfCartVecEnv(dynamics, lanes * k, task, seed=EVAL_SEED, noise_keys=np.tile(np.arange(k), lanes))
+    if chooser is not None:
+        return run_episodes(env, lambda states, t: chooser(policy, states.reshape(lanes, k, 4)).reshape(-1),
+                            np.tile(starts, lanes), with_pending=True)
     if tuple(features) == DEFAULT_FEATURES:  # the paper's state: no column selection on the acting path
         return run_episodes(env, lambda states, t: policy(states.reshape(lanes, k, 3)).reshape(-1), np.tile(starts, lanes))
     width = len(policy.columns)

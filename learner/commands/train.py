@@ -30,13 +30,17 @@ from simulator.choice import (
     choose_simulator,
 )
 from simulator.dynamics import Dynamics
-from simulator.evaluation import evaluate, greedy_episodes
+from simulator.evaluation import evaluate, evaluations_of, greedy_episodes
 
 
 def run_summary(result: LaneResult, wall_s: float, dynamics: Dynamics, task: TaskSettings) -> dict:
-    """The figures a run is judged by, as a flat dict."""
-    evaluation = evaluate([result.layers], dynamics, task, scales=[result.settings.input_scale],
-                          features=result.settings.features)[0]
+    """The figures a run is judged by, as a flat dict: of the controller as it was validated (with
+    ``lookahead``, through the run's own model), and of the policy file's network acting alone."""
+    scales, features = [result.settings.input_scale], result.settings.features
+    evaluation = evaluations_of(greedy_episodes([result.layers], dynamics, task, scales=scales, features=features,
+                                                chooser=result.chooser(task)), 1, task)[0]
+    alone = evaluation if result.model is None else evaluate([result.layers], dynamics, task, scales=scales,
+                                                              features=features)[0]
     return {
         "episodes": result.settings.episodes, "seed": result.settings.seed, "wall_s": round(wall_s, 3),
         "train_successes": result.train_successes, "transitions": result.transitions,
@@ -45,6 +49,10 @@ def run_summary(result: LaneResult, wall_s: float, dynamics: Dynamics, task: Tas
         "fit_s": round(sum(entry.fit_s for entry in result.log), 3),
         "greedy_success_rate": evaluation.success_rate, "mean_steps_to_goal": evaluation.mean_steps_to_goal,
         "greedy_mean_cost": evaluation.mean_cost, "greedy_failures": evaluation.failures,
+        "lookahead": result.settings.lookahead,
+        # policy.json holds the network alone: what an actor acting on it gets
+        "network_alone_success_rate": alone.success_rate, "network_alone_mean_steps_to_goal": alone.mean_steps_to_goal,
+        "network_alone_failures": alone.failures,
     }
 
 
@@ -62,7 +70,7 @@ def write_run(out: Path, result: LaneResult, summary: dict, dynamics: Dynamics, 
     plot_run({"NFQ": {"loss": loss, "success": success}}, out / "training.png",
              title=f"NFQ, {result.settings.parameters} parameters, seed {result.settings.seed}")
     played = greedy_episodes([result.layers], dynamics, task, scales=[result.settings.input_scale],
-                             features=result.settings.features)
+                             features=result.settings.features, chooser=result.chooser(task))
     positions = np.where(played.live, played.next_states[..., 0], np.nan)
     plot_trajectories(np.arange(1, len(positions) + 1), positions, out / "trajectories.png")
 

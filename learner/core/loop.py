@@ -17,6 +17,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from learner.core.lookahead import OwnModel, lookahead_chooser
 from learner.core.nfq import NFQ
 from learner.core.schedules import exploration_draws
 from learner.core.settings import NFQSettings
@@ -24,7 +25,7 @@ from protocol.policy import GreedyPolicy, QNetwork
 from protocol.task import TaskSettings
 from simulator.dynamics import Dynamics
 from simulator.env import GolfCartVecEnv
-from simulator.evaluation import evaluations_of, greedy_episodes
+from simulator.evaluation import Chooser, evaluations_of, greedy_episodes
 from simulator.rollout import Episodes, run_episodes
 
 
@@ -57,6 +58,15 @@ class LaneResult:
     validated best."""
     validation: dict | None = None
     """With a population: the chosen network's member, episode and validation figures."""
+    model: OwnModel | None = None
+    """With ``lookahead``: the run's own model the network acts through (as it was when that network
+    was chosen); None: the network acts greedily."""
+
+    def chooser(self, task: TaskSettings):
+        """How this run's network acts, for ``simulator.evaluation.greedy_episodes`` (None: greedily)."""
+        if self.model is None:
+            return None
+        return lookahead_chooser([self.model], self.settings.lookahead, task, self.settings.value_transform)
 
     @property
     def train_successes(self) -> int:
@@ -97,18 +107,21 @@ class Selection:
         return s.validate_every > 0 and episode + 1 >= s.validate_from * s.episodes and (
             (episode + 1) % s.validate_every == 0 or episode + 1 == s.episodes)
 
-    def consider(self, learner: NFQ, dynamics: Dynamics, episode: int) -> None:
-        """Validate every member of every run now; keep what each network showed."""
+    def consider(self, learner: NFQ, dynamics: Dynamics, episode: int, models: list[OwnModel] | None = None) -> None:
+        """Validate every member of every run now, as it acts (through ``models`` with a lookahead);
+        keep what each network showed."""
         population = self.runs[0].population
         stacked = learner.stacked_layers()
         for run, settings in enumerate(self.runs):
             members = range(run * population, (run + 1) * population)
             networks = [[(w[m], b[m, 0]) for w, b in stacked] for m in members]
+            own = None if models is None else [models[m].snapshot() for m in members]
+            chooser = None if own is None else lookahead_chooser(own, settings.lookahead, self.task, settings.value_transform)
             played = greedy_episodes(networks, dynamics, self.task, self.starts[run],
-                                     [settings.input_scale] * population, settings.features)
+                                     [settings.input_scale] * population, settings.features, chooser)
             for member, figures in enumerate(evaluations_of(played, population, self.task)):
                 self.candidates[run].append({"member": member, "episode": episode + 1, "layers": networks[member],
-                                             **figures.as_dict()})
+                                             "model": None if own is None else own[member], **figures.as_dict()})
 
     def best(self, run: int) -> dict | None:
         """The chosen candidate of run ``run`` (the earliest of equals), None before any validation."""
@@ -139,9 +152,11 @@ def train_lanes(lane_settings: list[NFQSettings], dynamics: Dynamics, task: Task
     given lane is a run of P members (P lanes side by side) and its result the network ``Selection``
     chose; its log is that of member 0.
     """
-    population = lane_settings[0].population
+    population, depth = lane_settings[0].population, lane_settings[0].lookahead
     if any(s.population != population for s in lane_settings):
         raise ValueError("lanes trained together must share 'population'")
+    if any(s.lookahead != depth for s in lane_settings):
+        raise ValueError("lanes trained together must share 'lookahead'")
     members = [s.replace(seed=member_seed(s.seed, m)) for s in lane_settings for m in range(population)]
     learner = NFQ(members, task)
     lanes, episodes = learner.lanes, lane_settings[0].episodes
@@ -151,12 +166,17 @@ def train_lanes(lane_settings: list[NFQSettings], dynamics: Dynamics, task: Task
     results = [LaneResult(s) for s in lane_settings]
     selection = Selection(lane_settings, task)
     uses_pending = "pending" in learner.features
+    # each member's own transitions, the model a lookahead rolls out in
+    models = [OwnModel(task) for _ in members] if depth else None
+    transform = lane_settings[0].value_transform
 
     for episode in range(episodes):
         starts = np.array([learner.draw_start(lane, rng) for lane, rng in enumerate(learner.rngs)])
         eps = np.array([learner.epsilon(lane) for lane in range(lanes)])
         began = time.perf_counter()
-        played = _play(env, learner.policy(), starts, eps, learner.rngs, task, uses_pending, lane_settings[0].explore_run)
+        chooser = None if models is None else lookahead_chooser(models, depth, task, transform)
+        played = _play(env, learner.policy(), starts, eps, learner.rngs, task, uses_pending, lane_settings[0].explore_run,
+                       chooser)
         acted = time.perf_counter()
         successes = played.success(task.episode_steps, task)
         for lane in range(lanes):
@@ -165,10 +185,12 @@ def train_lanes(lane_settings: list[NFQSettings], dynamics: Dynamics, task: Task
             finished = bool(successes[lane]) or bool(rows[4][-1])
             learner.add_transitions(lane, *rows, finished=finished)
             learner.end_episodes(lane)
+            if models is not None:
+                models[lane].add(rows[0], rows[1], rows[3])
         report = learner.iterate()
         fitted = time.perf_counter()
         if selection.due(episode):
-            selection.consider(learner, dynamics, episode)
+            selection.consider(learner, dynamics, episode, models)
 
         for run, result in enumerate(results):
             lane = run * population
@@ -185,15 +207,18 @@ def train_lanes(lane_settings: list[NFQSettings], dynamics: Dynamics, task: Task
         best = selection.best(run)
         if best is None:
             result.layers = [(w[run * population], b[run * population, 0]) for w, b in final]
+            result.model = None if models is None else models[run * population]
         else:
-            result.layers = best.pop("layers")
+            result.layers, result.model = best.pop("layers"), best.pop("model")
             result.validation = best
     return results
 
 
 def _play(env: GolfCartVecEnv, policy: GreedyPolicy, starts: np.ndarray, eps: np.ndarray,
-          rngs: list[np.random.Generator], task: TaskSettings, with_pending: bool = False, run: int = 1) -> Episodes:
-    """One epsilon-greedy episode per lane; the random draws are made up front, per lane."""
+          rngs: list[np.random.Generator], task: TaskSettings, with_pending: bool = False, run: int = 1,
+          chooser: Chooser | None = None) -> Episodes:
+    """One epsilon-greedy episode per lane (the greedy part as ``chooser`` says, if given); the random
+    draws are made up front, per lane."""
     steps = task.episode_steps
     draws = [exploration_draws(rng, steps, e, run) for rng, e in zip(rngs, eps)]
     explore = np.stack([d[0] for d in draws], axis=1)                                     # (T, lanes)
@@ -201,10 +226,13 @@ def _play(env: GolfCartVecEnv, policy: GreedyPolicy, starts: np.ndarray, eps: np
     columns = policy.columns
 
     def act(states: np.ndarray, t: int) -> np.ndarray:
-        greedy = policy((states[:, columns] if with_pending else states)[:, None, :])[:, 0]
+        if chooser is not None:
+            greedy = chooser(policy, states[:, None, :])[:, 0]
+        else:
+            greedy = policy((states[:, columns] if with_pending else states)[:, None, :])[:, 0]
         return np.where(explore[t], random_actions[t], greedy)
 
-    return run_episodes(env, act, starts, with_pending)
+    return run_episodes(env, act, starts, with_pending or chooser is not None)
 
 
 def train(settings: NFQSettings, dynamics: Dynamics, task: TaskSettings = TaskSettings(),

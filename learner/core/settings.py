@@ -144,6 +144,11 @@ class NFQSettings:
     networks whose validation success is within this margin of the best success any showed."""
     validation_starts: Annotated[int, Meta(ge=1, le=10_000)] = 100
     """Starts of a validation, uniform over the start range, drawn from the run's own seed."""
+    lookahead: Annotated[int, Meta(ge=0, le=6)] = 0
+    """Act through a lookahead of this many steps (``learner.core.lookahead``): the first action of the
+    cheapest of the 2^d action sequences rolled out in the run's own 1-NN model of its transitions,
+    valued by the network at their end; the runs learn and validate that way (0: the network's greedy
+    action, the paper)."""
     seed: Annotated[int, Meta(ge=0)] = 0
     """Seeds network initialisation, start positions, exploration and hint rows."""
 

@@ -14,7 +14,7 @@ from msgspec import Meta
 from learner.core.settings import NFQSettings, parse_overrides
 
 ONLINE = {"reset_every": 0, "fit_rows": 20_000, "hidden": (16, 16), "weight_decay": 1e-6, "return_bound": False,
-          "population": 4, "validation_starts": 100, "goal_margin": 0.0}
+          "population": 4, "validation_starts": 100, "goal_margin": 0.0, "lookahead": 0}
 """What the learner process changes in a preset (unless ``--set`` says otherwise): no resets, whose
 clock (episodes received) races with many sims and whose fresh network the population's
 validation would not publish anyway; a bounded fit on a 16-16 network, so that an iteration
@@ -35,7 +35,8 @@ steps against 0.985 at 22.3 with one lane); validated from 100 starts, not the o
 (a round every 2 s would cost the fit five times as much). The task's own goal set: with the offline
 preset's narrower one (``goal_margin`` 0.1) ``dcmotor up --minutes 3`` ended at 1.00 in 23 and 32
 steps (two runs), against 20 without it (one run; 18-22 in the runs before): the 16-16 lanes settle
-deeper and slower, where the offline 32-32 network got faster."""
+deeper and slower, where the offline 32-32 network got faster. No ``lookahead``: the actors act on
+a network alone (a snapshot carries no model of the run's transitions; a learner process refuses it)."""
 
 
 def online(nfq: NFQSettings, given: set[str] = frozenset()) -> NFQSettings:
@@ -52,6 +53,9 @@ def learner_nfq(pairs: list[str], preset: str = "tuned") -> NFQSettings:
     if settings.return_bound:
         raise ValueError("NFQSettings.return_bound needs whole episodes in order, which a learner process does not "
                          "receive (the offline trainer's does: dcmotor train)")
+    if settings.lookahead:
+        raise ValueError("NFQSettings.lookahead needs the run's own model at the actor, and a snapshot carries a "
+                         "network alone (the offline trainer looks ahead: dcmotor train)")
     return settings
 
 

@@ -44,6 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from learner.core.lookahead import lookahead_chooser  # noqa: E402
 from learner.core.loop import train_lanes  # noqa: E402
 from learner.core.settings import NFQSettings, parse_overrides  # noqa: E402
 from learner.references.command import authors_networks, oracle_for, tuned_classical  # noqa: E402
@@ -93,9 +94,13 @@ def train_nfq(settings: NFQSettings, seeds: list[int], dynamics) -> tuple[list, 
 
 def nfq(results: list, training: dict, dynamics, starts: np.ndarray, oracle_steps: np.ndarray,
         bang_bang_steps: np.ndarray) -> dict:
-    """The trained networks run greedily from ``starts``."""
+    """The trained networks run from ``starts`` as they were validated: greedily, or with ``lookahead``
+    through each run's own model."""
+    first = results[0]
+    chooser = None if first.model is None else lookahead_chooser([r.model for r in results], first.settings.lookahead,
+                                                                  TASK, first.settings.value_transform)
     played = greedy_episodes([r.layers for r in results], dynamics, TASK, starts,
-                             [r.settings.input_scale for r in results], results[0].settings.features)
+                             [r.settings.input_scale for r in results], first.settings.features, chooser)
     rows, steps = figures(played, len(results))
     for row, result in zip(rows, results):
         row["train_successes"] = result.train_successes

@@ -93,10 +93,11 @@ def test_evaluate_prints_a_json_line_with_the_success_rate(trained_run):
     assert len(results) == 1, done.stdout
     result = results[0]
     assert result["episodes"] == 100 and 0.0 <= result["success_rate"] <= 1.0
-    # the same policy on the same simulator and starts as the run's own summary
+    # the same network on the same simulator and starts as the run's own summary (the file holds the
+    # network alone: the run's lookahead through its own model is not in it)
     summary = json.loads((out / "summary.json").read_text())
-    assert result["success_rate"] == summary["greedy_success_rate"]
-    assert result["failures"] == summary["greedy_failures"]
+    assert result["success_rate"] == summary["network_alone_success_rate"]
+    assert result["failures"] == summary["network_alone_failures"]
 
 
 def test_unknown_setting_exits_non_zero_with_a_clear_message(tmp_path):

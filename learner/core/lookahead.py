@@ -1,0 +1,131 @@
+"""Acting through a short lookahead: the learner's own 1-NN model of its transitions, then Q.
+
+With ``NFQSettings.lookahead`` = d > 0, a run's controller is not the network's greedy action
+but the first action of the cheapest of the 2^d action sequences, each rolled out d steps in the
+run's own model and valued by the network at its end:
+
+| part            | what it is                                                                          |
+|-----------------|-------------------------------------------------------------------------------------|
+| model           | ``OwnModel``: 1-NN (``simulator.knn.KnnDynamics``, the paper's simulator) over the   |
+|                 | transitions the run itself has made so far, and nothing else: no recording, no      |
+|                 | knowledge of the simulator it acts in                                               |
+| rollout         | d steps per sequence: the model's next (pos, vel), the command's ramp and delay as  |
+|                 | the task defines them (``protocol.task.ramp``), the task's step cost               |
+|                 | (``classify``); a sequence that enters the forbidden set stops there at its cost    |
+| value           | sum of the d step costs + min over actions of the network's Q at the last state     |
+| action          | the first action of the cheapest sequence (ties go to action 0)                     |
+| before a model  | a lane that has not yet seen both actions acts greedily on the network               |
+
+The network's greedy action trusts Q's small differences between actions (a fast approach looks
+risky wherever the fit errs near the forbidden speed); d steps of the run's own experience
+replace the first d of them. The runs act this way while they learn and the validation judges the
+controller they will be used as, so the states the lookahead steers into are the ones the
+network is fitted on (acting greedily while learning and looking ahead only afterwards steered
+into stalls the network had never seen: RESULTS.md "a lookahead through the run's own model").
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from learner.core.settings import from_network
+from protocol.golfcart import Recording
+from protocol.policy import GreedyPolicy
+from protocol.task import TaskSettings, classify, ramp
+from simulator.evaluation import Chooser
+from simulator.knn import KnnDynamics
+
+
+class OwnModel:
+    """1-NN over one run's own transitions, rebuilt when it is queried after new ones arrived."""
+
+    def __init__(self, task: TaskSettings):
+        self.task = task
+        self._chunks: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self._knn: KnnDynamics | None = None
+        self._stale = False
+
+    def snapshot(self) -> "OwnModel":
+        """The model as it is now, unchanged by rows added later (the chunks are shared, not copied)."""
+        frozen = OwnModel(self.task)
+        frozen._chunks = list(self._chunks)
+        frozen._knn, frozen._stale = (None, True) if self._stale else (self._knn, False)
+        return frozen
+
+    def add(self, states: np.ndarray, actions: np.ndarray, next_states: np.ndarray) -> None:
+        """Rows in ``protocol.policy.FEATURES`` order (pos as the error to the target): at least
+        (pos, vel, voltage) for the states, (pos, vel) for the next states."""
+        self._chunks.append((np.asarray(states, np.float64)[:, :3], np.asarray(actions, np.int64),
+                             np.asarray(next_states, np.float64)[:, :2]))
+        self._stale = True
+
+    @property
+    def rows(self) -> int:
+        return sum(len(c[1]) for c in self._chunks)
+
+    def ready(self) -> bool:
+        """Both actions seen: the model can answer any query."""
+        if self._stale:
+            self._rebuild()
+        return self._knn is not None
+
+    def _rebuild(self) -> None:
+        self._stale = False
+        states = np.concatenate([c[0] for c in self._chunks])
+        actions = np.concatenate([c[1] for c in self._chunks])
+        nxt = np.concatenate([c[2] for c in self._chunks])
+        if not ((actions == 0).any() and (actions == 1).any()):
+            return
+        zeros, target = np.zeros(len(actions)), self.task.target
+        self._knn = KnnDynamics(Recording(
+            pos=states[:, 0] + target, vel=states[:, 1], voltage=states[:, 2], action=actions, cost=zeros,
+            next_pos=nxt[:, 0] + target, next_vel=nxt[:, 1], next_voltage=zeros, failed=zeros.astype(bool),
+            episode=zeros.astype(np.int64), step=zeros.astype(np.int64), session=zeros.astype(np.int64),
+            sources=("the run's own transitions",)))
+
+    def step(self, states: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Next (pos, vel) as errors to the target for (m, 3+) rows and (m,) actions."""
+        if not self.ready():
+            raise RuntimeError("OwnModel.step before the run has taken both actions")
+        absolute = np.array(states[:, :3], np.float64)
+        absolute[:, 0] += self.task.target
+        nxt, _ = self._knn.query(absolute, actions)
+        return nxt[:, 0] - self.task.target, nxt[:, 1]
+
+
+def lookahead_actions(rows: np.ndarray, policy: GreedyPolicy, models: list[OwnModel | None], depth: int,
+                      task: TaskSettings, transform: str) -> np.ndarray:
+    """(L, k) actions for (L, k, 4) rows (pos, vel, voltage, pending): lane l's network in ``policy``
+    and its model ``models[l]`` (None, or not yet ready: the network's greedy action)."""
+    greedy = policy(rows[:, :, policy.columns])
+    lanes = [lane for lane, model in enumerate(models) if model is not None and model.ready()]
+    if depth == 0 or not lanes:
+        return greedy
+    L, k, _ = rows.shape
+    s = np.repeat(rows[:, :, None, :], 1, axis=2)                 # (L, k, sequences, 4)
+    total, alive = np.zeros((L, k, 1)), np.ones((L, k, 1), bool)
+    for _ in range(depth):
+        s, total, alive = (np.repeat(x, 2, axis=2) for x in (s, total, alive))
+        m = s.shape[2]
+        actions = np.broadcast_to(np.tile([0, 1], m // 2), (L, k, m))
+        pos, vel = s[..., 0].copy(), s[..., 1].copy()             # lanes without a model keep theirs
+        for lane in lanes:
+            p, v = models[lane].step(s[lane].reshape(-1, 4), actions[lane].reshape(-1))
+            pos[lane], vel[lane] = p.reshape(k, m), v.reshape(k, m)
+        voltage = s[..., 3]                                        # the pending command is applied next
+        cost, forbidden, _ = classify(pos, vel, voltage, task)
+        total = total + np.where(alive, cost, 0.0)
+        s = np.where(alive[..., None], np.stack([pos, vel, voltage, ramp(voltage, actions, task)], axis=-1), s)
+        alive = alive & ~forbidden
+    out = policy.q_values(s.reshape(L, -1, 4)[:, :, policy.columns])
+    leaf = from_network(torch.from_numpy(np.asarray(out, np.float64)), transform).numpy().min(axis=2)
+    total = total + np.where(alive, leaf.reshape(total.shape), 0.0)
+    half = total.shape[2] // 2
+    chosen = (total[..., half:].min(axis=2) < total[..., :half].min(axis=2)).astype(np.int64)
+    return np.where(np.isin(np.arange(L), lanes)[:, None], chosen, greedy)
+
+
+def lookahead_chooser(models: list[OwnModel | None], depth: int, task: TaskSettings, transform: str) -> Chooser:
+    """For ``simulator.evaluation.greedy_episodes``: lane l acts through ``models[l]``."""
+    return lambda policy, rows: lookahead_actions(rows, policy, models, depth, task, transform)

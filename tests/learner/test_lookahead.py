@@ -1,0 +1,91 @@
+"""``learner.core.lookahead``: acting through the run's own 1-NN model, then Q; learned and validated that way."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from learner.core.lookahead import OwnModel, lookahead_actions
+from learner.core.loop import train_lanes, validation_starts
+from learner.core.settings import NFQSettings
+from learner.service.settings import learner_nfq
+from protocol.policy import GreedyPolicy
+from protocol.task import TaskSettings
+from simulator.evaluation import evaluations_of, greedy_episodes
+from simulator.plant import PlantDynamics, load_params
+
+TASK = TaskSettings()
+
+
+def flat_policy() -> GreedyPolicy:
+    """A network that cannot tell the actions apart: the same Q everywhere (zero weights)."""
+    layers = [(np.zeros((1, 5, 4), np.float32), np.zeros((1, 1, 4), np.float32)),
+              (np.zeros((1, 4, 1), np.float32), np.zeros((1, 1, 1), np.float32))]
+    return GreedyPolicy(layers, None, ("pos", "vel", "voltage", "pending"))
+
+
+def model_of(rows: list[tuple[tuple[float, float, float], int, tuple[float, float]]]) -> OwnModel:
+    model = OwnModel(TASK)
+    model.add(np.array([r[0] for r in rows]), np.array([r[1] for r in rows]), np.array([r[2] for r in rows]))
+    return model
+
+
+def test_the_own_model_answers_a_state_it_has_seen_with_what_followed_it():
+    model = model_of([((0.2, 0.0, 0.0), 0, (0.21, 0.01)), ((0.2, 0.0, 0.0), 1, (0.19, -0.01)),
+                      ((-0.3, 0.1, 0.5), 1, (-0.28, 0.12))])
+    pos, vel = model.step(np.array([[0.2, 0.0, 0.0, 0.1], [-0.3, 0.1, 0.5, 0.6]]), np.array([1, 1]))
+    assert pos.tolist() == [0.19, -0.28] and vel.tolist() == [-0.01, 0.12]
+    frozen = model.snapshot()
+    model.add(np.array([[0.2, 0.0, 0.0]]), np.array([1]), np.array([[0.0, 0.0]]))
+    assert frozen.rows == 3 and model.rows == 4
+    assert frozen.step(np.array([[0.2, 0.0, 0.0, 0.0]]), np.array([1]))[0].tolist() == [0.19]  # rows added later do not reach it
+
+
+def test_a_lookahead_chooses_by_the_models_costs_where_the_network_cannot_tell_the_actions_apart():
+    """From (0.2, 0, 0) action 1 lands in the goal set (cost 0), action 0 just outside it (a step's cost):
+    the flat network's greedy choice is action 0 (ties), the lookahead's action 1."""
+    model = model_of([((0.2, 0.0, 0.0), 0, (0.2, 0.0)), ((0.2, 0.0, 0.0), 1, (0.0, 0.0))])
+    rows = np.array([[[0.2, 0.0, 0.0, 0.0]]])
+    policy = flat_policy()
+    assert policy(rows[:, :, policy.columns]).tolist() == [[0]]
+    assert lookahead_actions(rows, policy, [model], 1, TASK, "log").tolist() == [[1]]
+    assert lookahead_actions(rows, policy, [model], 2, TASK, "log").tolist() == [[1]]
+
+
+def test_a_sequence_that_enters_the_forbidden_set_costs_the_failure_and_is_not_taken():
+    model = model_of([((0.2, 0.0, 0.0), 0, (0.19, 0.0)), ((0.2, 0.0, 0.0), 1, (0.2, 5.0))])  # 5 rev/s: forbidden
+    rows = np.array([[[0.2, 0.0, 0.0, 0.0]]])
+    assert lookahead_actions(rows, flat_policy(), [model], 2, TASK, "log").tolist() == [[0]]
+
+
+def test_a_lane_whose_model_has_not_seen_both_actions_acts_greedily():
+    one_sided = model_of([((0.2, 0.0, 0.0), 1, (0.0, 0.0))])
+    assert not one_sided.ready()
+    rows = np.array([[[0.2, 0.0, 0.0, 0.0]]])
+    assert lookahead_actions(rows, flat_policy(), [one_sided], 2, TASK, "log").tolist() == [[0]]
+    assert lookahead_actions(rows, flat_policy(), [None], 2, TASK, "log").tolist() == [[0]]
+
+
+def test_a_lookahead_run_returns_the_model_its_network_was_validated_with():
+    """Run again from the run's validation starts, the network and model it returns give the figures
+    the validation kept: the controller evaluated is the controller chosen."""
+    settings = NFQSettings.tuned(episodes=8, population=2, validate_every=4, validate_from=0.0, fit_rows=2000,
+                                 max_epochs=20, validation_starts=20, lookahead=2)
+    plant = PlantDynamics(load_params())
+    result = train_lanes([settings], plant, TASK)[0]
+    assert result.model is not None and result.validation is not None
+    assert 0 < result.model.rows <= result.validation["episode"] * TASK.episode_steps
+    played = greedy_episodes([result.layers], plant, TASK, validation_starts(settings, TASK), [settings.input_scale],
+                             settings.features, result.chooser(TASK))
+    assert evaluations_of(played, 1, TASK)[0].mean_cost == pytest.approx(result.validation["mean_cost"])
+    assert train_lanes([settings.replace(lookahead=0)], plant, TASK)[0].model is None
+
+
+def test_lookahead_settings_out_of_range_and_in_a_learner_process_are_refused():
+    with pytest.raises(ValueError, match="lookahead"):
+        NFQSettings.tuned(lookahead=7)
+    with pytest.raises(ValueError, match="lookahead"):
+        NFQSettings.tuned(lookahead=-1)
+    with pytest.raises(ValueError, match="lookahead"):
+        learner_nfq(["lookahead=2"])
+    assert learner_nfq([]).lookahead == 0

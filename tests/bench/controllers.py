@@ -15,6 +15,8 @@ and standard deviations over ``--seeds``; training never sees the evaluation's s
 ``nfq_*`` also the steps ratio to the oracle on the starts both solve, and to bang-bang on the starts
 NFQ and bang-bang both solve (``steps_ratio_to_bang_bang``: head to head, where each one's own mean
 steps are over the starts it solves, so the one that fails more keeps only its easier starts).
+With ``--tuned-set lookahead=D`` the ``nfq_tuned`` rows act through each run's own model, as they were
+validated (``learner.core.lookahead``); the cart part and ``--save-networks`` have the networks alone.
 ``cart`` runs the classical controllers on the virtual cart in real time from the first ``--cart-starts`` starts (0: skip).
 ``cart``: the classical controllers and the ``nfq_tuned`` networks of ``--cart-seeds`` on the virtual
 cart. A real-time run must not be starved of the CPU: with the learning under ``nice``, run the cart

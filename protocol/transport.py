@@ -92,15 +92,14 @@ def config_from_options(args: argparse.Namespace | NetworkOptions, listens_by_de
             raise TransportError(f"--zenoh-config {path}: no such file")
         try:
             config = zenoh.Config.from_file(os.fspath(path))
+            if mode is not None:
+                config.insert_json5("mode", json.dumps(mode))
         except (zenoh.ZError, ValueError) as error:
             raise TransportError(f"--zenoh-config {path}: not a valid Zenoh configuration: {error}") from None
-        defaults = False
     else:
         listen = [DEFAULT_ENDPOINT] if listens_by_default else ["tcp/127.0.0.1:0"]
         config = local_config(listen, [] if listens_by_default else [DEFAULT_ENDPOINT], mode or "peer")
     try:
-        if options.zenoh_config and mode is not None:
-            config.insert_json5("mode", json.dumps(mode))
         if options.connect is not None:
             config.insert_json5("connect/endpoints", json.dumps(list(options.connect)))
         if options.listen is not None:

@@ -103,7 +103,7 @@ def lookahead_actions(rows: np.ndarray, policy: GreedyPolicy, models: list[OwnMo
     if depth == 0 or not lanes:
         return greedy
     L, k, _ = rows.shape
-    s = np.repeat(rows[:, :, None, :], 1, axis=2)                 # (L, k, sequences, 4)
+    s = rows[:, :, None, :]                                        # (L, k, sequences, 4)
     total, alive = np.zeros((L, k, 1)), np.ones((L, k, 1), bool)
     for _ in range(depth):
         s, total, alive = (np.repeat(x, 2, axis=2) for x in (s, total, alive))

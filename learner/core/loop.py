@@ -62,11 +62,9 @@ class LaneResult:
     """With ``lookahead``: the run's own model the network acts through (as it was when that network
     was chosen); None: the network acts greedily."""
 
-    def chooser(self, task: TaskSettings):
+    def chooser(self, task: TaskSettings) -> Chooser | None:
         """How this run's network acts, for ``simulator.evaluation.greedy_episodes`` (None: greedily)."""
-        if self.model is None:
-            return None
-        return lookahead_chooser([self.model], self.settings.lookahead, task, self.settings.value_transform)
+        return chooser_of([self], task)
 
     @property
     def train_successes(self) -> int:
@@ -75,6 +73,15 @@ class LaneResult:
     @property
     def transitions(self) -> int:
         return self.log[-1].transitions if self.log else 0
+
+
+def chooser_of(results: list[LaneResult], task: TaskSettings) -> Chooser | None:
+    """How these runs' networks act side by side (lane i: ``results[i]``), as they were validated: through
+    each run's own model with ``lookahead``, else greedily (None). The runs share ``lookahead``."""
+    first = results[0]
+    if first.model is None:
+        return None
+    return lookahead_chooser([r.model for r in results], first.settings.lookahead, task, first.settings.value_transform)
 
 
 ProgressCallback = Callable[[int, list[LaneResult]], None]
@@ -168,13 +175,12 @@ def train_lanes(lane_settings: list[NFQSettings], dynamics: Dynamics, task: Task
     uses_pending = "pending" in learner.features
     # each member's own transitions, the model a lookahead rolls out in
     models = [OwnModel(task) for _ in members] if depth else None
-    transform = lane_settings[0].value_transform
+    chooser = None if models is None else lookahead_chooser(models, depth, task, lane_settings[0].value_transform)
 
     for episode in range(episodes):
         starts = np.array([learner.draw_start(lane, rng) for lane, rng in enumerate(learner.rngs)])
         eps = np.array([learner.epsilon(lane) for lane in range(lanes)])
         began = time.perf_counter()
-        chooser = None if models is None else lookahead_chooser(models, depth, task, transform)
         played = _play(env, learner.policy(), starts, eps, learner.rngs, task, uses_pending, lane_settings[0].explore_run,
                        chooser)
         acted = time.perf_counter()

@@ -28,8 +28,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from controllers import make_simulator, steps_ratio  # noqa: E402
-from learner.core.lookahead import lookahead_chooser  # noqa: E402
-from learner.core.loop import train_lanes  # noqa: E402
+from learner.core.loop import chooser_of, train_lanes  # noqa: E402
 from learner.core.settings import NFQSettings, parse_overrides  # noqa: E402
 from learner.references.command import oracle_for, tuned_classical  # noqa: E402
 from protocol.golfcart import DEFAULT_DATA_DIR  # noqa: E402
@@ -59,15 +58,13 @@ def main() -> int:
     results = train_lanes([settings.replace(seed=s) for s in args.seeds], dynamics, TASK)
     report: dict = {"sim": args.sim, "set": args.set, "seeds": args.seeds, "wall_s": round(time.perf_counter() - started)}
     bang_bang = tuned_classical("bang_bang", TASK)[0]
+    chooser = chooser_of(results, TASK)
     for seed in TUNING_SEEDS:
         starts = fixed_starts(seed=seed, task=TASK)
         oracle = controller_episodes(oracle_for(dynamics, TASK), dynamics, TASK, starts).steps_to_goal(TASK.episode_steps, TASK)
         reference = controller_episodes(bang_bang, dynamics, TASK, starts).steps_to_goal(TASK.episode_steps, TASK)
-        first = results[0]
-        chooser = None if first.model is None else lookahead_chooser(
-            [r.model for r in results], first.settings.lookahead, TASK, first.settings.value_transform)
         played = greedy_episodes([r.layers for r in results], dynamics, TASK, starts,
-                                 [r.settings.input_scale for r in results], first.settings.features, chooser)
+                                 [r.settings.input_scale for r in results], results[0].settings.features, chooser)
         steps = played.steps_to_goal(TASK.episode_steps, TASK).reshape(len(results), -1)
         report[str(seed)] = {
             "success": round(float(np.isfinite(steps).mean()), 4),

@@ -50,6 +50,8 @@ def run_summary(result: LaneResult, wall_s: float, dynamics: Dynamics, task: Tas
         "greedy_success_rate": evaluation.success_rate, "mean_steps_to_goal": evaluation.mean_steps_to_goal,
         "greedy_mean_cost": evaluation.mean_cost, "greedy_failures": evaluation.failures,
         "lookahead": result.settings.lookahead,
+        # with greedy_members the validation may have chosen a member that acts on its network alone
+        "acts_through_lookahead": result.model is not None,
         # policy.json holds the network alone: what an actor acting on it gets
         "network_alone_success_rate": alone.success_rate, "network_alone_mean_steps_to_goal": alone.mean_steps_to_goal,
         "network_alone_failures": alone.failures,

@@ -15,6 +15,8 @@ run's own model and valued by the network at its end:
 | value           | sum of the d step costs + min over actions of the network's Q at the last state     |
 | action          | the first action of the cheapest sequence (ties go to action 0)                     |
 | before a model  | a lane that has not yet seen both actions acts greedily on the network               |
+| greedy members  | with ``NFQSettings.greedy_members`` = g the first g members of each population have  |
+|                 | no model and act greedily: the validation chooses the kind with the network          |
 
 The network's greedy action trusts Q's small differences between actions (a fast approach looks
 risky wherever the fit errs near the forbidden speed); d steps of the run's own experience

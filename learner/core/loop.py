@@ -77,10 +77,11 @@ class LaneResult:
 
 def chooser_of(results: list[LaneResult], task: TaskSettings) -> Chooser | None:
     """How these runs' networks act side by side (lane i: ``results[i]``), as they were validated: through
-    each run's own model with ``lookahead``, else greedily (None). The runs share ``lookahead``."""
-    first = results[0]
-    if first.model is None:
+    each run's own model with ``lookahead`` where it chose a member that acts so, else greedily (None: every
+    run acts greedily). The runs share ``lookahead``."""
+    if all(r.model is None for r in results):
         return None
+    first = results[0]
     return lookahead_chooser([r.model for r in results], first.settings.lookahead, task, first.settings.value_transform)
 
 
@@ -114,7 +115,7 @@ class Selection:
         return s.validate_every > 0 and episode + 1 >= s.validate_from * s.episodes and (
             (episode + 1) % s.validate_every == 0 or episode + 1 == s.episodes)
 
-    def consider(self, learner: NFQ, dynamics: Dynamics, episode: int, models: list[OwnModel] | None = None) -> None:
+    def consider(self, learner: NFQ, dynamics: Dynamics, episode: int, models: list[OwnModel | None] | None = None) -> None:
         """Validate every member of every run now, as it acts (through ``models`` with a lookahead);
         keep what each network showed."""
         population = self.runs[0].population
@@ -122,7 +123,7 @@ class Selection:
         for run, settings in enumerate(self.runs):
             members = range(run * population, (run + 1) * population)
             networks = [[(w[m], b[m, 0]) for w, b in stacked] for m in members]
-            own = None if models is None else [models[m].snapshot() for m in members]
+            own = None if models is None else [None if models[m] is None else models[m].snapshot() for m in members]
             chooser = None if own is None else lookahead_chooser(own, settings.lookahead, self.task, settings.value_transform)
             played = greedy_episodes(networks, dynamics, self.task, self.starts[run],
                                      [settings.input_scale] * population, settings.features, chooser)
@@ -162,8 +163,8 @@ def train_lanes(lane_settings: list[NFQSettings], dynamics: Dynamics, task: Task
     population, depth = lane_settings[0].population, lane_settings[0].lookahead
     if any(s.population != population for s in lane_settings):
         raise ValueError("lanes trained together must share 'population'")
-    if any(s.lookahead != depth for s in lane_settings):
-        raise ValueError("lanes trained together must share 'lookahead'")
+    if any((s.lookahead, s.greedy_members) != (depth, lane_settings[0].greedy_members) for s in lane_settings):
+        raise ValueError("lanes trained together must share 'lookahead' and 'greedy_members'")
     members = [s.replace(seed=member_seed(s.seed, m)) for s in lane_settings for m in range(population)]
     learner = NFQ(members, task)
     lanes, episodes = learner.lanes, lane_settings[0].episodes
@@ -173,8 +174,9 @@ def train_lanes(lane_settings: list[NFQSettings], dynamics: Dynamics, task: Task
     results = [LaneResult(s) for s in lane_settings]
     selection = Selection(lane_settings, task)
     uses_pending = "pending" in learner.features
-    # each member's own transitions, the model a lookahead rolls out in
-    models = [OwnModel(task) for _ in members] if depth else None
+    # each member's own transitions, the model a lookahead rolls out in (None: a member that acts greedily)
+    greedy = lane_settings[0].greedy_members
+    models = [None if m < greedy else OwnModel(task) for _ in lane_settings for m in range(population)] if depth else None
     chooser = None if models is None else lookahead_chooser(models, depth, task, lane_settings[0].value_transform)
 
     for episode in range(episodes):
@@ -191,7 +193,7 @@ def train_lanes(lane_settings: list[NFQSettings], dynamics: Dynamics, task: Task
             finished = bool(successes[lane]) or bool(rows[4][-1])
             learner.add_transitions(lane, *rows, finished=finished)
             learner.end_episodes(lane)
-            if models is not None:
+            if models is not None and models[lane] is not None:
                 models[lane].add(rows[0], rows[1], rows[3])
         report = learner.iterate()
         fitted = time.perf_counter()

@@ -149,6 +149,10 @@ class NFQSettings:
     cheapest of the 2^d action sequences rolled out in the run's own 1-NN model of its transitions,
     valued by the network at their end; the runs learn and validate that way (0: the network's greedy
     action, the paper)."""
+    greedy_members: Annotated[int, Meta(ge=0, le=63)] = 0
+    """With ``lookahead``: the first this many members of each run's population act (learn and
+    validate) greedily all the same, so that the validation chooses between a network acting alone
+    and one acting through its model, whichever the run's own starts favour (less than ``population``)."""
     seed: Annotated[int, Meta(ge=0)] = 0
     """Seeds network initialisation, start positions, exploration and hint rows."""
 
@@ -191,6 +195,10 @@ class NFQSettings:
         if self.population > 1 and not self.validate_every:
             raise ValueError(f"NFQSettings.population = {self.population} needs validate_every > 0 (which member's "
                              f"network is the run's is decided by validation)")
+        if self.greedy_members and (not self.lookahead or self.greedy_members >= self.population):
+            raise ValueError(f"NFQSettings.greedy_members = {self.greedy_members} needs lookahead > 0 and a larger "
+                             f"population (got lookahead={self.lookahead}, population={self.population}): some member "
+                             f"must act through the lookahead")
         if not 0 < self.gamma <= 1:
             raise ValueError(f"NFQSettings.gamma must lie in (0, 1], got {self.gamma}")
 

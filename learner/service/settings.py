@@ -14,7 +14,8 @@ from msgspec import Meta
 from learner.core.settings import NFQSettings, parse_overrides
 
 ONLINE = {"reset_every": 0, "fit_rows": 20_000, "hidden": (16, 16), "weight_decay": 1e-6, "return_bound": False,
-          "population": 4, "validation_starts": 100, "goal_margin": 0.0, "lookahead": 0}
+          "population": 4, "validation_starts": 100, "goal_margin": 0.0, "lookahead": 0,
+          "greedy_members": 0}
 """What the learner process changes in a preset (unless ``--set`` says otherwise): no resets, whose
 clock (episodes received) races with many sims and whose fresh network the population's
 validation would not publish anyway; a bounded fit on a 16-16 network, so that an iteration

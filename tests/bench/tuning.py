@@ -8,7 +8,8 @@ its own model with ``lookahead``) from the 100 starts of seeds 7 and 1001, the t
 (never the evaluation's fixed starts, never seed 2612's). Against the oracle and bang-bang on the
 same starts, ``steps_ratio`` over the starts both solve (``tests/bench/controllers.py``).
 
-Last line: one JSON object, keys ``sim``, ``set``, ``seeds``, ``wall_s`` (training) and per start seed
+Last line: one JSON object, keys ``sim``, ``set``, ``seeds``, ``wall_s`` (training), ``chosen`` (per seed
+the member the validation chose and whether it acts greedily or through its lookahead) and per start seed
 ``success`` (over all seeds' runs), ``x_oracle``, ``x_bang_bang``, ``steps`` (mean steps to goal per
 seed), ``bang_bang_success``.
 """
@@ -39,6 +40,12 @@ TASK = TaskSettings()
 TUNING_SEEDS = (7, 1001)
 
 
+def chosen_member(result) -> str:
+    """Which member's network the run chose, and how it acts: e.g. ``1 lookahead``, ``0 greedy``."""
+    member = result.validation["member"] if result.validation else 0
+    return f"{member} {'greedy' if result.model is None else 'lookahead'}"
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sim", choices=("knn", "physics"), required=True)
@@ -56,7 +63,8 @@ def main() -> int:
     dynamics = make_simulator(args.sim, args)
     started = time.perf_counter()
     results = train_lanes([settings.replace(seed=s) for s in args.seeds], dynamics, TASK)
-    report: dict = {"sim": args.sim, "set": args.set, "seeds": args.seeds, "wall_s": round(time.perf_counter() - started)}
+    report: dict = {"sim": args.sim, "set": args.set, "seeds": args.seeds, "wall_s": round(time.perf_counter() - started),
+                    "chosen": [chosen_member(r) for r in results]}
     bang_bang = tuned_classical("bang_bang", TASK)[0]
     chooser = chooser_of(results, TASK)
     for seed in TUNING_SEEDS:

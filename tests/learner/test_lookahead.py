@@ -89,3 +89,26 @@ def test_lookahead_settings_out_of_range_and_in_a_learner_process_are_refused():
     with pytest.raises(ValueError, match="lookahead"):
         learner_nfq(["lookahead=2"])
     assert learner_nfq([]).lookahead == 0
+
+
+def test_a_greedy_member_learns_as_it_would_without_a_lookahead_and_the_chosen_kind_is_kept():
+    """With ``greedy_members`` the first members' runs are those of a run without a lookahead, bit for
+    bit (the lanes never couple), and the run's controller acts as its chosen member did."""
+    settings = NFQSettings.tuned(episodes=8, population=2, validate_every=4, validate_from=0.0, fit_rows=2000,
+                                 max_epochs=20, validation_starts=20, lookahead=2, greedy_members=1)
+    plant = PlantDynamics(load_params())
+    mixed = train_lanes([settings], plant, TASK)[0]
+    alone = train_lanes([settings.replace(lookahead=0, greedy_members=0)], plant, TASK)[0]
+    assert [e.cost for e in mixed.log] == [e.cost for e in alone.log]   # member 0's log, acting greedily
+    assert (mixed.model is None) == (mixed.validation["member"] == 0)
+    played = greedy_episodes([mixed.layers], plant, TASK, validation_starts(settings, TASK), [settings.input_scale],
+                             settings.features, mixed.chooser(TASK))
+    assert evaluations_of(played, 1, TASK)[0].mean_cost == pytest.approx(mixed.validation["mean_cost"])
+
+
+def test_greedy_members_without_a_lookahead_or_leaving_none_to_look_ahead_are_refused():
+    with pytest.raises(ValueError, match="greedy_members"):
+        NFQSettings.tuned(greedy_members=1)                      # no lookahead
+    with pytest.raises(ValueError, match="greedy_members"):
+        NFQSettings.tuned(lookahead=2, population=2, greedy_members=2)
+    assert NFQSettings.tuned(lookahead=2, population=2, greedy_members=1).greedy_members == 1

@@ -105,6 +105,28 @@ def lookahead_actions(rows: np.ndarray, policy: GreedyPolicy, models: list[OwnMo
     if depth == 0 or not lanes:
         return greedy
     L, k, _ = rows.shape
+    if k > 1:
+        # a root's choice depends on its row alone, and in a deterministic model many wheels share a
+        # row (the 1-NN simulator's recorded states: at rest in the goal most of a validation does)
+        keyed = np.column_stack([np.repeat(np.arange(L), k), rows.reshape(L * k, -1)])
+        distinct, inverse = np.unique(keyed, axis=0, return_inverse=True)
+        lane_of = distinct[:, 0].astype(np.int64)
+        first = np.searchsorted(lane_of, np.arange(L))
+        counts = np.bincount(lane_of, minlength=L)
+        local = np.arange(len(distinct)) - first[lane_of]
+        packed = np.repeat(distinct[first, None, 1:], counts.max(), axis=1)   # padded with each lane's first
+        packed[lane_of, local] = distinct[:, 1:]
+        chosen = _chosen(packed, policy, models, lanes, depth, task, transform)
+        return np.where(np.isin(np.arange(L), lanes)[:, None],
+                        chosen[lane_of, local][inverse.reshape(-1)].reshape(L, k), greedy)
+    return np.where(np.isin(np.arange(L), lanes)[:, None], _chosen(rows, policy, models, lanes, depth, task, transform),
+                    greedy)
+
+
+def _chosen(rows: np.ndarray, policy: GreedyPolicy, models: list[OwnModel | None], lanes: list[int], depth: int,
+            task: TaskSettings, transform: str) -> np.ndarray:
+    """(L, k) first actions of the cheapest sequences (meaningful in ``lanes``, whose models are ready)."""
+    L, k, _ = rows.shape
     s = rows[:, :, None, :]                                        # (L, k, sequences, 4)
     total, alive = np.zeros((L, k, 1)), np.ones((L, k, 1), bool)
     for _ in range(depth):
@@ -124,8 +146,7 @@ def lookahead_actions(rows: np.ndarray, policy: GreedyPolicy, models: list[OwnMo
     leaf = from_network(torch.from_numpy(np.asarray(out, np.float64)), transform).numpy().min(axis=2)
     total = total + np.where(alive, leaf.reshape(total.shape), 0.0)
     half = total.shape[2] // 2
-    chosen = (total[..., half:].min(axis=2) < total[..., :half].min(axis=2)).astype(np.int64)
-    return np.where(np.isin(np.arange(L), lanes)[:, None], chosen, greedy)
+    return (total[..., half:].min(axis=2) < total[..., :half].min(axis=2)).astype(np.int64)
 
 
 def lookahead_chooser(models: list[OwnModel | None], depth: int, task: TaskSettings, transform: str) -> Chooser:

@@ -112,3 +112,20 @@ def test_greedy_members_without_a_lookahead_or_leaving_none_to_look_ahead_are_re
     with pytest.raises(ValueError, match="greedy_members"):
         NFQSettings.tuned(lookahead=2, population=2, greedy_members=2)
     assert NFQSettings.tuned(lookahead=2, population=2, greedy_members=1).greedy_members == 1
+
+
+def test_wheels_that_share_a_state_are_looked_ahead_once_and_choose_as_each_would_alone():
+    """The roots are de-duplicated before the rollouts: the choices are those of every row on its own."""
+    rng = np.random.default_rng(5)
+    layers = [(rng.normal(size=(2, 5, 6)).astype(np.float32), rng.normal(size=(2, 1, 6)).astype(np.float32)),
+              (rng.normal(size=(2, 6, 1)).astype(np.float32), rng.normal(size=(2, 1, 1)).astype(np.float32))]
+    policy = GreedyPolicy(layers, None, ("pos", "vel", "voltage", "pending"))
+    seen = rng.uniform(-0.5, 0.5, (200, 3))
+    model = model_of([(tuple(s), int(a), tuple(s[:2] + 0.01)) for s, a in zip(seen, rng.integers(0, 2, 200))])
+    distinct = np.column_stack([rng.uniform(-0.5, 0.5, (7, 3)), rng.uniform(-0.5, 0.5, 7)])
+    rows = distinct[rng.integers(0, 7, (2, 40))]                   # (2 lanes, 40 wheels), 7 states shared
+    one_by_one = np.array([[lookahead_actions(rows[lane:lane + 1, j:j + 1].repeat(2, axis=0), policy, [model, model], 3,
+                                              TASK, "log")[lane, 0] for j in range(40)] for lane in range(2)])
+    assert (lookahead_actions(rows, policy, [model, None], 3, TASK, "log")[0] == one_by_one[0]).all()
+    assert (lookahead_actions(rows, policy, [model, model], 3, TASK, "log") == one_by_one).all()
+    assert (lookahead_actions(rows, policy, [model, None], 3, TASK, "log")[1] == policy(rows)[1]).all()

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from learner.commands.figures import plot_run, plot_trajectories
-from learner.core.loop import LaneResult, train
+from learner.core.loop import LaneResult, played_as_validated, train
 from learner.core.settings import PRESETS, NFQSettings, parse_overrides
 from protocol.commandline import InputError, Parser, output_dir, whole
 from protocol.policy_file import save_policy
@@ -30,15 +30,18 @@ from simulator.choice import (
     choose_simulator,
 )
 from simulator.dynamics import Dynamics
-from simulator.evaluation import evaluate, evaluations_of, greedy_episodes
+from simulator.evaluation import evaluate, evaluations_of
+from simulator.rollout import Episodes
 
 
-def run_summary(result: LaneResult, wall_s: float, dynamics: Dynamics, task: TaskSettings) -> dict:
+def run_summary(result: LaneResult, wall_s: float, dynamics: Dynamics, task: TaskSettings,
+                played: Episodes | None = None) -> dict:
     """The figures a run is judged by, as a flat dict: of the controller as it was validated (with
-    ``lookahead``, through the run's own model), and of the policy file's network acting alone."""
+    ``lookahead``, through the run's own model; ``played``: its episodes from the fixed starts, if
+    already run), and of the policy file's network acting alone."""
     scales, features = [result.settings.input_scale], result.settings.features
-    evaluation = evaluations_of(greedy_episodes([result.layers], dynamics, task, scales=scales, features=features,
-                                                chooser=result.chooser(task)), 1, task)[0]
+    played = played_as_validated([result], dynamics, task) if played is None else played
+    evaluation = evaluations_of(played, 1, task)[0]
     alone = evaluation if result.model is None else evaluate([result.layers], dynamics, task, scales=scales,
                                                               features=features)[0]
     return {
@@ -58,9 +61,10 @@ def run_summary(result: LaneResult, wall_s: float, dynamics: Dynamics, task: Tas
     }
 
 
-def write_run(out: Path, result: LaneResult, summary: dict, dynamics: Dynamics, task: TaskSettings,
+def write_run(out: Path, result: LaneResult, summary: dict, played: Episodes,
               simulator: SimulatorChoice | None = None) -> None:
-    """Policy, per-episode log, summary and figures of one run, into ``out``."""
+    """Policy, per-episode log, summary and figures of one run, into ``out`` (``played``: the run's
+    episodes from the fixed starts, as it was validated, for the trajectories)."""
     out.mkdir(parents=True, exist_ok=True)
     save_policy(out / "policy.json", result.layers, result.settings.input_scale,
                 meta={"settings": dataclasses.asdict(result.settings), "summary": summary}, features=result.settings.features,
@@ -71,8 +75,6 @@ def write_run(out: Path, result: LaneResult, summary: dict, dynamics: Dynamics, 
     success = np.array([e.success for e in result.log], dtype=float)
     plot_run({"NFQ": {"loss": loss, "success": success}}, out / "training.png",
              title=f"NFQ, {result.settings.parameters} parameters, seed {result.settings.seed}")
-    played = greedy_episodes([result.layers], dynamics, task, scales=[result.settings.input_scale],
-                             features=result.settings.features, chooser=result.chooser(task))
     positions = np.where(played.live, played.next_states[..., 0], np.nan)
     plot_trajectories(np.arange(1, len(positions) + 1), positions, out / "trajectories.png")
 
@@ -128,8 +130,9 @@ def main(argv: list[str]) -> int:
 
     result = train(settings, dynamics, task, progress)
     wall = time.perf_counter() - started
-    summary = run_summary(result, wall, dynamics, task)
-    write_run(out, result, summary, dynamics, task, choice)
+    played = played_as_validated([result], dynamics, task)
+    summary = run_summary(result, wall, dynamics, task, played)
+    write_run(out, result, summary, played, choice)
     print(json.dumps(summary))
     print(f"wrote {out}/policy.json, log.json, summary.json, training.png, trajectories.png")
     return 0

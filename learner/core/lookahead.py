@@ -28,6 +28,8 @@ into stalls the network had never seen: RESULTS.md "a lookahead through the run'
 
 from __future__ import annotations
 
+from typing import Callable
+
 import numpy as np
 import torch
 
@@ -104,23 +106,27 @@ def lookahead_actions(rows: np.ndarray, policy: GreedyPolicy, models: list[OwnMo
     lanes = [lane for lane, model in enumerate(models) if model is not None and model.ready()]
     if depth == 0 or not lanes:
         return greedy
+    looked = np.isin(np.arange(len(rows)), lanes)[:, None]
+    packed, unpack = _distinct_roots(rows)
+    return np.where(looked, unpack(_chosen(packed, policy, models, lanes, depth, task, transform)), greedy)
+
+
+def _distinct_roots(rows: np.ndarray) -> tuple[np.ndarray, Callable[[np.ndarray], np.ndarray]]:
+    """(L, k', 4) rows with each lane's repeats dropped (padded with the lane's first), and the map of
+    (L, k') choices back to (L, k). A root's choice depends on its row alone, and in a deterministic
+    model many wheels share a row (the 1-NN simulator's recorded states: at rest in the goal most of a
+    validation does)."""
     L, k, _ = rows.shape
-    if k > 1:
-        # a root's choice depends on its row alone, and in a deterministic model many wheels share a
-        # row (the 1-NN simulator's recorded states: at rest in the goal most of a validation does)
-        keyed = np.column_stack([np.repeat(np.arange(L), k), rows.reshape(L * k, -1)])
-        distinct, inverse = np.unique(keyed, axis=0, return_inverse=True)
-        lane_of = distinct[:, 0].astype(np.int64)
-        first = np.searchsorted(lane_of, np.arange(L))
-        counts = np.bincount(lane_of, minlength=L)
-        local = np.arange(len(distinct)) - first[lane_of]
-        packed = np.repeat(distinct[first, None, 1:], counts.max(), axis=1)   # padded with each lane's first
-        packed[lane_of, local] = distinct[:, 1:]
-        chosen = _chosen(packed, policy, models, lanes, depth, task, transform)
-        return np.where(np.isin(np.arange(L), lanes)[:, None],
-                        chosen[lane_of, local][inverse.reshape(-1)].reshape(L, k), greedy)
-    return np.where(np.isin(np.arange(L), lanes)[:, None], _chosen(rows, policy, models, lanes, depth, task, transform),
-                    greedy)
+    if k == 1:
+        return rows, lambda chosen: chosen
+    keyed = np.column_stack([np.repeat(np.arange(L), k), rows.reshape(L * k, -1)])
+    distinct, inverse = np.unique(keyed, axis=0, return_inverse=True)
+    lane_of = distinct[:, 0].astype(np.int64)
+    first = np.searchsorted(lane_of, np.arange(L))
+    local = np.arange(len(distinct)) - first[lane_of]
+    packed = np.repeat(distinct[first, None, 1:], np.bincount(lane_of, minlength=L).max(), axis=1)
+    packed[lane_of, local] = distinct[:, 1:]
+    return packed, lambda chosen: chosen[lane_of, local][inverse.reshape(-1)].reshape(L, k)
 
 
 def _chosen(rows: np.ndarray, policy: GreedyPolicy, models: list[OwnModel | None], lanes: list[int], depth: int,

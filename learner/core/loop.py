@@ -85,6 +85,14 @@ def chooser_of(results: list[LaneResult], task: TaskSettings) -> Chooser | None:
     return lookahead_chooser([r.model for r in results], first.settings.lookahead, task, first.settings.value_transform)
 
 
+def played_as_validated(results: list[LaneResult], dynamics: Dynamics, task: TaskSettings,
+                        starts: np.ndarray | None = None) -> Episodes:
+    """Every run's network from every start (default: the fixed starts), acting as it was validated
+    (``chooser_of``); wheel i*k + j is run i, start j."""
+    return greedy_episodes([r.layers for r in results], dynamics, task, starts, [r.settings.input_scale for r in results],
+                           results[0].settings.features, chooser_of(results, task))
+
+
 ProgressCallback = Callable[[int, list[LaneResult]], None]
 
 

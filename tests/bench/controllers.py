@@ -46,7 +46,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from learner.core.loop import chooser_of, train_lanes  # noqa: E402
+from learner.core.loop import played_as_validated, train_lanes  # noqa: E402
 from learner.core.settings import NFQSettings, parse_overrides  # noqa: E402
 from learner.references.command import authors_networks, oracle_for, tuned_classical  # noqa: E402
 from learner.references.sb3_baseline import available as sb3_available  # noqa: E402
@@ -97,8 +97,7 @@ def nfq(results: list, training: dict, dynamics, starts: np.ndarray, oracle_step
         bang_bang_steps: np.ndarray) -> dict:
     """The trained networks run from ``starts`` as they were validated: greedily, or with ``lookahead``
     through each run's own model."""
-    played = greedy_episodes([r.layers for r in results], dynamics, TASK, starts, [r.settings.input_scale for r in results],
-                             results[0].settings.features, chooser_of(results, TASK))
+    played = played_as_validated(results, dynamics, TASK, starts)
     rows, steps = figures(played, len(results))
     for row, result in zip(rows, results):
         row["train_successes"] = result.train_successes

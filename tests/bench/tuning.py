@@ -29,12 +29,12 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from controllers import make_simulator, steps_ratio  # noqa: E402
-from learner.core.loop import chooser_of, train_lanes  # noqa: E402
+from learner.core.loop import played_as_validated, train_lanes  # noqa: E402
 from learner.core.settings import NFQSettings, parse_overrides  # noqa: E402
 from learner.references.command import oracle_for, tuned_classical  # noqa: E402
 from protocol.golfcart import DEFAULT_DATA_DIR  # noqa: E402
 from protocol.task import TaskSettings  # noqa: E402
-from simulator.evaluation import controller_episodes, fixed_starts, greedy_episodes  # noqa: E402
+from simulator.evaluation import controller_episodes, fixed_starts  # noqa: E402
 
 TASK = TaskSettings()
 TUNING_SEEDS = (7, 1001)
@@ -66,13 +66,11 @@ def main() -> int:
     report: dict = {"sim": args.sim, "set": args.set, "seeds": args.seeds, "wall_s": round(time.perf_counter() - started),
                     "chosen": [chosen_member(r) for r in results]}
     bang_bang = tuned_classical("bang_bang", TASK)[0]
-    chooser = chooser_of(results, TASK)
     for seed in TUNING_SEEDS:
         starts = fixed_starts(seed=seed, task=TASK)
         oracle = controller_episodes(oracle_for(dynamics, TASK), dynamics, TASK, starts).steps_to_goal(TASK.episode_steps, TASK)
         reference = controller_episodes(bang_bang, dynamics, TASK, starts).steps_to_goal(TASK.episode_steps, TASK)
-        played = greedy_episodes([r.layers for r in results], dynamics, TASK, starts,
-                                 [r.settings.input_scale for r in results], results[0].settings.features, chooser)
+        played = played_as_validated(results, dynamics, TASK, starts)
         steps = played.steps_to_goal(TASK.episode_steps, TASK).reshape(len(results), -1)
         report[str(seed)] = {
             "success": round(float(np.isfinite(steps).mean()), 4),

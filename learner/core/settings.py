@@ -198,7 +198,7 @@ class NFQSettings:
         if self.greedy_members and (not self.lookahead or self.greedy_members >= self.population):
             raise ValueError(f"NFQSettings.greedy_members = {self.greedy_members} needs lookahead > 0 and a larger "
                              f"population (got lookahead={self.lookahead}, population={self.population}): some member "
-                             f"must act through the lookahead")
+                             f"must act through the lookahead (with a population of 1 or no lookahead, set greedy_members=0)")
         if not 0 < self.gamma <= 1:
             raise ValueError(f"NFQSettings.gamma must lie in (0, 1], got {self.gamma}")
 
@@ -320,6 +320,14 @@ TUNED: dict = {
     # validation choosing between their networks; a member's run is its own, so the first member's is
     # the run without a population (8 seeds, evaluation starts, fixed / seed 2612's: 1-NN 0.929 / 0.918 ->
     # 0.97 / 0.953 at 25.3 -> 23.0 steps; RESULTS.md "seeds that do not depend on their neighbours")
-    "population": 2,
+    # in the 1-NN model the greedy network's steps stayed long (1.80x the oracle's, more than bang-bang's):
+    # three members, the first two as above and a third acting through a 3-step lookahead in the run's
+    # own model, the validation choosing the network and its kind (4 seeds, evaluation starts, fixed /
+    # seed 2612's: 1-NN 0.985 / 0.975 at 1.80x / 1.92x -> 0.96 / 0.955 at 1.35x / 1.33x, fewer steps
+    # than bang-bang's; on the plant every seed chose a greedy member: its figures unchanged, network for
+    # network; RESULTS.md "a population of both kinds")
+    "population": 3,
+    "lookahead": 3,
+    "greedy_members": 2,
 }
 """What the ``tuned`` preset changes from the paper's settings (each change's share: README ablation)."""

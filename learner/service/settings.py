@@ -15,7 +15,7 @@ from learner.core.settings import NFQSettings, parse_overrides
 
 ONLINE = {"reset_every": 0, "fit_rows": 20_000, "hidden": (16, 16), "weight_decay": 1e-6, "return_bound": False,
           "population": 4, "validation_starts": 100, "goal_margin": 0.0, "lookahead": 0,
-          "greedy_members": 0}
+          "greedy_members": 0, "validate_every": 10}
 """What the learner process changes in a preset (unless ``--set`` says otherwise): no resets, whose
 clock (episodes received) races with many sims and whose fresh network the population's
 validation would not publish anyway; a bounded fit on a 16-16 network, so that an iteration
@@ -37,20 +37,16 @@ steps against 0.985 at 22.3 with one lane); validated from 100 starts, not the o
 preset's narrower one (``goal_margin`` 0.1) ``dcmotor up --minutes 3`` ended at 1.00 in 23 and 32
 steps (two runs), against 20 without it (one run; 18-22 in the runs before): the 16-16 lanes settle
 deeper and slower, where the offline 32-32 network got faster. No ``lookahead``: the actors act on
-a network alone (a snapshot carries no model of the run's transitions; a learner process refuses it)."""
-
-
-def online(nfq: NFQSettings, given: set[str] = frozenset()) -> NFQSettings:
-    """``nfq`` with ``ONLINE`` applied where the user did not set the field (``given``)."""
-    return nfq.replace(**{k: v for k, v in ONLINE.items() if k not in given})
+a network alone (a snapshot carries no model of the run's transitions; a learner process refuses it).
+``validate_every`` only so that the paper's preset takes a population (the learner validates by
+the clock, ``LearnerSettings.validate_every_s``)."""
 
 
 def learner_nfq(pairs: list[str], preset: str = "tuned") -> NFQSettings:
-    """The NFQ settings a learner process runs from its ``--set`` pairs: the preset, the pairs on top,
-    ``ONLINE`` where they do not set the field. Raises ValueError naming the pair or the field (so
+    """The NFQ settings a learner process runs from its ``--set`` pairs: the preset with ``ONLINE``,
+    the pairs on top (so a pair is judged against the whole the learner runs, never the offline preset). Raises ValueError naming the pair or the field (so
     ``dcmotor up`` refuses a bad ``--learner-set`` before it starts a process)."""
-    given = {pair.split("=", 1)[0].strip() for pair in pairs}
-    settings = online(parse_overrides(pairs, NFQSettings.preset(preset)), given)
+    settings = parse_overrides(pairs, NFQSettings.preset(preset, **ONLINE))  # the pairs onto a valid whole
     if settings.return_bound:
         raise ValueError("NFQSettings.return_bound needs whole episodes in order, which a learner process does not "
                          "receive (the offline trainer's does: dcmotor train)")
@@ -64,9 +60,9 @@ def learner_nfq(pairs: list[str], preset: str = "tuned") -> NFQSettings:
 class LearnerSettings:
     """The learner process; ``nfq`` is the algorithm, the rest how it is fed and kept."""
 
-    nfq: NFQSettings = field(default_factory=NFQSettings.tuned)
-    """NFQ settings (default: the tuned preset); ``episodes`` is the horizon of the schedules,
-    counted in episodes received."""
+    nfq: NFQSettings = field(default_factory=lambda: learner_nfq([]))
+    """NFQ settings (default: what a learner process runs, the tuned preset with ``ONLINE``);
+    ``episodes`` is the horizon of the schedules, counted in episodes received."""
     sim_weight: Annotated[float, Meta(gt=0)] = 1.0
     """Weight of a simulated row relative to a real one."""
     sim_weight_halflife: Annotated[int, Meta(ge=0)] = 0

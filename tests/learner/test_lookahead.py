@@ -70,7 +70,7 @@ def test_a_lookahead_run_returns_the_model_its_network_was_validated_with():
     """Run again from the run's validation starts, the network and model it returns give the figures
     the validation kept: the controller evaluated is the controller chosen."""
     settings = NFQSettings.tuned(episodes=8, population=2, validate_every=4, validate_from=0.0, fit_rows=2000,
-                                 max_epochs=20, validation_starts=20, lookahead=2)
+                                 max_epochs=20, validation_starts=20, lookahead=2, greedy_members=0)
     plant = PlantDynamics(load_params())
     result = train_lanes([settings], plant, TASK)[0]
     assert result.model is not None and result.validation is not None
@@ -91,6 +91,15 @@ def test_lookahead_settings_out_of_range_and_in_a_learner_process_are_refused():
     assert learner_nfq([]).lookahead == 0
 
 
+def test_a_learner_takes_a_population_of_any_size_and_either_preset_without_the_offline_lookahead():
+    """The offline preset's population mixes greedy members with one that looks ahead; a learner
+    process runs none that look ahead, so a population of 1 or the paper's preset is not refused."""
+    assert learner_nfq(["population=1"]).population == 1 and learner_nfq(["population=1"]).greedy_members == 0
+    assert learner_nfq([], "paper").population == learner_nfq([]).population == 4
+    with pytest.raises(ValueError, match="population = 0"):
+        learner_nfq(["population=0"])
+
+
 def test_a_greedy_member_learns_as_it_would_without_a_lookahead_and_the_chosen_kind_is_kept():
     """With ``greedy_members`` the first members' runs are those of a run without a lookahead, bit for
     bit (the lanes never couple), and the run's controller acts as its chosen member did."""
@@ -108,7 +117,7 @@ def test_a_greedy_member_learns_as_it_would_without_a_lookahead_and_the_chosen_k
 
 def test_greedy_members_without_a_lookahead_or_leaving_none_to_look_ahead_are_refused():
     with pytest.raises(ValueError, match="greedy_members"):
-        NFQSettings.tuned(greedy_members=1)                      # no lookahead
+        NFQSettings.tuned(lookahead=0)                           # the preset's greedy members, no lookahead
     with pytest.raises(ValueError, match="greedy_members"):
         NFQSettings.tuned(lookahead=2, population=2, greedy_members=2)
     assert NFQSettings.tuned(lookahead=2, population=2, greedy_members=1).greedy_members == 1

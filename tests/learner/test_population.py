@@ -57,7 +57,7 @@ def test_validation_starts_are_the_runs_own_and_never_the_evaluations():
 
 def test_a_population_run_returns_the_network_that_validated_best():
     settings = NFQSettings.tuned(episodes=12, population=3, validate_every=4, validate_from=0.0, fit_rows=2000,
-                                 max_epochs=20, validation_starts=20)
+                                 max_epochs=20, validation_starts=20, lookahead=0, greedy_members=0)
     plant = PlantDynamics(load_params())
     result = train_lanes([settings], plant, TASK)[0]
     chosen = result.validation

@@ -11,9 +11,8 @@ from __future__ import annotations
 import numpy as np
 
 from learner.core.nfq import NFQ
-from learner.core.settings import NFQSettings
 from learner.service.feed import Feed
-from learner.service.settings import LearnerSettings
+from learner.service.settings import LearnerSettings, learner_nfq
 from learner.service.store import DatasetStore
 from learner.service.trainer import Trainer, TrainerConfig
 from protocol import wire
@@ -49,7 +48,7 @@ def decoded_actors(monkeypatch) -> list[str]:
 
 
 def test_a_restart_decodes_the_carts_rows_and_only_the_newest_sim_window_and_counts_the_rest(tmp_path, monkeypatch):
-    settings = LearnerSettings(nfq=NFQSettings.tuned(population=1), sim_window=3000)
+    settings = LearnerSettings(nfq=learner_nfq(["population=1"]), sim_window=3000)
     batches = stored_run()
     store_all(DatasetStore(tmp_path), batches)
     decoded = decoded_actors(monkeypatch)
@@ -70,7 +69,7 @@ def test_a_restart_decodes_the_carts_rows_and_only_the_newest_sim_window_and_cou
 def test_a_flood_arriving_between_iterations_goes_in_as_every_cart_row_and_only_the_newest_sim_rows(tmp_path, monkeypatch):
     """Taking a row in costs every lane; under a flood the fit takes the newest ``fit_intake_sim_rows``
     simulated rows between two iterations, every real one, and counts the rest (still stored)."""
-    settings = LearnerSettings(nfq=NFQSettings.tuned(population=2, validate_every=10), fit_intake_sim_rows=2000)
+    settings = LearnerSettings(nfq=learner_nfq(["population=2"]), fit_intake_sim_rows=2000)
     store = DatasetStore(tmp_path)
     trainer = Trainer(TrainerConfig(settings, "run", str(tmp_path), "learner-test"))
     store_all(store, stored_run())
@@ -86,7 +85,7 @@ def test_a_flood_arriving_between_iterations_goes_in_as_every_cart_row_and_only_
 
 
 def test_a_fit_intake_of_zero_takes_every_sim_row_in(tmp_path):
-    settings = LearnerSettings(nfq=NFQSettings.tuned(population=1), fit_intake_sim_rows=0, sim_window=0)
+    settings = LearnerSettings(nfq=learner_nfq(["population=1"]), fit_intake_sim_rows=0, sim_window=0)
     store = DatasetStore(tmp_path)
     trainer = Trainer(TrainerConfig(settings, "run", str(tmp_path), "learner-test"))
     store_all(store, stored_run())
@@ -98,7 +97,7 @@ def test_a_fit_intake_of_zero_takes_every_sim_row_in(tmp_path):
 def test_an_iteration_past_its_budget_stops_its_fit_at_min_epochs_and_one_within_it_runs_its_epochs(tmp_path):
     """The learner's fit bounds an iteration's wall clock (``iteration_budget_s``), not its rows: a budget
     already spent leaves ``min_epochs``; a generous one the preset's full ``max_epochs``."""
-    nfq = NFQSettings.tuned(population=2, validate_every=10, min_epochs=5, max_epochs=30, tolerance=0.0)
+    nfq = learner_nfq(["population=2", "min_epochs=5", "max_epochs=30", "tolerance=0.0"])
     epochs = {}
     for budget in (1e-9, 600.0):
         folder = tmp_path / str(budget)

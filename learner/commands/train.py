@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from learner.commands.figures import plot_run, plot_trajectories
+from learner.core.lookahead import OWN_MODEL_FILE
 from learner.core.loop import LaneResult, played_as_validated, train
 from learner.core.settings import PRESETS, NFQSettings, parse_overrides
 from protocol.commandline import InputError, Parser, output_dir, whole
@@ -55,7 +56,8 @@ def run_summary(result: LaneResult, wall_s: float, dynamics: Dynamics, task: Tas
         "lookahead": result.settings.lookahead,
         # with greedy_members the validation may have chosen a member that acts on its network alone
         "acts_through_lookahead": result.model is not None,
-        # policy.json holds the network alone: what an actor acting on it gets
+        # what an actor gets from policy.json (a snapshot carries the network alone); dcmotor evaluate
+        # acts through the run's own model, written beside it, as the run was validated
         "network_alone_success_rate": alone.success_rate, "network_alone_mean_steps_to_goal": alone.mean_steps_to_goal,
         "network_alone_failures": alone.failures,
     }
@@ -66,9 +68,14 @@ def write_run(out: Path, result: LaneResult, summary: dict, played: Episodes,
     """Policy, per-episode log, summary and figures of one run, into ``out`` (``played``: the run's
     episodes from the fixed starts, as it was validated, for the trajectories)."""
     out.mkdir(parents=True, exist_ok=True)
-    save_policy(out / "policy.json", result.layers, result.settings.input_scale,
-                meta={"settings": dataclasses.asdict(result.settings), "summary": summary}, features=result.settings.features,
-                simulator=None if simulator is None else simulator.record())
+    meta = {"settings": dataclasses.asdict(result.settings), "summary": summary}
+    if result.model is not None:   # the controller is the network through this model: dcmotor evaluate uses it
+        result.model.save(out / OWN_MODEL_FILE)
+        meta["own_model"] = OWN_MODEL_FILE
+    else:
+        (out / OWN_MODEL_FILE).unlink(missing_ok=True)   # a model left by an earlier run in this folder is not this one's
+    save_policy(out / "policy.json", result.layers, result.settings.input_scale, meta=meta,
+                features=result.settings.features, simulator=None if simulator is None else simulator.record())
     (out / "log.json").write_text(json.dumps([dataclasses.asdict(e) for e in result.log]))
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     loss = np.array([e.loss for e in result.log])

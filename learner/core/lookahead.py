@@ -17,6 +17,8 @@ run's own model and valued by the network at its end:
 | before a model  | a lane that has not yet seen both actions acts greedily on the network               |
 | greedy members  | with ``NFQSettings.greedy_members`` = g the first g members of each population have  |
 |                 | no model and act greedily: the validation chooses the kind with the network          |
+| saved           | ``dcmotor train`` writes the chosen member's model beside its policy file            |
+|                 | (``OWN_MODEL_FILE``, named in the file's meta); ``dcmotor evaluate`` acts through it |
 
 The network's greedy action trusts Q's small differences between actions (a fast approach looks
 risky wherever the fit errs near the forbidden speed); d steps of the run's own experience
@@ -28,6 +30,8 @@ into stalls the network had never seen: RESULTS.md "a lookahead through the run'
 
 from __future__ import annotations
 
+import os
+import zipfile
 from typing import Callable
 
 import numpy as np
@@ -39,6 +43,10 @@ from protocol.policy import GreedyPolicy
 from protocol.task import TaskSettings, classify, ramp
 from simulator.evaluation import Chooser
 from simulator.knn import KnnDynamics
+
+
+OWN_MODEL_FILE = "own_model.npz"
+"""Where ``dcmotor train`` writes the model its policy acts through, beside the policy file."""
 
 
 class OwnModel:
@@ -68,17 +76,44 @@ class OwnModel:
     def rows(self) -> int:
         return sum(len(c[1]) for c in self._chunks)
 
+    def save(self, path: str | os.PathLike) -> None:
+        """The model's rows as ``states`` (n, 3), ``actions`` (n,), ``next_states`` (n, 2) in one npz."""
+        states, actions, next_states = self._rows()
+        with open(path, "wb") as file:   # np.savez would add '.npz' to a name without it
+            np.savez_compressed(file, states=states, actions=actions, next_states=next_states)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, task: TaskSettings) -> "OwnModel":
+        """A model ``save`` wrote; ValueError naming the file and what is wrong with it."""
+        try:
+            with np.load(path, allow_pickle=False) as archive:
+                states, actions, next_states = (np.asarray(archive[k]) for k in ("states", "actions", "next_states"))
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as error:
+            raise ValueError(f"{path}: not a model of a run's own transitions ({error})") from None
+        n = len(actions)
+        if states.shape != (n, 3) or next_states.shape != (n, 2) or actions.ndim != 1 or not np.isin(actions, (0, 1)).all():
+            raise ValueError(f"{path}: expected states (n, 3), actions (n,) of 0/1 and next_states (n, 2), got "
+                             f"{states.shape}, {actions.shape}, {next_states.shape}")
+        if not (np.isfinite(states).all() and np.isfinite(next_states).all()):
+            raise ValueError(f"{path}: states hold values that are not finite")
+        model = cls(task)
+        model.add(states, actions, next_states)
+        return model
+
     def ready(self) -> bool:
         """Both actions seen: the model can answer any query."""
         if self._stale:
             self._rebuild()
         return self._knn is not None
 
+    def _rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if not self._chunks:
+            return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 2))
+        return tuple(np.concatenate([chunk[i] for chunk in self._chunks]) for i in range(3))
+
     def _rebuild(self) -> None:
         self._stale = False
-        states = np.concatenate([c[0] for c in self._chunks])
-        actions = np.concatenate([c[1] for c in self._chunks])
-        nxt = np.concatenate([c[2] for c in self._chunks])
+        states, actions, nxt = self._rows()
         if not ((actions == 0).any() and (actions == 1).any()):
             return
         zeros, target = np.zeros(len(actions)), self.task.target

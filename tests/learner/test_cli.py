@@ -93,11 +93,46 @@ def test_evaluate_prints_a_json_line_with_the_success_rate(trained_run):
     assert len(results) == 1, done.stdout
     result = results[0]
     assert result["episodes"] == 100 and 0.0 <= result["success_rate"] <= 1.0
-    # the same network on the same simulator and starts as the run's own summary (the file holds the
-    # network alone: the run's lookahead through its own model is not in it)
+    # the same controller on the same simulator and starts as the run's own summary
     summary = json.loads((out / "summary.json").read_text())
-    assert result["success_rate"] == summary["network_alone_success_rate"]
-    assert result["failures"] == summary["network_alone_failures"]
+    assert result["success_rate"] == summary["greedy_success_rate"]
+    assert result["failures"] == summary["greedy_failures"]
+
+
+@pytest.fixture(scope="module")
+def looked_ahead_run(tmp_path_factory) -> Path:
+    """`dcmotor train --episodes 3` with every member of the population acting through the lookahead."""
+    out = tmp_path_factory.mktemp("run") / "ahead"
+    with contextlib.redirect_stdout(io.StringIO()) as printed:
+        code = cli.main(["train", "--episodes", "3", "--seed", "1", "--set", "greedy_members=0", "--out", str(out)])
+    assert code == 0, printed.getvalue()
+    return out
+
+
+def test_evaluate_acts_through_the_model_train_wrote_and_alone_gives_the_networks_figures(looked_ahead_run):
+    out = looked_ahead_run
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["acts_through_lookahead"] and load_policy(out / "policy.json")[2]["own_model"] == "own_model.npz"
+    as_validated = dcmotor("evaluate", str(out / "policy.json"), cwd=out)
+    alone = dcmotor("evaluate", str(out / "policy.json"), "--network-alone", cwd=out)
+    assert as_validated.returncode == alone.returncode == 0, as_validated.stderr + alone.stderr
+    assert "3-step lookahead in the run's own model" in as_validated.stdout
+    (through,), (by_itself,) = json_lines(as_validated.stdout), json_lines(alone.stdout)
+    assert (through["success_rate"], through["failures"]) == (summary["greedy_success_rate"], summary["greedy_failures"])
+    assert through["mean_cost"] == pytest.approx(summary["greedy_mean_cost"])
+    assert (by_itself["success_rate"], by_itself["failures"]) == (summary["network_alone_success_rate"],
+                                                                   summary["network_alone_failures"])
+
+
+def test_evaluate_refuses_a_policy_whose_named_model_is_missing_or_torn_and_names_the_file(looked_ahead_run, tmp_path):
+    copy = tmp_path / "copy"
+    copy.mkdir()
+    (copy / "policy.json").write_bytes((looked_ahead_run / "policy.json").read_bytes())
+    missing = dcmotor("evaluate", str(copy / "policy.json"), cwd=tmp_path)
+    assert missing.returncode == 2 and "own_model.npz" in missing.stderr and "missing" in missing.stderr, missing.stderr
+    (copy / "own_model.npz").write_bytes((looked_ahead_run / "own_model.npz").read_bytes()[:100])
+    torn = dcmotor("evaluate", str(copy / "policy.json"), cwd=tmp_path)
+    assert torn.returncode == 2 and "own_model.npz" in torn.stderr and "Traceback" not in torn.stderr, torn.stderr
 
 
 def test_unknown_setting_exits_non_zero_with_a_clear_message(tmp_path):

@@ -81,11 +81,12 @@ def _as_validated(saved: SavedPolicy, path: str) -> tuple[Chooser | None, str]:
     name = saved.meta.get("own_model")
     if name is None:
         return None, "greedily"
-    settings = saved.meta.get("settings", {})
+    settings = saved.meta.get("settings") if isinstance(saved.meta.get("settings"), dict) else {}
     depth, transform = settings.get("lookahead"), settings.get("value_transform")
-    if not isinstance(name, str) or not isinstance(depth, int) or depth < 1 or not isinstance(transform, str):
-        raise InputError(f"{path}: meta 'own_model' needs a file name and the run's settings (lookahead >= 1, "
-                         f"value_transform); got own_model={name!r}, lookahead={depth!r}")
+    bare_name = isinstance(name, str) and name not in ("", ".", "..") and Path(name).name == name
+    if not bare_name or not isinstance(depth, int) or depth < 1 or not isinstance(transform, str):
+        raise InputError(f"{path}: meta 'own_model' needs the name of a file beside it and the run's settings "
+                         f"(lookahead >= 1, value_transform); got own_model={name!r}, lookahead={depth!r}")
     model_path = Path(path).parent / name
     if not model_path.is_file():
         raise InputError(f"{path} acts through its run's own model {model_path}, which is missing "

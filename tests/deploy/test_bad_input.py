@@ -16,6 +16,7 @@ import pytest
 
 from deploy.cli import main as dcmotor
 from protocol.golfcart import TRANSITION_FIELDS
+from protocol.policy_file import save_policy
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -48,8 +49,12 @@ def files(tmp_path) -> dict[str, Path]:
     params_text.write_text("[1, 2, 3]")
     empty = tmp_path / "empty.npz"
     empty.write_bytes(b"")
+    model_elsewhere = tmp_path / "model-elsewhere.json"   # a policy whose own model is named outside its folder
+    save_policy(model_elsewhere, [(np.zeros((5, 4)), np.zeros(4)), (np.zeros((4, 1)), np.zeros(1))], [1.0] * 4,
+                meta={"own_model": "../own_model.npz", "settings": {"lookahead": 3, "value_transform": "log"}},
+                features=("pos", "vel", "voltage", "pending"))
     return {"text_npz": text_npz, "binary": binary, "not_json": not_json, "wrong_policy": wrong_policy,
-            "params": params_text, "empty": empty, "dir": tmp_path,
+            "params": params_text, "empty": empty, "dir": tmp_path, "model_elsewhere": model_elsewhere,
             "no_cost": session(tmp_path / "no-cost.npz", drop="cost"),
             "nan": session(tmp_path / "nan.npz", nan="next_pos"),
             "good": session(tmp_path / "good.npz")}
@@ -83,6 +88,7 @@ CASES = [
     (("evaluate", "{not_json}"), "{not_json}"),
     (("evaluate", "{wrong_policy}"), "format"),
     (("evaluate", "{dir}"), "{dir}"),
+    (("evaluate", "{model_elsewhere}"), "own_model"),
     # dcmotor reproduce
     (("reproduce", "--seeds", "0"), "--seeds"),
     (("reproduce", "--workers", "0"), "--workers"),

@@ -320,12 +320,12 @@ TUNED: dict = {
     # validation choosing between their networks; a member's run is its own, so the first member's is
     # the run without a population (8 seeds, evaluation starts, fixed / seed 2612's: 1-NN 0.929 / 0.918 ->
     # 0.97 / 0.953 at 25.3 -> 23.0 steps; RESULTS.md "seeds that do not depend on their neighbours")
-    # in the 1-NN model the greedy network's steps stayed long (1.80x the oracle's, more than bang-bang's):
+    # in the 1-NN model the greedy network's steps stayed long (1.70x the oracle's, more than bang-bang's):
     # three members, the first two as above and a third acting through a 3-step lookahead in the run's
-    # own model, the validation choosing the network and its kind (4 seeds, evaluation starts, fixed /
-    # seed 2612's: 1-NN 0.985 / 0.975 at 1.80x / 1.92x -> 0.96 / 0.955 at 1.35x / 1.33x, fewer steps
-    # than bang-bang's; on the plant every seed chose a greedy member: its figures unchanged, network for
-    # network; RESULTS.md "a population of both kinds")
+    # own model, the validation choosing the network and its kind (8 seeds, evaluation starts, fixed /
+    # seed 2612's: 1-NN 0.97 / 0.9525 at 1.70x / 1.78x -> 0.9625 / 0.955 at 1.36x / 1.37x, fewer steps
+    # than bang-bang's; the plant's figures unchanged, 0.9988 / 1.00 at 1.10x / 1.13x; RESULTS.md "a
+    # population of both kinds as the preset")
     "population": 3,
     "lookahead": 3,
     "greedy_members": 2,

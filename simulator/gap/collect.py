@@ -12,7 +12,8 @@ actor drives it (a ramped command toward it, at most 0.7, then ramped to 0 and h
 rest: ``Repositioning``), so an episode starts with whatever that move left in the wheel (the
 tyres twisted the way it came, the cut-out's level decayed), as on the cart, and as the
 diagnosis's rollouts assume (``simulator.plant.fidelity``). Each session's first episode starts
-from rest, untouched. Episodes end after 250 steps or in the forbidden set.
+from rest, untouched. Episodes end after 250 steps or in the forbidden set; a recording ends when
+its ``episodes`` have ended and (``min_transitions``) enough of the cart's time is recorded.
 """
 
 from __future__ import annotations
@@ -41,6 +42,10 @@ class CollectSettings:
     epsilon: float = 0.2
     """Random-action probability of the nfq policy."""
     seed: int = 0
+    min_transitions: int = 0
+    """Go on with further episodes until at least this many transitions are recorded (a recording of
+    the cart's time, not only of a number of episodes: a policy that runs into the forbidden set in a
+    dozen steps leaves too few long episodes to judge 50-step predictions on)."""
 
 
 SESSIONS = 2
@@ -57,12 +62,14 @@ def collect(params: PlantParams | Dynamics, policy: str, settings: CollectSettin
     plant = PlantDynamics(params, n=n, seed=settings.seed) if isinstance(params, PlantParams) else params
     env = GolfCartVecEnv(Repositioning(plant), n=n, task=task, seed=settings.seed)
     state = env.reset()
-    per_session = [settings.episodes // n + (i < settings.episodes % n) for i in range(n)]
+    per_session = np.array([settings.episodes // n + (i < settings.episodes % n) for i in range(n)])
+    min_rows = -(-settings.min_transitions // n)  # per session, rounded up
+    recorded = np.zeros(n, dtype=np.int64)
     episode = np.zeros(n, dtype=np.int64)
     choose, renew = _policy(policy, n, rng, settings, network)
     rows: dict[str, list] = {k: [] for k in ("pos", "vel", "voltage", "action", "cost", "next_pos", "next_vel",
                                              "next_voltage", "failed", "episode", "step", "session")}
-    live = episode < per_session
+    live = (per_session > 0) | (min_rows > 0)
     while live.any():
         steps = env.steps.copy()
         action = choose(np.column_stack([state, env.pending]), steps)  # FEATURES order
@@ -73,14 +80,16 @@ def collect(params: PlantParams | Dynamics, policy: str, settings: CollectSettin
                             ("step", steps), ("session", np.arange(n))):
             rows[name].append(np.asarray(value)[live])
         state = nxt
+        recorded += live
         ended = np.flatnonzero(live & (terminated | truncated))
         episode[ended] += 1
-        again = ended[episode[ended] < np.asarray(per_session)[ended]]
+        more = (episode[ended] < per_session[ended]) | (recorded[ended] < min_rows)  # decided at an episode's end
+        again, stop = ended[more], ended[~more]
         if again.size:
             starts = env.rng.uniform(-task.start_range, task.start_range, again.size)
             state[again] = env.reset_wheels(again, starts)
             renew(again)
-        live = episode < per_session
+        live[stop] = False
     columns = {name: np.concatenate(values) for name, values in rows.items()}
     order = np.lexsort((columns["step"], columns["episode"], columns["session"]))
     columns = {name: values[order] for name, values in columns.items()}

@@ -4,8 +4,12 @@ Every figure of improvement is measured on a held-out part the fits never see. T
 session and by episode: every third session (in name order, starting with the third) is held out
 whole, since sessions differ more than episodes within one (the wheel's day, its warmth, its
 tyres); of the other sessions every ``episode_every``-th episode is held out too, so that every
-session shows up in the held-out part and the gap can be reported per session. Sessions a given
-parameter file was identified on are never held out.
+session shows up in the held-out part and the gap can be reported per session. The long episodes
+(more than ``HORIZON`` steps: the only ones the held-out starts come from) are dealt apart from the
+short ones, counted across those sessions (the second, sixth, tenth, ...), so that the held-out
+part gets its share of them whatever the short ones do: a recording of mostly short episodes,
+dealt as one sequence, can leave a single long episode held out, and an interval over one episode
+is no interval. Sessions a given parameter file was identified on are never held out.
 """
 
 from __future__ import annotations
@@ -18,6 +22,10 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from protocol.golfcart import DataError, Recording, load_transitions, session_files
+
+
+HORIZON = 50
+"""Steps ahead the held-out open-loop predictions are judged at (the longest of 10, 25, 50)."""
 
 
 class GapError(ValueError):
@@ -96,11 +104,19 @@ def split(transitions: Recording, settings: SplitSettings = SplitSettings(),
     first = transitions.episode_starts()
     lengths = np.diff(np.r_[first, len(transitions)])
     session = transitions.session[first]
-    rank = np.zeros(len(first), dtype=int)  # episode's rank within its session
+    kept = np.isin(session, [i for i in range(len(names)) if names[i] in keep])
+    long = lengths > HORIZON
+    rank = np.zeros(len(first), dtype=int)  # a short episode's rank within its session
     for index in range(len(names)):
-        rank[session == index] = np.arange(np.sum(session == index))
-    held_episode = np.isin(session, list(whole)) | (rank % settings.episode_every == settings.episode_every - 1)
-    held_episode &= ~np.isin(session, [i for i in range(len(names)) if names[i] in keep])
+        short = (session == index) & ~long
+        rank[short] = np.arange(np.sum(short))
+    dealt = long & ~kept & ~np.isin(session, list(whole))  # long episodes: ranked across the sessions dealt
+    rank[dealt] = np.arange(np.sum(dealt))
+    # every episode_every-th: the last of each run of them for the short, the second for the long, so that a
+    # recording with only two long episodes still holds one out
+    phase = np.where(dealt, min(1, settings.episode_every - 1), settings.episode_every - 1)
+    held_episode = np.isin(session, list(whole)) | (rank % settings.episode_every == phase)
+    held_episode &= ~kept
     if len(first) < settings.min_episodes or held_episode.all() or not held_episode.any():
         raise GapError(f"--real: {len(first)} episode(s) cannot be split into a fitting and a held-out part "
                        f"(need at least {settings.min_episodes}, some of them outside the sessions a parameter "
@@ -109,7 +125,8 @@ def split(transitions: Recording, settings: SplitSettings = SplitSettings(),
     held_names = tuple(names[i] for i in sorted(whole))
     description = (f"held out: sessions {', '.join(held_names) or 'none'} whole, and every "
                    f"{settings.episode_every}th episode of the others; {int(held_episode.sum())} of "
-                   f"{len(first)} episodes")
+                   f"{len(first)} episodes, {int((held_episode & long).sum())} of the {int(long.sum())} of "
+                   f"{HORIZON + 1}+ steps")
     return Split(transitions.select(~rows), transitions.select(rows), held_names, description)
 
 
@@ -154,7 +171,7 @@ def load_run(path: str | os.PathLike, option: str = "--real") -> tuple[Recording
     recording = data.recording
     first = recording.episode_starts()
     lengths = np.diff(np.r_[first, len(recording)])
-    long_episodes = int(np.sum(lengths > 50))
+    long_episodes = int(np.sum(lengths > HORIZON))
     if long_episodes < MIN_RUN_EPISODES:
         raise GapError(f"{option}: {data.path}: too few rows to decide: the cart's rows hold {len(first)} episode(s) "
                        f"({len(recording):,} transitions), {long_episodes} of them of 51+ steps; a diagnosis needs at "

@@ -127,6 +127,7 @@ def assemble(sim: Model, reference: Model, selection: Selection, before_where: d
     verdict = {"effects": selection.chosen, "tied_with": last.tied_with, "tie_reason": last.tie_reason,
                "order": member_shares(selection, settings),
                "decision": _decision(selection), "dropped_again": selection.dropped,
+               "replaced_by_lookalike": {member: swap.trial.effect for member, swap in selection.swaps.items()},
                "params": {effect: effect_params(selection.final.params, effect) for effect in selection.chosen}}
     if last.undecided is not None:
         verdict["undecided"] = {"effect": last.undecided.effect, "improvement": last.undecided.improvement,
@@ -164,12 +165,14 @@ def member_shares(selection: Selection, settings: DiagnosisSettings) -> list[dic
     whole = selection.rounds[0].before_errors
     out = []
     for r in selection.rounds:
-        if r.winner is None or r.winner.effect not in selection.chosen:
+        if r.winner is None or r.winner.effect in selection.dropped:
             continue
-        share, low, high = bootstrap_ratio(r.winner.episode_errors, r.before_errors, settings.select, gap=whole)
-        out.append({"effect": r.winner.effect, "share_of_whole": share, "ci_of_whole": [low, high],
-                    "of_remaining": r.winner.improvement, "ci_of_remaining": list(r.winner.ci),
-                    "decided_by": r.winner.notes})
+        swap = selection.swaps.get(r.winner.effect)  # a look-alike in its place: its share beside the final partners
+        trial, before = (swap.trial, swap.without_errors) if swap is not None else (r.winner, r.before_errors)
+        share, low, high = bootstrap_ratio(trial.episode_errors, before, settings.select, gap=whole)
+        out.append({"effect": trial.effect, "share_of_whole": share, "ci_of_whole": [low, high],
+                    "of_remaining": trial.improvement, "ci_of_remaining": list(trial.ci),
+                    "decided_by": trial.notes})
     return out
 
 

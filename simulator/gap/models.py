@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from protocol.golfcart import Recording
-from simulator.gap.data import GapError, load_real
+from simulator.gap.data import HORIZON, GapError, load_real
 from simulator.knn import KnnDynamics
 from simulator.plant import EFFECTS, ParamsError, PlantParams, load_params
 from simulator.plant.fidelity import (
@@ -31,7 +31,6 @@ BASE_EFFECTS = ("viscous_friction", "saturation", "quantization")
 """What ``--sim physics`` starts from: a first-order motor with damping, a command limit, an encoder."""
 
 METRICS = ("one_step", "rollout_10", "rollout_25", "rollout_50")
-HORIZON = 50
 
 
 @dataclass(frozen=True)
@@ -83,6 +82,11 @@ class Model:
         return self.knn.query(states, episodes.action[rows, columns])[1]
 
 
+MIN_HELD_EPISODES = 2
+"""Held-out episodes with a 50-step start that a diagnosis needs: its intervals come from a bootstrap
+over episodes, and over one episode every resample is the same."""
+
+
 @dataclass(frozen=True)
 class Starts:
     """Held-out recorded starts with ``HORIZON`` recorded steps after them, and where each comes from."""
@@ -103,6 +107,10 @@ class Starts:
         rows, steps = episodes.starts(HORIZON)
         if len(rows) == 0:
             raise GapError(f"--real: no held-out episode has {HORIZON + 1} recorded steps; longer episodes are needed")
+        if len(np.unique(rows)) < MIN_HELD_EPISODES:  # the bootstrap's units: one gives an interval of width 0
+            raise GapError(f"--real: only 1 held-out episode has {HORIZON + 1} recorded steps; the intervals need at "
+                           f"least {MIN_HELD_EPISODES} (an interval over one episode is no interval): record longer "
+                           f"episodes, or more of them")
         if max_starts is not None and len(rows) > max_starts:
             keep = np.sort(np.random.default_rng(seed).choice(len(rows), max_starts, replace=False))
             rows, steps = rows[keep], steps[keep]

@@ -24,7 +24,7 @@ import numpy as np
 
 from simulator.gap.judge import SelectSettings, Trial, judge, per_episode, tied
 from simulator.gap.lookalike import decide, groups_of, tie_reason
-from simulator.gap.models import FitSettings, Starts, combined, fit_model, squared_errors
+from simulator.gap.models import FitSettings, Model, Starts, combined, fit_model, squared_errors
 from simulator.plant.fidelity import Episodes
 from simulator.plant.fitting import EFFECT_FIT_PARAMS, Objective
 
@@ -96,13 +96,23 @@ def best_pair(trials: list[Trial], winner: Trial | None, before: np.ndarray, fit
 def fit_pair(a: Trial, b: Trial, fit_episodes: Episodes, objective: Objective, held: Starts,
              fit_settings: FitSettings, hold: tuple[str, ...] = ()) -> Trial:
     """``b`` added to ``a``'s model (from ``b``'s fitted values), both and the motor refitted together
-    (the effects ``hold`` fixed)."""
-    values = {k: v for k, v in b.model.params.effects[b.effect].items() if k != "enabled"}
-    start = a.model.params.with_values(**{b.effect: values}).with_effects(on=[b.effect])
-    model = fit_model(f"{a.model.name} + {b.effect}", start, fit_episodes, fit_settings, a.model.observer_gain,
-                      objective, fixed=held_parameters(hold))
+    (the effects ``hold`` fixed). The pair holds each member alone (the other at its fitted strength
+    or at none), so a fit that ends above a member's own fitting cost has lost its way: it is redone
+    from the other side, ``a`` added to ``b``'s model, and the lower cost wins."""
+    model = _fit_onto(a, b, fit_episodes, objective, fit_settings, hold)
+    if model.fit_result.cost > min(a.model.fit_result.cost, b.model.fit_result.cost):
+        other = _fit_onto(b, a, fit_episodes, objective, fit_settings, hold)
+        model = min([model, other], key=lambda m: m.fit_result.cost)
     errors = squared_errors(model, held)
     return Trial(b.effect, model, per_episode(combined(errors), held), errors, b.n_params)
+
+
+def _fit_onto(base: Trial, added: Trial, fit_episodes: Episodes, objective: Objective, fit_settings: FitSettings,
+              hold: tuple[str, ...]) -> Model:
+    values = {k: v for k, v in added.model.params.effects[added.effect].items() if k != "enabled"}
+    start = base.model.params.with_values(**{added.effect: values}).with_effects(on=[added.effect])
+    return fit_model(f"{base.model.name} + {added.effect}", start, fit_episodes, fit_settings,
+                     base.model.observer_gain, objective, fixed=held_parameters(hold))
 
 
 @dataclass

@@ -18,7 +18,10 @@ an episode are correlated; episodes are the independent units):
   candidate alone significantly: two effects missing at once, which one at a time each take
   part of the other's share and so mislead the rounds after; each member then meets the
   round's candidates of its look-alike group beside the same partner (``pairs.settle_members``):
-  replaced where the telling starts favour the look-alike, tied where they cannot tell.
+  replaced where the telling starts favour the look-alike, tied where they cannot tell;
+* the **final look-alikes** (``swap_lookalikes``): with two effects or more, after the backward
+  step, each chosen effect meets its look-alikes again beside the final partners (a partner found
+  or pruned after the member's own check changes what the member must explain).
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ from simulator.gap.judge import (  # noqa: F401  (SelectSettings, Trial, tied: p
     per_episode,
     tied,
 )
-from simulator.gap.lookalike import decide, tie_reason
+from simulator.gap.lookalike import GROUPS, decide, tie_reason
 from simulator.gap.pairs import best_pair, held_parameters, joint_refit, settle_members
 from simulator.gap.models import (
     FitSettings,
@@ -80,14 +83,18 @@ class Selection:
     excluded: dict[str, str] = field(default_factory=dict)
     dropped: list[str] = field(default_factory=list)
     """Chosen in a forward round, taken out again by ``prune``."""
+    swaps: dict[str, "Swap"] = field(default_factory=dict)
+    """Chosen effects a look-alike replaced beside the final partners (``swap_lookalikes``), by the one replaced."""
     pruned_model: Model | None = None
+    """The final model once ``prune`` or ``swap_lookalikes`` changed it."""
 
     def chosen_so_far(self) -> list[str]:
         return [r.winner.effect for r in self.rounds if r.winner is not None]
 
     @property
     def chosen(self) -> list[str]:
-        return [r.winner.effect for r in self.rounds if r.winner is not None and r.winner.effect not in self.dropped]
+        return [self.swaps[r.winner.effect].trial.effect if r.winner.effect in self.swaps else r.winner.effect
+                for r in self.rounds if r.winner is not None and r.winner.effect not in self.dropped]
 
     @property
     def final(self) -> Model:
@@ -95,6 +102,15 @@ class Selection:
             return self.pruned_model
         last = [r.winner.model for r in self.rounds if r.winner is not None]
         return last[-1] if last else self.rounds[0].before
+
+
+@dataclass
+class Swap:
+    """A look-alike in a chosen effect's place: its trial (the final model with it, judged against the
+    final model without either) and the held-out errors of that model without either."""
+
+    trial: Trial
+    without_errors: np.ndarray
 
 
 def candidates(model: Model) -> tuple[list[str], dict[str, str]]:
@@ -228,6 +244,8 @@ def select(reference: Model, fit_episodes: Episodes, held: Starts, fit_settings:
         current = winner.model
     if len(selection.chosen) > 1:
         prune(selection, fit_episodes, objective, held, fit_settings, settings, whole, log)
+    if len(selection.chosen) > 1:
+        swap_lookalikes(selection, reference, fit_episodes, objective, held, fit_settings, settings, whole, log)
     return selection
 
 
@@ -280,3 +298,44 @@ def prune(selection: Selection, fit_episodes: Episodes, objective: Objective, he
             selection.pruned_model = without
 
 
+def swap_lookalikes(selection: Selection, reference: Model, fit_episodes: Episodes, objective: Objective,
+                    held: Starts, fit_settings: FitSettings, settings: SelectSettings, whole: np.ndarray,
+                    log=print) -> None:
+    """Each chosen effect against its look-alikes beside the *final* partners. A round's look-alike check
+    compares a member beside the partners of that round; a partner added or pruned later changes what
+    the member must explain (a tyre twist standing in for chain slack beside a dead zone that friction
+    later replaces), so with two effects or more the check is made again on the final set: the member
+    is taken out, each look-alike not chosen fitted in its place with everything refitted, and a
+    look-alike that earns its place (significant against the set without either) and that the telling
+    starts favour (``lookalike.decide``) replaces the member."""
+    for member in list(selection.chosen):
+        final = selection.final
+        chosen = selection.chosen
+        rivals = [e for g in GROUPS if member in g.members for e in sorted(g.members)
+                  if e not in chosen and e not in selection.dropped and e not in NOT_CANDIDATES
+                  and not final.params.enabled(e)]
+        if not rivals:
+            continue
+        final_errors = squared_errors(final, held)
+        mine = Trial(member, final, per_episode(combined(final_errors), held), final_errors, free_count(member))
+        without = fit_model(f"{final.name} - {member}", final.params.with_effects(off=[member]), fit_episodes,
+                            fit_settings, final.observer_gain, objective)
+        without_errors = per_episode(combined(squared_errors(without, held)), held)
+        for rival in dict.fromkeys(rivals):
+            fits = [fit_model(f"{without.name} + {rival}", start, fit_episodes, fit_settings, final.observer_gain,
+                              objective) for start in trial_starts(without.params, rival, fit_episodes, reference)]
+            model = min(fits, key=lambda m: m.fit_result.cost)
+            errors = squared_errors(model, held)
+            theirs = Trial(rival, model, per_episode(combined(errors), held), errors, free_count(rival))
+            judge(theirs, without_errors, settings, whole)
+            decision = decide(mine, theirs, held, settings) if theirs.status == "significant" else None
+            log(f"gap: final look-alikes: {rival} in the place of {member}: held-out gain "
+                f"{100 * theirs.improvement:+.1f}% [{100 * theirs.ci[0]:+.1f}, {100 * theirs.ci[1]:+.1f}] "
+                f"{theirs.status}" + (f"; {decision.sentence}" if decision is not None else ""))
+            if decision is None or decision.winner != rival:
+                continue
+            theirs.notes.append(f"in the place of {member} beside {', '.join(e for e in chosen if e != member)}; "
+                                f"{decision.sentence}")
+            selection.swaps[member] = Swap(theirs, without_errors)  # members come from the forward rounds
+            selection.pruned_model = model
+            break

@@ -84,7 +84,12 @@ class SelftestSettings:
     skip: frozenset = frozenset()
     """(effects, policy, seed) of cases already run (a resumed run leaves them out)."""
     episodes: int = 60
-    """Episodes recorded per case."""
+    """Episodes recorded per case (at least)."""
+    min_transitions: int = 5000
+    """Transitions recorded per case at least (100 s of the cart's time; 60 episodes of the random or
+    PD policy hold about 5,000-6,000): the epsilon-greedy NFQ policy, learned on another plant, runs
+    into the forbidden set in a median of 13-18 steps, and 60 such episodes (about 1,000 transitions)
+    left 8 of its 16 cases with at most one held-out episode of 51 steps."""
     max_cases: int | None = None
     """Run only the first this many cases (the CLI's --cases)."""
     fit: FitSettings = FitSettings(short_starts=300, long_starts=150, max_evaluations=25)
@@ -163,7 +168,7 @@ def all_cases(settings: SelftestSettings) -> list[Case]:
 
 def run_case(case: Case, settings: SelftestSettings, network: QNetwork | None, log=print) -> dict:
     rng = np.random.default_rng(case.seed)
-    collecting = CollectSettings(settings.episodes, seed=case.seed)
+    collecting = CollectSettings(settings.episodes, seed=case.seed, min_transitions=settings.min_transitions)
     if case.engine == "other":
         values = draw_other(case.effects, rng)
         real = collect(OtherPlant(values, n=2, seed=case.seed), case.policy, collecting, network,

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from deploy.gap import main
+from protocol.golfcart import Recording
 from simulator.gap.collect import CollectSettings, collect
-from simulator.gap.data import GapError, load_real, split
+from simulator.gap.data import HORIZON, GapError, load_real, split, transitions_from_arrays
 from simulator.gap.diagnose import DiagnosisSettings, diagnose
 from simulator.gap.models import FitSettings, Model, Starts
 from simulator.gap.report import rerun_entities, write
@@ -58,19 +59,19 @@ def test_one_episode_only_is_refused(write_session, tmp_path, capsys):
 @pytest.mark.parametrize("sim, expected", [(["warp"], "--sim"), (["knn:"], "--sim knn"),
                                            (["physics:absent.json"], "absent.json")])
 def test_a_sim_naming_no_usable_model_is_refused(tmp_path, capsys, sim, expected):
-    real = recording(PlantParams().with_effects(only=["quantization"]), episodes=8)
+    real = recording(PlantParams().with_effects(only=["quantization"]), episodes=12)
     code, err = run_cli(["--real", real, "--sim", *sim, "--out", tmp_path / "o"], capsys)
     assert code == 2 and expected in err and len(err.splitlines()) == 1
 
 
 def test_knn_built_from_the_judged_files_is_refused(tmp_path, capsys):
-    real = recording(PlantParams().with_effects(only=["quantization"]), episodes=8)
+    real = recording(PlantParams().with_effects(only=["quantization"]), episodes=12)
     code, err = run_cli(["--real", real, "--sim", f"knn:{real}", "--out", tmp_path / "o"], capsys)
     assert code == 2 and "also in --real" in err
 
 
 def test_unknown_effect_name_is_refused(tmp_path, capsys):
-    real = recording(PlantParams().with_effects(only=["quantization"]), episodes=8)
+    real = recording(PlantParams().with_effects(only=["quantization"]), episodes=12)
     code, err = run_cli(["--real", real, "--base", "viscous_friction,warp_drive", "--out", tmp_path / "o"], capsys)
     assert code == 2 and "--base" in err and "warp_drive" in err
 
@@ -100,6 +101,44 @@ def test_split_holds_sessions_out_whole_and_episodes_of_the_others(real_transiti
     assert len(parts.fit) + len(parts.held) == len(real_transitions)
     kept = split(real_transitions, keep_in_fit=list(parts.held_sessions))
     assert not set(kept.held_sessions) & set(parts.held_sessions)
+
+
+def episodes_of_lengths(lengths: list[int]) -> Recording:
+    """One session whose episodes have the given numbers of transitions (the values do not matter to a split)."""
+    episode = np.concatenate([np.full(n, i, dtype=np.int32) for i, n in enumerate(lengths)])
+    step = np.concatenate([np.arange(n, dtype=np.int32) for n in lengths])
+    zeros = np.zeros(len(step))
+    return transitions_from_arrays({**{k: zeros for k in ("pos", "vel", "voltage", "cost", "next_pos", "next_vel",
+                                                          "next_voltage")},
+                                    "action": zeros.astype(np.int8), "failed": zeros.astype(bool),
+                                    "episode": episode, "step": step}, "short")
+
+
+def test_the_split_holds_out_its_share_of_the_long_episodes_whatever_the_short_ones_do():
+    # every fourth episode long: dealt as one sequence, the held-out fourths would be all short
+    lengths = [60 if i % 4 == 0 else 12 for i in range(48)]
+    parts = split(episodes_of_lengths(lengths))
+    held = np.diff(np.r_[parts.held.episode_starts(), len(parts.held)])
+    assert np.sum(held > HORIZON) == 3 and np.sum(held <= HORIZON) == 9  # a quarter of each kind
+    assert "3 of the 12 of 51+ steps" in parts.description
+    two = split(episodes_of_lengths([60, 12, 12, 12, 60, 12, 12, 12]))  # two long ones: one is held out
+    assert np.sum(np.diff(np.r_[two.held.episode_starts(), len(two.held)]) > HORIZON) == 1
+
+
+def test_a_held_out_part_with_one_long_episode_is_refused_for_want_of_an_interval():
+    with pytest.raises(GapError, match="only 1 held-out episode has 51 recorded steps"):
+        Starts.of(episodes_of_lengths([60, 12, 12, 12]), None)
+    assert len(np.unique(Starts.of(episodes_of_lengths([60, 12, 60]), None).rows)) == 2
+
+
+def test_a_recording_goes_on_for_its_minimum_of_transitions_in_whole_episodes():
+    params = PlantParams().with_effects(only=["viscous_friction", "quantization"])
+    few = collect(params, "random", CollectSettings(episodes=2, seed=1))
+    more = collect(params, "random", CollectSettings(episodes=2, seed=1, min_transitions=len(few) + 600))
+    assert len(more) >= len(few) + 600
+    first = more.episode_starts()
+    last = np.r_[first[1:], len(more)] - 1
+    assert len(first) > 2 and np.all(more.failed[last] | (more.step[last] == 249))  # every episode ran to its end
 
 
 def trial(errors: np.ndarray, n_params: int = 2) -> Trial:

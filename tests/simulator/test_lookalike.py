@@ -76,3 +76,25 @@ def test_a_later_effect_is_judged_on_the_remaining_gap_above_a_floor_of_the_whol
     tiny = Trial("y", Model("y"), crumbs * 0.5, {}, 2)
     judge(tiny, crumbs, SelectSettings(), whole)
     assert tiny.status == "no gain" and tiny.improvement > 0.4
+
+
+def test_a_look_alike_swapped_in_beside_the_final_partners_is_named_in_its_place_with_its_own_share():
+    from simulator.gap.diagnose import DiagnosisSettings, member_shares
+    from simulator.gap.select import Round, Selection, Swap
+
+    rng = np.random.default_rng(3)
+    whole = rng.uniform(10.0, 20.0, 30)
+    twist = Trial("tyre_windup", Model("a"), whole * 0.4, {}, 2)
+    friction = Trial("coulomb_friction", Model("b"), whole * 0.2, {}, 3)
+    selection = Selection(rounds=[Round(Model("base"), whole, [twist], twist, [], "", None),
+                                  Round(twist.model, twist.episode_errors, [friction], friction, [], "", None)])
+    without = whole * 0.5  # the final set with the twist taken out
+    slack = Trial("backlash", Model("c"), whole * 0.1, {}, 1, notes=["in the place of tyre_windup"])
+    judge(slack, without, SelectSettings(), whole)
+    selection.swaps["tyre_windup"] = Swap(slack, without)
+    assert selection.chosen == ["backlash", "coulomb_friction"]
+    shares = member_shares(selection, DiagnosisSettings())
+    assert [s["effect"] for s in shares] == ["backlash", "coulomb_friction"]
+    assert abs(shares[0]["share_of_whole"] - 0.4) < 1e-9 and abs(shares[0]["of_remaining"] - 0.8) < 1e-9
+    assert shares[0]["decided_by"] == ["in the place of tyre_windup"]
+    assert abs(shares[1]["share_of_whole"] - 0.2) < 1e-9

@@ -107,10 +107,11 @@ class Starts:
         rows, steps = episodes.starts(HORIZON)
         if len(rows) == 0:
             raise GapError(f"--real: no held-out episode has {HORIZON + 1} recorded steps; longer episodes are needed")
-        if len(np.unique(rows)) < MIN_HELD_EPISODES:  # the bootstrap's units: one gives an interval of width 0
-            raise GapError(f"--real: only 1 held-out episode has {HORIZON + 1} recorded steps; the intervals need at "
-                           f"least {MIN_HELD_EPISODES} (an interval over one episode is no interval): record longer "
-                           f"episodes, or more of them")
+        count = len(np.unique(rows))
+        if count < MIN_HELD_EPISODES:  # the bootstrap's units: one gives an interval of width 0
+            raise GapError(f"--real: only {count} held-out episode has {HORIZON + 1} recorded steps; the intervals "
+                           f"need at least {MIN_HELD_EPISODES} (an interval over one episode is no interval): record "
+                           f"longer episodes, or more of them")
         if max_starts is not None and len(rows) > max_starts:
             keep = np.sort(np.random.default_rng(seed).choice(len(rows), max_starts, replace=False))
             rows, steps = rows[keep], steps[keep]

@@ -87,6 +87,9 @@ class Selection:
     """Chosen effects a look-alike replaced beside the final partners (``swap_lookalikes``), by the one replaced."""
     pruned_model: Model | None = None
     """The final model once ``prune`` or ``swap_lookalikes`` changed it."""
+    taken_out: dict[str, tuple[Model, Model, np.ndarray]] = field(default_factory=dict)
+    """Per chosen effect: (the final model it was taken out of, that model without it refitted, its
+    per-episode held-out errors): ``without`` fits each once for ``prune`` and ``swap_lookalikes``."""
 
     def chosen_so_far(self) -> list[str]:
         return [r.winner.effect for r in self.rounds if r.winner is not None]
@@ -286,9 +289,7 @@ def prune(selection: Selection, fit_episodes: Episodes, objective: Objective, he
         final = selection.final
         if len(selection.chosen) < 2:
             return
-        without = fit_model(f"{final.name} - {effect}", final.params.with_effects(off=[effect]), fit_episodes,
-                            fit_settings, final.observer_gain, objective)
-        base = per_episode(combined(squared_errors(without, held)), held)
+        without, base = taken_out(selection, effect, fit_episodes, objective, held, fit_settings)
         check = Trial(effect, final, per_episode(combined(squared_errors(final, held)), held), {}, free_count(effect))
         judge(check, base, settings, whole)
         log(f"gap: - {effect:<17} held-out gain of keeping it {100 * check.improvement:+6.1f}% "
@@ -296,6 +297,20 @@ def prune(selection: Selection, fit_episodes: Episodes, objective: Objective, he
         if check.status != "significant":
             selection.dropped.append(effect)
             selection.pruned_model = without
+
+
+def taken_out(selection: Selection, effect: str, fit_episodes: Episodes, objective: Objective, held: Starts,
+              fit_settings: FitSettings) -> tuple[Model, np.ndarray]:
+    """The final model with ``effect`` taken out and the rest refitted, and its per-episode held-out
+    errors; fitted once per final model (``prune`` and ``swap_lookalikes`` both ask)."""
+    final = selection.final
+    cached = selection.taken_out.get(effect)
+    if cached is None or cached[0] is not final:
+        without = fit_model(f"{final.name} - {effect}", final.params.with_effects(off=[effect]), fit_episodes,
+                            fit_settings, final.observer_gain, objective)
+        cached = (final, without, per_episode(combined(squared_errors(without, held)), held))
+        selection.taken_out[effect] = cached
+    return cached[1], cached[2]
 
 
 def swap_lookalikes(selection: Selection, reference: Model, fit_episodes: Episodes, objective: Objective,
@@ -318,9 +333,7 @@ def swap_lookalikes(selection: Selection, reference: Model, fit_episodes: Episod
             continue
         final_errors = squared_errors(final, held)
         mine = Trial(member, final, per_episode(combined(final_errors), held), final_errors, free_count(member))
-        without = fit_model(f"{final.name} - {member}", final.params.with_effects(off=[member]), fit_episodes,
-                            fit_settings, final.observer_gain, objective)
-        without_errors = per_episode(combined(squared_errors(without, held)), held)
+        without, without_errors = taken_out(selection, member, fit_episodes, objective, held, fit_settings)
         for rival in dict.fromkeys(rivals):
             fits = [fit_model(f"{without.name} + {rival}", start, fit_episodes, fit_settings, final.observer_gain,
                               objective) for start in trial_starts(without.params, rival, fit_episodes, reference)]

@@ -161,7 +161,8 @@ def assemble(sim: Model, reference: Model, selection: Selection, before_where: d
 
 def member_shares(selection: Selection, settings: DiagnosisSettings) -> list[dict]:
     """The chosen effects in the order they were found, each with its share of the simulator's whole
-    held-out gap and of the gap that remained when it was added, both with 90 % intervals."""
+    held-out gap and of the gap that remained when it was added, both with 90 % intervals, and the
+    look-alikes it ties with beside the final partners (named, with the reason and the experiment)."""
     whole = selection.rounds[0].before_errors
     out = []
     for r in selection.rounds:
@@ -170,9 +171,11 @@ def member_shares(selection: Selection, settings: DiagnosisSettings) -> list[dic
         swap = selection.swaps.get(r.winner.effect)  # a look-alike in its place: its share beside the final partners
         trial, before = (swap.trial, swap.without_errors) if swap is not None else (r.winner, r.before_errors)
         share, low, high = bootstrap_ratio(trial.episode_errors, before, settings.select, gap=whole)
+        ties = selection.member_ties.get(r.winner.effect, [])
         out.append({"effect": trial.effect, "share_of_whole": share, "ci_of_whole": [low, high],
                     "of_remaining": trial.improvement, "ci_of_remaining": list(trial.ci),
-                    "decided_by": trial.notes})
+                    "decided_by": trial.notes, "tied_with": [name for name, _ in ties],
+                    "tie_reason": "; ".join(reason for _, reason in ties)})
     return out
 
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from simulator.gap.models import Model, Starts
+from simulator.gap.models import METRICS, Model, Starts, combined, squared_errors
 
 
 @dataclass(frozen=True)
@@ -87,26 +87,44 @@ def bootstrap_ratio(after: np.ndarray, before: np.ndarray, settings: SelectSetti
     return float((before.sum() - after.sum()) / gap.sum()), float(low), float(high)
 
 
-def judge(trial: Trial, before: np.ndarray, settings: SelectSettings, whole: np.ndarray | None = None) -> None:
-    """Improvement, interval and status of one trial against the errors ``before`` it, as a share of
-    that remaining gap; ``whole`` (the simulator's whole gap, from the second round on) sets the
+def scored(model: Model, held: Starts, effect: str = "", n_params: int = 0) -> Trial:
+    """``model`` scored on the held-out starts, as a trial of ``effect`` (none: the model itself)."""
+    errors = squared_errors(model, held)
+    return Trial(effect, model, per_episode(combined(errors), held), errors, n_params)
+
+
+def judge(trial: Trial, before: Trial, settings: SelectSettings, whole: Trial | None = None) -> None:
+    """Improvement, interval and status of ``trial`` against the model ``before`` it, as a share of
+    the gap that one leaves; ``whole`` (the simulator itself, from the second round on) sets the
     floor ``min_share_of_whole``: once the gap is closed down to the recording's noise, a further
-    effect that halves the crumbs is no finding."""
-    trial.improvement, low, high = bootstrap_ratio(trial.episode_errors, before, settings)
+    effect that halves the crumbs is no finding. The floor counts at each horizon
+    (``share_at_best_horizon``): a gross effect (a lock the simulator runs through) makes the whole
+    50-step gap huge, and what the next effect closes is then crumbs of that one horizon alone."""
+    trial.improvement, low, high = bootstrap_ratio(trial.episode_errors, before.episode_errors, settings)
     whole = before if whole is None else whole
-    trial.share_of_whole = float((before.sum() - trial.episode_errors.sum()) / max(whole.sum(), 1e-300))
+    gap = before.episode_errors.sum() - trial.episode_errors.sum()
+    trial.share_of_whole = float(gap / max(whole.episode_errors.sum(), 1e-300))
     trial.ci = (low, high)
     bar = settings.min_gain + settings.penalty_per_parameter * trial.n_params
-    enough = trial.share_of_whole >= settings.min_share_of_whole
+    enough = max(trial.share_of_whole, share_at_best_horizon(trial, before, whole)) >= settings.min_share_of_whole
     if low > bar and enough:
         trial.status = "significant"
     elif trial.improvement > bar and enough:
         trial.status = "undecided"
         # the interval's half-width shrinks as 1/sqrt(n): n' = n ((estimate - low) / (estimate - bar))^2
-        n = len(before)
+        n = len(before.episode_errors)
         trial.need_more_episodes = max(1, math.ceil(n * ((trial.improvement - low) / (trial.improvement - bar)) ** 2) - n)
     else:
         trial.status = "no gain"
+
+
+def share_at_best_horizon(trial: Trial, before: Trial, whole: Trial) -> float:
+    """The largest share of the whole gap ``trial`` closes at one horizon (``models.METRICS``); 0 where a
+    trial holds no per-horizon errors."""
+    if not (trial.errors and before.errors and whole.errors):
+        return 0.0
+    return max(float((before.errors[m].sum() - trial.errors[m].sum()) / max(whole.errors[m].sum(), 1e-300))
+               for m in METRICS)
 
 
 def penalised(trial: Trial, settings: SelectSettings) -> float:

@@ -14,6 +14,7 @@ periodic torque is tested by the line it leaves in the residuals against positio
 | centring pull / steering lock | beyond 0.3 rev | a stiffening pull grows smoothly, a lock stops the wheel at its position | starts beyond 0.35 rev |
 | periodic torque / friction, dead zone | all (line in the residuals) | a torque periodic in position leaves a spectral line in the residuals | slow cruising over a whole revolution |
 | cut-out / heating | late in long episodes | the heating sags over seconds, the cut-out within tenths | stalls of 2 s at 0.5, then rest |
+| command limit / cut-out | a large command while the wheel runs fast with it | a command limit caps the speed a large command reaches, the cut-out (over-current) lets the wheel run up once its current falls | full commands held for 1 s from rest |
 | latency / chain slack | just after a reversal of command | a delay shifts every response, slack only reversals | command reversals at speed |
 
 ``decide`` returns which of two candidates the telling subset favours (or neither), with a
@@ -35,6 +36,10 @@ LINE_RATIO = 20.0
 """A residual line at least this many times the median power of the scan is a periodic torque: with
 no periodic structure the largest of 80 powers is about 6x their median (exponential powers)."""
 CYCLES = np.arange(1, 81)
+LARGE_COMMAND = 0.5
+"""A command at least this large is what a command limit cuts (the fits bound the limit to 0.3-1.0)."""
+FAST_QUANTILE = 0.99
+"""The recording's top speed, robust to a spike: this quantile of the held-out episodes' speeds."""
 
 
 @dataclass(frozen=True)
@@ -66,6 +71,10 @@ GROUPS = (
     Group(frozenset(("current_limit", "thermal_drift")), "late", 50,
           "heating sags the drive over seconds, the cut-out within tenths of a second",
           "episodes that hold the wheel stalled at 0.5 for 2 s, then rest 5 s, repeated"),
+    Group(frozenset(("saturation", "current_limit")), "fast_run", 10,
+          "with a large command and the wheel running fast with it, a command limit still caps the drive (and so "
+          "the speed), the cut-out has let go (a running motor draws little current)",
+          "episodes that hold commands of 0.6-1.0 for 1 s from rest, both ways"),
     Group(frozenset(("latency", "backlash")), "after_reversal", 10,
           "a delay shifts every response, chain slack only those after a reversal",
           "episodes of command reversals at speed (0.5 one way, then the other, every 0.5 s)"),
@@ -92,6 +101,11 @@ def subset_mask(name: str, held: Starts) -> np.ndarray:
         return (np.abs(vel[rows, column]) > COUNT) & (np.abs(vel[rows, column]) < 20 * COUNT)
     if name == "late":
         return held.steps >= 100
+    if name == "fast_run":
+        speed = np.abs(vel[rows, column])
+        top = np.quantile(np.abs(vel[held.rows]), FAST_QUANTILE)
+        return (np.abs(volt[rows, column]) >= LARGE_COMMAND) & (vel[rows, column] * volt[rows, column] > 0) \
+            & (speed >= 0.5 * top)
     if name == "after_reversal":
         flip = np.sign(volt[rows, column]) * np.sign(volt[rows, np.maximum(column - 3, 0)]) < 0
         return flip

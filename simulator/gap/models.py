@@ -32,6 +32,12 @@ BASE_EFFECTS = ("viscous_friction", "saturation", "quantization")
 
 METRICS = ("one_step", "rollout_10", "rollout_25", "rollout_50")
 
+COIL_LAG_STARTS = (0.001, 0.003, 0.006)
+"""Coil lags (s) the base motor's fit starts from; the lowest fitting cost wins. A lag started at 0 is
+not fitted at all, and one start finds the nearest minimum: a motor whose drive lags by a few
+milliseconds, fitted without it, had a stiff tyre wind-up stand in for the lag (10-12 % of a gap of
+0.0025 rev: a null case answered wrong). The fit may take the lag to 0 where the data show none."""
+
 
 @dataclass(frozen=True)
 class FitSettings:
@@ -212,8 +218,11 @@ def simulator_under_test(spec: str, fit_part: Recording, real_files: list[str], 
         return Model(f"physics plant {Path(rest).name}", params, gain, note="as given (not refitted)")
     if kind == "physics":
         params = base_params(fit_part, base)
-        model = fit_model(f"physics plant, base effects ({', '.join(base)})", params, build_episodes(fit_part),
-                          settings, fit_observer=True)
+        episodes = build_episodes(fit_part)
+        fits = [fit_model(f"physics plant, base effects ({', '.join(base)})",
+                          params.with_values(motor={"electrical_time_constant_s": lag}), episodes, settings,
+                          fit_observer=True) for lag in COIL_LAG_STARTS]
+        model = min(fits, key=lambda m: m.fit_result.cost)
         model.note = "identified on the fitting part"
         return model
     raise GapError(f"--sim: '{spec}' names no simulator; use knn:FILES, physics or physics:PARAMS")

@@ -20,11 +20,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
-import numpy as np
 
-from simulator.gap.judge import SelectSettings, Trial, judge, per_episode, tied
+from simulator.gap.judge import SelectSettings, Trial, judge, scored, tied
 from simulator.gap.lookalike import decide, groups_of, tie_reason
-from simulator.gap.models import FitSettings, Model, Starts, combined, fit_model, squared_errors
+from simulator.gap.models import FitSettings, Model, Starts, fit_model
 from simulator.plant.fidelity import Episodes
 from simulator.plant.fitting import EFFECT_FIT_PARAMS, Objective
 
@@ -39,17 +38,17 @@ def joint_refit(trial: Trial, fit_episodes: Episodes, objective: Objective, held
     model = fit_model(trial.model.name, trial.model.params, fit_episodes, settings, trial.model.observer_gain, objective)
     if model.fit_result.cost >= trial.model.fit_result.cost:
         return trial
-    errors = squared_errors(model, held)
-    return replace(trial, model=model, episode_errors=per_episode(combined(errors), held), errors=errors)
+    new = scored(model, held)
+    return replace(trial, model=model, episode_errors=new.episode_errors, errors=new.errors)
 
 
 PAIR_CANDIDATES = 5
 """A round's best candidates (by penalised gain, significant or undecided) whose pairs are fitted together."""
 
 
-def best_pair(trials: list[Trial], winner: Trial | None, before: np.ndarray, fit_episodes: Episodes,
+def best_pair(trials: list[Trial], winner: Trial | None, before: Trial, fit_episodes: Episodes,
               objective: Objective, held: Starts, fit_settings: FitSettings, settings: SelectSettings,
-              whole: np.ndarray, hold: tuple[str, ...] = (), log=print) -> tuple[Trial, Trial] | None:
+              whole: Trial, hold: tuple[str, ...] = (), log=print) -> tuple[Trial, Trial] | None:
     """The small-set search of forward selection: two effects missing at once each take part of the
     gap, and alone the larger often takes the other's share too (friction standing in for a dead zone
     beside a periodic torque), so the round's one winner and the effect found on top of it are not
@@ -71,7 +70,7 @@ def best_pair(trials: list[Trial], winner: Trial | None, before: np.ndarray, fit
             for alone in beats:
                 check = Trial(b.effect, pair.model, pair.episode_errors, pair.errors,
                               a.n_params + b.n_params - alone.n_params)
-                judge(check, alone.episode_errors, settings, whole)
+                judge(check, alone, settings, whole)
                 verdicts.append(check)
             both = all(v.status == "significant" for v in verdicts)
             log(f"gap: {a.effect} and {b.effect} together: " + ", ".join(
@@ -86,7 +85,7 @@ def best_pair(trials: list[Trial], winner: Trial | None, before: np.ndarray, fit
                             - settings.penalty_per_parameter * (entry[0].n_params + entry[1].n_params))
     if hold:
         pair = joint_refit(pair, fit_episodes, objective, held, fit_settings)
-    judge(pair, a.episode_errors, settings, whole)
+    judge(pair, a, settings, whole)
     pair.notes.append(f"found as a pair with {a.effect}: together they close {100 * verdicts[0].improvement:.0f} % "
                       f"[{100 * verdicts[0].ci[0]:.0f}, {100 * verdicts[0].ci[1]:.0f}] of the gap {a.effect} leaves "
                       f"and {100 * verdicts[1].improvement:.0f} % of the gap {pair.effect} leaves alone")
@@ -103,8 +102,7 @@ def fit_pair(a: Trial, b: Trial, fit_episodes: Episodes, objective: Objective, h
     if model.fit_result.cost > min(a.model.fit_result.cost, b.model.fit_result.cost):
         other = _fit_onto(b, a, fit_episodes, objective, fit_settings, hold)
         model = min([model, other], key=lambda m: m.fit_result.cost)
-    errors = squared_errors(model, held)
-    return Trial(b.effect, model, per_episode(combined(errors), held), errors, b.n_params)
+    return scored(model, held, b.effect, b.n_params)
 
 
 def _fit_onto(base: Trial, added: Trial, fit_episodes: Episodes, objective: Objective, fit_settings: FitSettings,
@@ -126,7 +124,7 @@ class Settled:
 
 
 def settle_members(first: Trial, both: Trial, trials: list[Trial], fit_episodes: Episodes, objective: Objective,
-                   held: Starts, fit_settings: FitSettings, settings: SelectSettings, whole: np.ndarray,
+                   held: Starts, fit_settings: FitSettings, settings: SelectSettings, whole: Trial,
                    hold: tuple[str, ...] = (), log=print) -> Settled:
     """Each member of the pair (``first`` alone, ``both`` the pair) against the round's candidates of its
     look-alike group, each fitted with the same partner: ``lookalike.decide`` on the
@@ -145,7 +143,7 @@ def settle_members(first: Trial, both: Trial, trials: list[Trial], fit_episodes:
         rivals = [t for t in trials if groups_of(member, t.effect) and t.effect not in (first.effect, both.effect)]
         for rival in rivals:
             swapped = fit_pair(partner, rival, fit_episodes, objective, held, fit_settings, hold)
-            judge(swapped, partner.episode_errors, settings, whole)
+            judge(swapped, partner, settings, whole)
             if swapped.status != "significant":
                 log(f"gap: pair look-alikes: {rival.effect} beside {partner.effect} "
                     f"{100 * swapped.improvement:+.1f}% [{100 * swapped.ci[0]:+.1f}, {100 * swapped.ci[1]:+.1f}]: "
@@ -158,7 +156,7 @@ def settle_members(first: Trial, both: Trial, trials: list[Trial], fit_episodes:
                 log(f"gap: pair look-alikes: {decision.sentence}")
                 if hold:
                     swapped = joint_refit(swapped, fit_episodes, objective, held, fit_settings)
-                    judge(swapped, partner.episode_errors, settings, whole)
+                    judge(swapped, partner, settings, whole)
                 swapped.notes.append(f"found as a pair with {partner.effect}; {decision.sentence}")
                 remaining = [t for t in trials if t.effect != member]
                 return settle_members(partner, swapped, remaining, fit_episodes, objective, held, fit_settings,

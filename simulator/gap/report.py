@@ -112,7 +112,9 @@ def markdown_report(report: dict, figures: list[str]) -> str:
                      f"[{100 * member['ci_of_whole'][0]:.1f}, {100 * member['ci_of_whole'][1]:.1f}], "
                      f"{100 * member['of_remaining']:.1f} % [{100 * member['ci_of_remaining'][0]:.1f}, "
                      f"{100 * member['ci_of_remaining'][1]:.1f}] of what remained when it was added"
-                     + "".join(f"; {note}" for note in member["decided_by"]))
+                     + "".join(f"; {note}" for note in member["decided_by"])
+                     + (f"; **tied with {', '.join(member['tied_with'])}** beside the final partners: "
+                        f"{member['tie_reason']}" if member.get("tied_with") else ""))
     if verdict.get("order"):
         lines.append("")
     if "undecided" in verdict:

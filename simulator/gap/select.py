@@ -21,7 +21,8 @@ an episode are correlated; episodes are the independent units):
   replaced where the telling starts favour the look-alike, tied where they cannot tell;
 * the **final look-alikes** (``swap_lookalikes``): with two effects or more, after the backward
   step, each chosen effect meets its look-alikes again beside the final partners (a partner found
-  or pruned after the member's own check changes what the member must explain).
+  or pruned after the member's own check changes what the member must explain): replaced where the
+  telling starts favour the look-alike, reported tied beside it where they cannot tell.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ from simulator.gap.judge import (  # noqa: F401  (SelectSettings, Trial, tied: p
     Trial,
     judge,
     penalised,
-    per_episode,
+    scored,
     tied,
 )
 from simulator.gap.lookalike import GROUPS, decide, tie_reason
@@ -44,9 +45,7 @@ from simulator.gap.models import (
     FitSettings,
     Model,
     Starts,
-    combined,
     fit_model,
-    squared_errors,
 )
 from simulator.plant import EFFECTS, PlantParams
 from simulator.plant.fidelity import Episodes
@@ -85,11 +84,14 @@ class Selection:
     """Chosen in a forward round, taken out again by ``prune``."""
     swaps: dict[str, "Swap"] = field(default_factory=dict)
     """Chosen effects a look-alike replaced beside the final partners (``swap_lookalikes``), by the one replaced."""
+    member_ties: dict[str, list[tuple[str, str]]] = field(default_factory=dict)
+    """Chosen effects a look-alike explains as well beside the final partners (``swap_lookalikes``), by
+    the member: (the look-alike, why the data cannot tell them apart and what would settle it)."""
     pruned_model: Model | None = None
     """The final model once ``prune`` or ``swap_lookalikes`` changed it."""
-    taken_out: dict[str, tuple[Model, Model, np.ndarray]] = field(default_factory=dict)
-    """Per chosen effect: (the final model it was taken out of, that model without it refitted, its
-    per-episode held-out errors): ``without`` fits each once for ``prune`` and ``swap_lookalikes``."""
+    taken_out: dict[str, tuple[Model, Trial]] = field(default_factory=dict)
+    """Per chosen effect: (the final model it was taken out of, that model without it refitted and
+    scored held out): ``taken_out`` fits each once for ``prune`` and ``swap_lookalikes``."""
 
     def chosen_so_far(self) -> list[str]:
         return [r.winner.effect for r in self.rounds if r.winner is not None]
@@ -186,8 +188,7 @@ def run_trial(base: Model, effect: str, fit_episodes: Episodes, objective: Objec
         retry = fit_model(f"{base.name} + {effect}", start, fit_episodes, settings, base.observer_gain, objective,
                           fixed=fixed)
         best = min([best, retry], key=lambda m: m.fit_result.cost)
-    errors = squared_errors(best, held)
-    return Trial(effect, best, per_episode(combined(errors), held), errors, free_count(effect))
+    return scored(best, held, effect, free_count(effect))
 
 
 WEAK_STARTS = {
@@ -210,14 +211,15 @@ def select(reference: Model, fit_episodes: Episodes, held: Starts, fit_settings:
     while len(selection.chosen_so_far()) < settings.max_effects:
         names, excluded = candidates(current)
         selection.excluded.update(excluded)
-        before = per_episode(combined(squared_errors(current, held)), held)
-        whole = before if whole is None else whole
+        now = scored(current, held)
+        before = now.episode_errors
+        whole = now if whole is None else whole
         base_cost = float(np.mean(objective.residuals(current.params, current.observer_gain) ** 2))
         hold = tuple(selection.chosen_so_far())
         trials = []
         for effect in names:
             trial = run_trial(current, effect, fit_episodes, objective, held, fit_settings, base_cost, hold)
-            judge(trial, before, settings, whole)
+            judge(trial, now, settings, whole)
             log(f"gap: + {effect:<17} held-out improvement {100 * trial.improvement:+6.1f}% "
                 f"[{100 * trial.ci[0]:+.1f}, {100 * trial.ci[1]:+.1f}] {trial.status}")
             trials.append(trial)
@@ -228,7 +230,7 @@ def select(reference: Model, fit_episodes: Episodes, held: Starts, fit_settings:
             winner = joint_refit(winner, fit_episodes, objective, held, fit_settings)
         pair = None
         if len(selection.chosen_so_far()) + 2 <= settings.max_effects:
-            pair = best_pair(trials, winner, before, fit_episodes, objective, held, fit_settings, settings, whole,
+            pair = best_pair(trials, winner, now, fit_episodes, objective, held, fit_settings, settings, whole,
                              hold, log)
         if pair is not None:  # two effects that each explain what the other leaves: both are found, in this order
             settled = settle_members(*pair, trials, fit_episodes, objective, held, fit_settings, settings, whole,
@@ -281,7 +283,7 @@ def choose(trials: list[Trial], held: Starts, before: np.ndarray, settings: Sele
 
 
 def prune(selection: Selection, fit_episodes: Episodes, objective: Objective, held: Starts,
-          fit_settings: FitSettings, settings: SelectSettings, whole: np.ndarray, log=print) -> None:
+          fit_settings: FitSettings, settings: SelectSettings, whole: Trial, log=print) -> None:
     """The backward half of stepwise selection: each chosen effect is taken out of the final model and
     the rest refitted; an effect whose removal costs no significant gain goes (an early pick that a
     later one explains better, e.g. friction standing in for a dead zone)."""
@@ -289,32 +291,32 @@ def prune(selection: Selection, fit_episodes: Episodes, objective: Objective, he
         final = selection.final
         if len(selection.chosen) < 2:
             return
-        without, base = taken_out(selection, effect, fit_episodes, objective, held, fit_settings)
-        check = Trial(effect, final, per_episode(combined(squared_errors(final, held)), held), {}, free_count(effect))
-        judge(check, base, settings, whole)
+        without = taken_out(selection, effect, fit_episodes, objective, held, fit_settings)
+        check = scored(final, held, effect, free_count(effect))
+        judge(check, without, settings, whole)
         log(f"gap: - {effect:<17} held-out gain of keeping it {100 * check.improvement:+6.1f}% "
             f"[{100 * check.ci[0]:+.1f}, {100 * check.ci[1]:+.1f}] {'kept' if check.status == 'significant' else 'dropped'}")
         if check.status != "significant":
             selection.dropped.append(effect)
-            selection.pruned_model = without
+            selection.pruned_model = without.model
 
 
 def taken_out(selection: Selection, effect: str, fit_episodes: Episodes, objective: Objective, held: Starts,
-              fit_settings: FitSettings) -> tuple[Model, np.ndarray]:
-    """The final model with ``effect`` taken out and the rest refitted, and its per-episode held-out
-    errors; fitted once per final model (``prune`` and ``swap_lookalikes`` both ask)."""
+              fit_settings: FitSettings) -> Trial:
+    """The final model with ``effect`` taken out and the rest refitted, scored held out; fitted once per
+    final model (``prune`` and ``swap_lookalikes`` both ask)."""
     final = selection.final
     cached = selection.taken_out.get(effect)
     if cached is None or cached[0] is not final:
         without = fit_model(f"{final.name} - {effect}", final.params.with_effects(off=[effect]), fit_episodes,
                             fit_settings, final.observer_gain, objective)
-        cached = (final, without, per_episode(combined(squared_errors(without, held)), held))
+        cached = (final, scored(without, held))
         selection.taken_out[effect] = cached
-    return cached[1], cached[2]
+    return cached[1]
 
 
 def swap_lookalikes(selection: Selection, reference: Model, fit_episodes: Episodes, objective: Objective,
-                    held: Starts, fit_settings: FitSettings, settings: SelectSettings, whole: np.ndarray,
+                    held: Starts, fit_settings: FitSettings, settings: SelectSettings, whole: Trial,
                     log=print) -> None:
     """Each chosen effect against its look-alikes beside the *final* partners. A round's look-alike check
     compares a member beside the partners of that round; a partner added or pruned later changes what
@@ -322,7 +324,8 @@ def swap_lookalikes(selection: Selection, reference: Model, fit_episodes: Episod
     later replaces), so with two effects or more the check is made again on the final set: the member
     is taken out, each look-alike not chosen fitted in its place with everything refitted, and a
     look-alike that earns its place (significant against the set without either) and that the telling
-    starts favour (``lookalike.decide``) replaces the member."""
+    starts favour (``lookalike.decide``) replaces the member; one they cannot tell from it, whose held-out
+    errors tie with the member's, is reported beside it (``Selection.member_ties``), the member named."""
     for member in list(selection.chosen):
         final = selection.final
         chosen = selection.chosen
@@ -331,24 +334,27 @@ def swap_lookalikes(selection: Selection, reference: Model, fit_episodes: Episod
                   and not final.params.enabled(e)]
         if not rivals:
             continue
-        final_errors = squared_errors(final, held)
-        mine = Trial(member, final, per_episode(combined(final_errors), held), final_errors, free_count(member))
-        without, without_errors = taken_out(selection, member, fit_episodes, objective, held, fit_settings)
+        mine = scored(final, held, member, free_count(member))
+        without = taken_out(selection, member, fit_episodes, objective, held, fit_settings)
         for rival in dict.fromkeys(rivals):
-            fits = [fit_model(f"{without.name} + {rival}", start, fit_episodes, fit_settings, final.observer_gain,
-                              objective) for start in trial_starts(without.params, rival, fit_episodes, reference)]
+            fits = [fit_model(f"{without.model.name} + {rival}", start, fit_episodes, fit_settings, final.observer_gain,
+                              objective) for start in trial_starts(without.model.params, rival, fit_episodes, reference)]
             model = min(fits, key=lambda m: m.fit_result.cost)
-            errors = squared_errors(model, held)
-            theirs = Trial(rival, model, per_episode(combined(errors), held), errors, free_count(rival))
-            judge(theirs, without_errors, settings, whole)
+            theirs = scored(model, held, rival, free_count(rival))
+            judge(theirs, without, settings, whole)
             decision = decide(mine, theirs, held, settings) if theirs.status == "significant" else None
             log(f"gap: final look-alikes: {rival} in the place of {member}: held-out gain "
                 f"{100 * theirs.improvement:+.1f}% [{100 * theirs.ci[0]:+.1f}, {100 * theirs.ci[1]:+.1f}] "
                 f"{theirs.status}" + (f"; {decision.sentence}" if decision is not None else ""))
+            if decision is not None and decision.winner is None and tied(mine, theirs, without.episode_errors, settings):
+                reason = tie_reason(mine, [theirs], held, without.episode_errors, settings)
+                selection.member_ties.setdefault(member, []).append((rival, reason))
+                log(f"gap: final look-alikes: {member} and {rival}, each beside the final partners, are tied")
             if decision is None or decision.winner != rival:
                 continue
+            selection.member_ties.pop(member, None)  # the look-alike takes the place: the member's ties go with it
             theirs.notes.append(f"in the place of {member} beside {', '.join(e for e in chosen if e != member)}; "
                                 f"{decision.sentence}")
-            selection.swaps[member] = Swap(theirs, without_errors)  # members come from the forward rounds
+            selection.swaps[member] = Swap(theirs, without.episode_errors)  # members come from the forward rounds
             selection.pruned_model = model
             break

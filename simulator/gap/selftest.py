@@ -10,7 +10,10 @@ that no data can reveal, ``viscous_friction`` (its damping is one number with th
 constant), is right when the diagnosis names nothing. Each case also reports the withheld effect's
 *footprint* on its held-out data (how far the true plant's 50-step predictions move when the effect
 is switched off); the summary gives top-1 over all cases and over the cases where the footprint
-is at least ``VISIBLE`` (an effect the data barely touch cannot be named by any method).
+is at least ``VISIBLE`` (an effect the data barely touch cannot be named by any method). The second
+motor model's effects cannot be switched off in a rollout here; for them the simulator's own
+held-out 50-step gap stands in: where the base model, fitted without the effect, already predicts
+within ``VISIBLE``, no effect of that size is left in the data to name.
 """
 
 from __future__ import annotations
@@ -200,11 +203,10 @@ def run_case(case: Case, settings: SelftestSettings, network: QNetwork | None, l
               "named": named, "tied_with": verdict["tied_with"], "right": bool(right),
               "shrink_rollout_50": 1 - shrink[1] / shrink[0], "rollout_50": shrink,
               "parameter_error": parameter_error(case, verdict["params"]) if case.truth is not None else {},
-              "seconds": round(time.time() - began, 1), "transitions": len(real), "footprint_rollout_50": trace,
-              "visible": True if trace is None else trace >= VISIBLE}
+              "seconds": round(time.time() - began, 1), "transitions": len(real), "footprint_rollout_50": trace}
     if len(case.effects) > 1 and case.truth is not None:  # each member's own footprint: is each one visible?
         result["member_footprints"] = {e: footprint(case, real, diagnosis_settings, (e,)) for e in case.effects}
-        result["visible"] = min(result["member_footprints"].values()) >= VISIBLE
+    result["visible"] = is_visible(result)
     log(f"selftest: {case.engine[:5]} {'+'.join(case.effects) or '(nothing)':<30} {case.policy:<6} -> {verdict['decision']:<22} "
         f"{', '.join(named) or '-'}{' ~ ' + ', '.join(verdict['tied_with']) if verdict['tied_with'] else ''} "
         f"{'RIGHT' if right else 'wrong'}  50-step shrink {100 * result['shrink_rollout_50']:.0f} % "
@@ -215,6 +217,22 @@ def run_case(case: Case, settings: SelftestSettings, network: QNetwork | None, l
 VISIBLE = 0.005
 """Footprint (rev) below which a withheld effect counts as invisible in a case's data: a sixth of
 the identified plant's 50-step error on the real cart (0.031 rev), where it would drown."""
+
+
+def is_visible(result: dict) -> bool:
+    """Whether a case's data show its withheld effects: each member's footprint (or the effect's) at
+    least ``VISIBLE``; where none can be measured (the second model), the simulator's own held-out
+    50-step gap; never where the recording cannot support a diagnosis at all (a GapError). A null case
+    (nothing withheld) is never left out: it is judged by what it names."""
+    if not result["effects"]:
+        return True
+    if "reason" in result:
+        return False
+    if result.get("member_footprints"):
+        return min(result["member_footprints"].values()) >= VISIBLE
+    if result.get("footprint_rollout_50") is not None:
+        return result["footprint_rollout_50"] >= VISIBLE
+    return result["rollout_50"][0] >= VISIBLE
 
 
 def footprint(case: Case, real, settings: DiagnosisSettings, effects: tuple[str, ...] | None = None) -> float:
@@ -265,10 +283,9 @@ def selftest_summary(results: list[dict]) -> dict:
         confusion.setdefault(f"{r['effects'][0]}" + ("/other" if r.get("engine") == "other" else ""),
                              Counter())[label] += 1
     detectable = [r for r in singles if r["effects"][0] not in UNDETECTABLE]
-    for r in results:  # a recording that cannot support a diagnosis at all (GapError) shows no effect either
-        if r["decision"] == "cannot decide" and "reason" in r:
-            r["visible"] = False
-    visible = [r for r in detectable if r.get("visible", True)]
+    for r in results:  # the rule of today, also on records written before it
+        r["visible"] = is_visible(r)
+    visible = [r for r in detectable if r["visible"]]
     shrinks = [r["shrink_rollout_50"] for r in detectable if r["right"]]
     errors = [v for r in results for v in r["parameter_error"].values()]
 
@@ -284,16 +301,17 @@ def selftest_summary(results: list[dict]) -> dict:
         "top1_visible_cases": len(visible),
         "top1_by_engine": {e: share([r for r in visible if r.get("engine", "library") == e])
                            for e in ("library", "other")},
-        "invisible_cases": [f"{r['effects'][0]}/{r['policy']}: " + (r["reason"] if "reason" in r else
-                                                                 f"footprint {r.get('footprint_rollout_50') or 0:.4f} rev")
-                            for r in singles if not r.get("visible", True)],
+        "invisible_cases": [f"{r['effects'][0]}/{r['policy']}: " + (
+            r["reason"] if "reason" in r else f"footprint {r['footprint_rollout_50']:.4f} rev"
+            if r.get("footprint_rollout_50") is not None else f"the simulator's own 50-step gap {r['rollout_50'][0]:.4f} rev")
+            for r in singles if not r["visible"]],
         "pair_cases": len(pairs),
         "pair_accuracy": share(pairs),
-        "pair_accuracy_visible": share([r for r in pairs if r.get("visible", True)]),
+        "pair_accuracy_visible": share([r for r in pairs if r["visible"]]),
         "pairs_with_an_invisible_member": [
             f"{'+'.join(r['effects'])}/{r['policy']}: " + ", ".join(f"{e} {v:.4f} rev" for e, v in
                                                              r.get("member_footprints", {}).items())
-            for r in pairs if not r.get("visible", True)],
+            for r in pairs if not r["visible"]],
         "null_cases": len(nulls),
         "null_accuracy": share(nulls),
         "median_shrink_rollout_50": float(np.median(shrinks)) if shrinks else float("nan"),

@@ -149,18 +149,18 @@ def test_a_clear_gain_is_significant_and_a_noisy_one_asks_for_more_data():
     rng = np.random.default_rng(0)
     before = rng.uniform(1.0, 2.0, 40)
     clear = trial(before * 0.5)
-    judge(clear, before, SelectSettings())
+    judge(clear, trial(before), SelectSettings())
     assert clear.status == "significant" and 0.45 < clear.improvement < 0.55
     few = rng.uniform(0.5, 5.0, 6)
     noisy = trial(few * rng.uniform(0.0, 1.6, 6))  # helps on average, wildly unevenly
-    judge(noisy, few, SelectSettings())
+    judge(noisy, trial(few), SelectSettings())
     if noisy.improvement > 0.04:
         assert noisy.status in ("undecided", "significant")
     noisy.episode_errors = few * np.r_[0.2, 1.5, 0.3, 1.4, 0.6, 1.2]
-    judge(noisy, few, SelectSettings())
+    judge(noisy, trial(few), SelectSettings())
     assert noisy.status == "undecided" and noisy.need_more_episodes > 0
     useless = trial(before * 1.01)
-    judge(useless, before, SelectSettings())
+    judge(useless, trial(before), SelectSettings())
     assert useless.status == "no gain"
 
 

@@ -36,6 +36,9 @@ LINE_RATIO = 20.0
 """A residual line at least this many times the median power of the scan is a periodic torque: with
 no periodic structure the largest of 80 powers is about 6x their median (exponential powers)."""
 CYCLES = np.arange(1, 81)
+MAX_EPISODES_QUOTED = 10
+"""The episodes a tie would need are quoted up to this many times those held out: beyond, the
+difference is too close to none for the count to mean anything (one case asked for 143,908)."""
 LARGE_COMMAND = 0.5
 """A command at least this large is what a command limit cuts (the fits bound the limit to 0.3-1.0)."""
 FAST_QUANTILE = 0.99
@@ -154,6 +157,8 @@ def decide(a: Trial, b: Trial, held: Starts, settings: SelectSettings) -> Decisi
     n = len(ea)
     half = (high - low) / 2
     needed = None if abs(estimate) < 1e-9 else max(1, math.ceil(n * (half / abs(estimate)) ** 2) - n)
+    if needed is not None and needed > MAX_EPISODES_QUOTED * n:
+        needed = None  # a difference this close to none gives no count worth quoting: the experiment alone
     return Decision(None, f"cannot tell {a.effect} from {b.effect}: {where}", group.experiment, needed)
 
 

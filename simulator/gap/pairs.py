@@ -125,12 +125,16 @@ class Settled:
 
 def settle_members(first: Trial, both: Trial, trials: list[Trial], fit_episodes: Episodes, objective: Objective,
                    held: Starts, fit_settings: FitSettings, settings: SelectSettings, whole: Trial,
-                   hold: tuple[str, ...] = (), log=print) -> Settled:
+                   hold: tuple[str, ...] = (), log=print, seen: frozenset = frozenset()) -> Settled:
     """Each member of the pair (``first`` alone, ``both`` the pair) against the round's candidates of its
     look-alike group, each fitted with the same partner: ``lookalike.decide`` on the
     two pairs' held-out errors where the look-alikes part ways. A look-alike the telling starts favour
-    replaces the member; two pairs the data cannot tell apart are a tie (the member stays named, the
-    look-alike is reported with the reason and the experiment that would settle it)."""
+    replaces the member, and the new pair is settled in turn: its other member may meet the one just
+    replaced (friction paired with a tyre twist, the friction replaced by chain slack: the twist then
+    meets the friction beside the slack); a pair already settled (``seen``) is not gone back to. Two
+    pairs the data cannot tell apart are a tie (the member stays named, the look-alike is reported
+    with the reason and the experiment that would settle it)."""
+    seen = seen | {frozenset((first.effect, both.effect))}
     alone = {t.effect: t for t in trials}
     ties: list[str] = []
     reasons: list[str] = []
@@ -140,7 +144,8 @@ def settle_members(first: Trial, both: Trial, trials: list[Trial], fit_episodes:
             continue
         # every look-alike, whatever it gained alone: a lock that gains nothing on top of the round's base
         # may explain, beside the partner, what the member does
-        rivals = [t for t in trials if groups_of(member, t.effect) and t.effect not in (first.effect, both.effect)]
+        rivals = [t for t in trials if groups_of(member, t.effect) and t.effect not in (first.effect, both.effect)
+                  and frozenset((partner.effect, t.effect)) not in seen]
         for rival in rivals:
             swapped = fit_pair(partner, rival, fit_episodes, objective, held, fit_settings, hold)
             judge(swapped, partner, settings, whole)
@@ -158,9 +163,8 @@ def settle_members(first: Trial, both: Trial, trials: list[Trial], fit_episodes:
                     swapped = joint_refit(swapped, fit_episodes, objective, held, fit_settings)
                     judge(swapped, partner, settings, whole)
                 swapped.notes.append(f"found as a pair with {partner.effect}; {decision.sentence}")
-                remaining = [t for t in trials if t.effect != member]
-                return settle_members(partner, swapped, remaining, fit_episodes, objective, held, fit_settings,
-                                      settings, whole, hold, log)
+                return settle_members(partner, swapped, trials, fit_episodes, objective, held, fit_settings,
+                                      settings, whole, hold, log, seen)
             if decision is not None and decision.winner == member:
                 log(f"gap: pair look-alikes: {decision.sentence}")
                 (first if member == first.effect else both).notes.append(decision.sentence)

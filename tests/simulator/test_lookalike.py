@@ -173,3 +173,17 @@ def test_a_case_counts_as_showing_its_effect_by_its_footprint_or_else_by_the_sim
     assert not is_visible(pair)
     assert not is_visible({**other, "rollout_50": None, "reason": "only 1 held-out episode has 51 recorded steps"})
     assert is_visible({"effects": [], "footprint_rollout_50": None, "rollout_50": [0.0001, 0.0001]})
+
+
+def test_a_look_alike_tie_too_close_to_call_names_the_experiment_without_an_absurd_count():
+    starts = held()
+    rng = np.random.default_rng(6)
+    good = {f"rollout_{h}": rng.uniform(1.0, 2.0, len(starts)) for h in (10, 25, 50)}
+    alike = {k: v * rng.uniform(0.7, 1.3, len(v)) for k, v in good.items()}
+    telling = subset_mask("rest_after_move", starts)  # the twist and the friction part ways there, over 10 steps
+    ratio = good["rollout_10"][telling].sum() / alike["rollout_10"][telling].sum()
+    alike = {k: v * ratio * (1 + 1e-5) for k, v in alike.items()}  # as good to 1e-5 overall, unevenly per start
+    decision = decide(trial("coulomb_friction", good), trial("tyre_windup", alike), starts, SelectSettings())
+    episodes = len(np.unique(starts.rows))
+    assert decision.winner is None and decision.experiment
+    assert decision.episodes_needed is None or decision.episodes_needed <= 10 * episodes

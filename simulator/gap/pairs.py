@@ -20,7 +20,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
-
 from simulator.gap.judge import SelectSettings, Trial, judge, scored, tied
 from simulator.gap.lookalike import decide, groups_of, tie_reason
 from simulator.gap.models import FitSettings, Model, Starts, fit_model

@@ -187,11 +187,11 @@ def run_case(case: Case, settings: SelftestSettings, network: QNetwork | None, l
         diagnosis = diagnose(real, "physics", [], diagnosis_settings, log=lambda line: None)
     except GapError as error:  # the recording cannot support a diagnosis: that is the answer, and it is wrong
         log(f"selftest: {'+'.join(case.effects):<30} {case.policy:<6} -> cannot decide: {error}  wrong")
-        return {"effects": list(case.effects), "policy": case.policy, "seed": case.seed, "engine": case.engine,
-                "visible": False, "decision": "cannot decide",
-                "reason": str(error), "named": [], "tied_with": [], "right": False, "shrink_rollout_50": 0.0,
-                "rollout_50": None, "parameter_error": {}, "seconds": round(time.time() - began, 1),
-                "transitions": len(real)}
+        refused = {"effects": list(case.effects), "policy": case.policy, "seed": case.seed, "engine": case.engine,
+                   "decision": "cannot decide", "reason": str(error), "named": [], "tied_with": [], "right": False,
+                   "shrink_rollout_50": 0.0, "rollout_50": None, "parameter_error": {},
+                   "seconds": round(time.time() - began, 1), "transitions": len(real)}
+        return {**refused, "visible": is_visible(refused)}
     report = diagnosis.report
     verdict = report["verdict"]
     named = list(verdict["effects"])

@@ -17,7 +17,7 @@ import numpy as np
 from protocol.golfcart import Recording
 from simulator.evaluation import PolicyLearner
 from simulator.gap.data import GapError, SplitSettings, episodes_of, split
-from simulator.gap.judge import bootstrap_ratio
+from simulator.gap.judge import MOTOR_SHOWN, bootstrap_ratio, fitted_values
 from simulator.gap.models import (
     BASE_EFFECTS,
     FitSettings,
@@ -128,7 +128,8 @@ def assemble(sim: Model, reference: Model, selection: Selection, before_where: d
                "order": member_shares(selection, settings),
                "decision": _decision(selection), "dropped_again": selection.dropped,
                "replaced_by_lookalike": {member: swap.trial.effect for member, swap in selection.swaps.items()},
-               "params": {effect: effect_params(selection.final.params, effect) for effect in selection.chosen}}
+               "params": {effect: fitted_values(selection.final.params, effect) for effect in selection.chosen},
+               "motor": {k: selection.final.params.motor[k] for k in MOTOR_SHOWN}}
     if last.undecided is not None:
         verdict["undecided"] = {"effect": last.undecided.effect, "improvement": last.undecided.improvement,
                                 "ci": list(last.undecided.ci),
@@ -176,13 +177,6 @@ def member_shares(selection: Selection, settings: DiagnosisSettings) -> list[dic
                     "of_remaining": trial.improvement, "ci_of_remaining": list(trial.ci),
                     "decided_by": trial.notes, "tied_with": [name for name, _ in ties],
                     "tie_reason": "; ".join(reason for _, reason in ties)})
-    return out
-
-
-def effect_params(params: PlantParams, effect: str) -> dict:
-    """An effect's fitted values in the final model, with the refitted motor's."""
-    out = {k: v for k, v in params.effects[effect].items() if k != "enabled"}
-    out["motor"] = {k: params.motor[k] for k in ("speed_per_volt", "time_constant_s")}
     return out
 
 

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from simulator.gap.models import METRICS, Model, Starts, combined, squared_errors
+from simulator.plant import PlantParams
 
 
 @dataclass(frozen=True)
@@ -61,9 +62,18 @@ class Trial:
     """Sentences on how it was decided against a look-alike."""
 
     def params_dict(self) -> dict:
-        out = {k: v for k, v in self.model.params.effects[self.effect].items() if k != "enabled"}
-        out["motor"] = {k: self.model.params.motor[k] for k in ("speed_per_volt", "time_constant_s")}
-        return out
+        return fitted_values(self.model.params, self.effect)
+
+
+MOTOR_SHOWN = ("speed_per_volt", "time_constant_s", "electrical_time_constant_s")
+"""The refitted motor's values a report gives beside an effect's: its gain, its time constant and its coil lag."""
+
+
+def fitted_values(params: PlantParams, effect: str) -> dict:
+    """An effect's fitted values in ``params``, with the refitted motor's (``MOTOR_SHOWN``) under "motor"."""
+    out = {k: v for k, v in params.effects[effect].items() if k != "enabled"}
+    out["motor"] = {k: params.motor[k] for k in MOTOR_SHOWN}
+    return out
 
 
 def per_episode(values: np.ndarray, held: Starts) -> np.ndarray:

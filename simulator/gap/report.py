@@ -130,9 +130,12 @@ def markdown_report(report: dict, figures: list[str]) -> str:
                      f"{r['parameters']} | {r['status']} |")
     if report["excluded"]:
         lines += ["", "Not tried: " + "; ".join(f"`{k}` ({v})" for k, v in report["excluded"].items())]
-    lines += ["", f"![which]({figures[1]})", "", "Fitted parameters of the chosen effects (motor refitted with them):", ""]
+    lines += ["", f"![which]({figures[1]})", "",
+              "Fitted parameters of the chosen effects, and of the motor refitted with them (its coil lag as "
+              "electrical_time_constant_s):", ""]
     for effect, params in verdict["params"].items():
         lines.append(f"- `{effect}`: " + ", ".join(f"{k} {v:.4g}" for k, v in params.items() if not isinstance(v, dict)))
+    lines.append("- the motor: " + ", ".join(f"{k} {v:.4g}" for k, v in verdict["motor"].items()))
     lines += ["", "## How far it shrinks (held out)", "", "| metric | before | after | shrink (90 % interval) |",
               "|---|---|---|---|"]
     for metric in ("one_step", "rollout_10", "rollout_25", "rollout_50"):

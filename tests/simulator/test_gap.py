@@ -190,7 +190,7 @@ def test_phases_and_shares_partition_the_starts():
     assert all(e["ci"][0] <= e["share"] <= e["ci"][1] for e in fifty)
 
 
-def test_a_withheld_effect_is_named_and_the_report_is_written(tmp_path):
+def test_a_withheld_effect_is_named_and_the_report_is_written_with_the_refitted_motor_and_its_coil_lag(tmp_path):
     truth = draw_plant(("coulomb_friction",), np.random.default_rng(4))
     path = recording(truth, episodes=30, policy="pd", seed=4)
     settings = DiagnosisSettings(fit=FitSettings(250, 120, 10), select=SelectSettings(max_effects=1, bootstrap=200),
@@ -206,6 +206,11 @@ def test_a_withheld_effect_is_named_and_the_report_is_written(tmp_path):
     written = write(tmp_path, report, diagnosis.before_grid, diagnosis.after_grid)
     assert {p.name for p in written} >= {"report.json", "report.md", "where_heatmap.png", "report.rrd"}
     assert json.loads((tmp_path / "report.json").read_text())["verdict"]["effects"] == report["verdict"]["effects"]
+    # the refitted motor is shown with its coil lag, the value the final model holds
+    lag = diagnosis.final.params.motor["electrical_time_constant_s"]
+    assert report["verdict"]["motor"]["electrical_time_constant_s"] == lag
+    assert "- the motor: speed_per_volt" in (tmp_path / "report.md").read_text()
+    assert f"electrical_time_constant_s {lag:.4g}" in (tmp_path / "report.md").read_text()
     assert {"/where/rmse_50_before", "/where/rmse_50_after", "/report"} <= rerun_entities(tmp_path / "report.rrd")
 
 

@@ -13,6 +13,7 @@ run's own model and valued by the network at its end:
 |                 | the task defines them (``protocol.task.ramp``), the task's step cost               |
 |                 | (``classify``); a sequence that enters the forbidden set stops there at its cost    |
 | value           | sum of the d step costs + min over actions of the network's Q at the last state     |
+| loops           | a sequence back in a state it passed (outside the goal) is not taken unless all are |
 | action          | the first action of the cheapest sequence (ties go to action 0)                     |
 | before a model  | a lane that has not yet seen both actions acts greedily on the network               |
 | greedy members  | with ``NFQSettings.greedy_members`` = g the first g members of each population have  |
@@ -169,9 +170,11 @@ def _chosen(rows: np.ndarray, policy: GreedyPolicy, models: list[OwnModel | None
     """(L, k) first actions of the cheapest sequences (meaningful in ``lanes``, whose models are ready)."""
     L, k, _ = rows.shape
     s = rows[:, :, None, :]                                        # (L, k, sequences, 4)
-    total, alive = np.zeros((L, k, 1)), np.ones((L, k, 1), bool)
+    total, alive, looped = np.zeros((L, k, 1)), np.ones((L, k, 1), bool), np.zeros((L, k, 1), bool)
+    path = [s]                                                     # the states each sequence has passed
     for _ in range(depth):
-        s, total, alive = (np.repeat(x, 2, axis=2) for x in (s, total, alive))
+        s, total, alive, looped = (np.repeat(x, 2, axis=2) for x in (s, total, alive, looped))
+        path = [np.repeat(x, 2, axis=2) for x in path]
         m = s.shape[2]
         actions = np.broadcast_to(np.tile([0, 1], m // 2), (L, k, m))
         pos, vel = s[..., 0].copy(), s[..., 1].copy()             # lanes without a model keep theirs
@@ -183,11 +186,24 @@ def _chosen(rows: np.ndarray, policy: GreedyPolicy, models: list[OwnModel | None
         total = total + np.where(alive, cost, 0.0)
         s = np.where(alive[..., None], np.stack([pos, vel, voltage, ramp(voltage, actions, task)], axis=-1), s)
         alive = alive & ~forbidden
+        looped |= alive & (cost > 0) & np.any([_same(s, earlier) for earlier in path], axis=0)
+        path.append(s)
     out = policy.q_values(s.reshape(L, -1, 4)[:, :, policy.columns])
     leaf = from_network(torch.from_numpy(np.asarray(out, np.float64)), transform).numpy().min(axis=2)
     total = total + np.where(alive, leaf.reshape(total.shape), 0.0)
+    # a sequence back in a state it passed, outside the goal, paid steps to get nowhere: with every step
+    # outside the goal costing, the optimum never holds such a loop (cut out, the rest costs less), and a
+    # deterministic model's loop is one a stationary controller would go round for good (the 1-NN
+    # simulator's recorded states: a wheel dithering 0, 1, 0, 1 below its breakaway). Taken only where
+    # every sequence loops.
+    total = np.where(looped & ~looped.all(axis=2, keepdims=True), np.inf, total)
     half = total.shape[2] // 2
     return (total[..., half:].min(axis=2) < total[..., :half].min(axis=2)).astype(np.int64)
+
+
+def _same(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Rows equal to within rounding (a command ramped up then down is not bit for bit the same)."""
+    return (np.abs(a - b) <= 1e-9).all(axis=-1)
 
 
 def lookahead_chooser(models: list[OwnModel | None], depth: int, task: TaskSettings, transform: str) -> Chooser:

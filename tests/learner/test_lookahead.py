@@ -58,6 +58,30 @@ def test_a_sequence_that_enters_the_forbidden_set_costs_the_failure_and_is_not_t
     assert lookahead_actions(rows, flat_policy(), [model], 2, TASK, "log").tolist() == [[0]]
 
 
+def test_a_sequence_back_in_a_state_it_passed_is_not_taken_though_it_looks_cheapest():
+    """From (-0.2, 0, 0.2, pending 0.3) the model's 0 then 1 comes back to the start (a wheel dithering
+    below its breakaway in a deterministic model); the network rates states nearer -0.2 cheaper, so the
+    loop is the cheapest sequence (2 steps' cost and the start's Q). Cut out, the cheapest is 1, 1
+    (3 steps' cost, the same Q); every other sequence lands at +0.3, which the network rates dearer."""
+    model = model_of([((-0.2, 0.0, 0.2), 0, (-0.21, 0.0)), ((-0.21, 0.0, 0.3), 1, (-0.2, 0.0)),
+                      ((-0.2, 0.0, 0.2), 1, (0.2, 0.0)), ((-0.21, 0.0, 0.3), 0, (0.3, 0.0))])
+    rows = np.array([[[-0.2, 0.0, 0.2, 0.3]]])
+    first = np.zeros((1, 5, 4), np.float32)
+    first[0, 0, 0] = 4.0                                  # pos -> hidden unit 0
+    second = np.zeros((1, 4, 1), np.float32)
+    second[0, 0, 0] = 4.0                                 # hidden unit 0 -> Q: the larger pos, the dearer
+    policy = GreedyPolicy([(first, np.zeros((1, 1, 4), np.float32)), (second, np.zeros((1, 1, 1), np.float32))],
+                          None, ("pos", "vel", "voltage", "pending"))
+    q = policy.q_values(np.array([[[-0.2, 0.0, 0.2, 0.3], [0.3, 0.0, 0.2, 0.1]]]))
+    assert (q[0, 0] < q[0, 1]).all()
+    assert lookahead_actions(rows, policy, [model], 2, TASK, "log").tolist() == [[1]]
+    # in the goal a sequence that comes back costs nothing: it is rest, not a loop to avoid (cut out,
+    # the cheapest would be 1, 1: out to +0.3 and back)
+    resting = model_of([((0.0, 0.0, 0.0), 0, (0.0, 0.0)), ((0.0, 0.0, 0.1), 1, (0.0, 0.0)),
+                        ((0.0, 0.0, 0.0), 1, (0.3, 0.0)), ((0.0, 0.0, 0.1), 0, (0.3, 0.0))])
+    assert lookahead_actions(np.array([[[0.0, 0.0, 0.0, 0.1]]]), policy, [resting], 2, TASK, "log").tolist() == [[0]]
+
+
 def test_a_lane_whose_model_has_not_seen_both_actions_acts_greedily():
     one_sided = model_of([((0.2, 0.0, 0.0), 1, (0.0, 0.0))])
     assert not one_sided.ready()

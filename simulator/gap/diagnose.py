@@ -17,7 +17,7 @@ import numpy as np
 from protocol.golfcart import Recording
 from simulator.evaluation import PolicyLearner
 from simulator.gap.data import GapError, SplitSettings, episodes_of, split
-from simulator.gap.judge import MOTOR_SHOWN, bootstrap_ratio, fitted_values
+from simulator.gap.judge import bootstrap_ratio, fitted_values, motor_values
 from simulator.gap.models import (
     BASE_EFFECTS,
     FitSettings,
@@ -129,7 +129,7 @@ def assemble(sim: Model, reference: Model, selection: Selection, before_where: d
                "decision": _decision(selection), "dropped_again": selection.dropped,
                "replaced_by_lookalike": {member: swap.trial.effect for member, swap in selection.swaps.items()},
                "params": {effect: fitted_values(selection.final.params, effect) for effect in selection.chosen},
-               "motor": {k: selection.final.params.motor[k] for k in MOTOR_SHOWN}}
+               "motor": motor_values(selection.final.params)}
     if last.undecided is not None:
         verdict["undecided"] = {"effect": last.undecided.effect, "improvement": last.undecided.improvement,
                                 "ci": list(last.undecided.ci),

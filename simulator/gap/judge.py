@@ -69,10 +69,15 @@ MOTOR_SHOWN = ("speed_per_volt", "time_constant_s", "electrical_time_constant_s"
 """The refitted motor's values a report gives beside an effect's: its gain, its time constant and its coil lag."""
 
 
+def motor_values(params: PlantParams) -> dict:
+    """The motor's values a report gives (``MOTOR_SHOWN``)."""
+    return {k: params.motor[k] for k in MOTOR_SHOWN}
+
+
 def fitted_values(params: PlantParams, effect: str) -> dict:
-    """An effect's fitted values in ``params``, with the refitted motor's (``MOTOR_SHOWN``) under "motor"."""
+    """An effect's fitted values in ``params``, with the refitted motor's under "motor"."""
     out = {k: v for k, v in params.effects[effect].items() if k != "enabled"}
-    out["motor"] = {k: params.motor[k] for k in MOTOR_SHOWN}
+    out["motor"] = motor_values(params)
     return out
 
 

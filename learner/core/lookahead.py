@@ -202,7 +202,8 @@ def _chosen(rows: np.ndarray, policy: GreedyPolicy, models: list[OwnModel | None
 
 
 def _same(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Rows equal to within rounding (a command ramped up then down is not bit for bit the same)."""
+    """Rows equal to within 1e-9: the same state reached along two paths (``ramp`` snaps commands to
+    their grid and the model answers recorded values, so this is equality with room for rounding)."""
     return (np.abs(a - b) <= 1e-9).all(axis=-1)
 
 

@@ -82,8 +82,9 @@ class LearnerSettings:
     """Seconds between validation rounds of the population (``learner.service.choosing``)."""
     iteration_budget_s: Annotated[float, Meta(ge=0)] = 0.75
     """Wall-clock seconds after which an iteration's Rprop stops (once ``NFQSettings.min_epochs`` have
-    run; 0: never), counted from the iteration's start, so that with the intake and validation it
-    stays within a second however many rows and sims there are. Beside 2 sims an iteration of 150
+    run; 0: never), counted from the iteration's start, less the last validation round's time in
+    an iteration that validates, so that with the intake and validation it stays within a second
+    however many rows and sims there are. Beside 2 sims an iteration of 150
     epochs takes about 0.4 s and the budget never binds; beside 8 free-running sims the fit gets a
     third of a CPU and 150 epochs took 1.5 s (``tests/bench/transport.py``)."""
     validate_every_iterations: Annotated[int, Meta(ge=1)] = 4

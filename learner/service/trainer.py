@@ -159,7 +159,9 @@ class Trainer:
         process can wait tens of ms for the CPU between two lines, which would count in every
         snapshot's latency."""
         budget = self.settings.iteration_budget_s
-        deadline = time.monotonic() + budget if budget else None
+        validating = self.chooser.due()
+        # A round of validation is inside the budget too: Rprop stops as much earlier as the last round took.
+        deadline = time.monotonic() + budget - (self.validation_s if validating else 0.0) if budget else None
         self.take_new_rows()
         if self.nfq.patterns.rows[0] == 0:
             return None
@@ -169,7 +171,7 @@ class Trainer:
         self.iteration_s = time.perf_counter() - began
         draw = self.nfq.last_draw
         self.drawn = self.feed.rows_by_kind(None if draw is None else draw[0])
-        if self.chooser.due():
+        if validating:
             self._follow_model()
             began = time.perf_counter()
             self.chooser.consider(self.model)

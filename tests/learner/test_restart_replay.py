@@ -108,3 +108,20 @@ def test_an_iteration_past_its_budget_stops_its_fit_at_min_epochs_and_one_within
         epochs[budget] = trainer.report.epochs.tolist()
         trainer.close(checkpoint=False)
     assert epochs == {1e-9: [5, 5], 600.0: [30, 30]}
+
+
+def test_an_iteration_that_validates_leaves_its_budget_the_last_round_s_time_and_one_that_does_not_keeps_it(tmp_path):
+    """A validation round counts in the iteration's wall clock too: where one is due, Rprop stops
+    as much before ``iteration_budget_s`` as the last round took."""
+    nfq = learner_nfq(["population=2", "min_epochs=5", "max_epochs=30", "tolerance=0.0"])
+    store = DatasetStore(tmp_path)
+    store_all(store, stored_run())
+    trainer = Trainer(TrainerConfig(LearnerSettings(nfq=nfq, iteration_budget_s=600.0), "run", str(tmp_path), "learner-test"))
+    trainer.validation_s = 600.0  # as if the last round had taken the whole budget
+    assert trainer.chooser.due()
+    trainer.iterate()
+    assert trainer.report.epochs.tolist() == [5, 5] and trainer.chooser.rounds == 1
+    trainer.validation_s = 600.0
+    trainer.iterate()  # the next round waits for its seconds and iterations: the whole budget is the fit's
+    assert trainer.report.epochs.tolist() == [30, 30] and trainer.chooser.rounds == 1
+    trainer.close(checkpoint=False)

@@ -67,6 +67,11 @@ class RunKeys:
     def transitions(self, actor: str = "*") -> str:
         return f"{self.base}/actor/{_actor_part(actor)}/transitions"
 
+    def transitions_wake(self) -> str:
+        """A key among every actor's transitions that no actor may send on (its id is no actor's):
+        the learner wakes its own receiver with it at a stop."""
+        return f"{self.base}/actor/wake/transitions"
+
     def episodes(self, actor: str = "*") -> str:
         return f"{self.base}/actor/{_actor_part(actor)}/episodes"
 

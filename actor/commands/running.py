@@ -65,12 +65,13 @@ def check_common(args: argparse.Namespace) -> None:
         SnapshotVerifier(args.verify_key, args.run)  # a KeyFileError (a ValueError) names the file
 
 
-def courier_launch(args: argparse.Namespace, actor: str, simulator: str, gathers: bool) -> CourierLaunch:
-    """What the courier of ``actor`` is started with (``gathers``: a simulator not paced at 50 Hz)."""
+def courier_launch(args: argparse.Namespace, actor: str, simulator: str, pace: str) -> CourierLaunch:
+    """What the courier of ``actor`` is started with (``pace``: its loop's, ``LoopSettings.pace``)."""
     state_dir = Path(args.state_dir) if args.state_dir else default_state_dir(args.run, actor)
     network = transport.NetworkOptions.from_args(args)
     return CourierLaunch(CourierIdentity(args.run, actor, simulator, state_dir, args.verify_key),
-                         settings_from(args, CourierSettings, preset(actor, gathers)),
+                         settings_from(args, CourierSettings, preset(actor, gathers=pace != "realtime" and simulator != "cart",
+                                                                   free_running=pace == "free" and simulator != "cart")),
                          network.zenoh_config, network.connect, network.listen, args.rerun_save, args.rerun_connect)
 
 
@@ -130,7 +131,7 @@ def run_actor(args: argparse.Namespace, actor: str, simulator: str, env: SimEnvi
     own, placed on the ``partition``'s other CPUs, and its loop then moves to the control core,
     enters real-time scheduling (``priority`` > 0), freezes the collector and connects to the
     device last: from there on every 20 ms status must be answered."""
-    launch = courier_launch(args, actor, simulator, gathers=settings.pace != "realtime" and simulator != "cart")
+    launch = courier_launch(args, actor, simulator, settings.pace)
     stop = stop_event(args.seconds)
     if courier_in_thread:
         block = SharedBlock(RING_ROWS)

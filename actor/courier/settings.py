@@ -9,6 +9,8 @@ How an actor sends depends on what it is (``preset``):
 | the cart                           | every tick (10 ms)               | no bound (never waits) | INTERACTIVE_HIGH |
 | a simulator paced at 50 Hz         | every tick                       | at most 200k          | INTERACTIVE_HIGH |
 | a simulator not paced at 50 Hz     | 1024 rows, or 0.25 s             | at most 200k          | DATA_LOW         |
+
+A free-running simulator's courier ticks every 50 ms, the others' every 10 ms.
 """
 
 from __future__ import annotations
@@ -23,6 +25,9 @@ SIMULATOR_FLOW = {"max_unacked_rows": 200_000}
 """Simulators run no further ahead of the learner than 200k unacknowledged rows (CourierSettings)."""
 GATHERED_BATCHES = {"min_batch_rows": 1024, "max_batch_wait_s": 0.25, "urgent": False}
 """How simulators that are not paced at 50 Hz send: large batches (a paced one, like the cart, sends every tick)."""
+FREE_RUNNING = {"tick_s": 0.05}
+"""A free-running simulator's courier ticks every 50 ms: its batches gather a thousand rows anyway,
+and every tick costs the CPU it shares with the fit a wake-up and some Python."""
 
 
 @dataclass(frozen=True)
@@ -79,8 +84,9 @@ class CourierSettings:
     journal and goes out at the next start)."""
 
 
-def preset(actor: str, gathers: bool) -> CourierSettings:
-    """The settings an actor sends with (module doc): a simulator's flow bound, and large batches
-    for one that ``gathers`` (not paced at 50 Hz)."""
-    changes = {**(SIMULATOR_FLOW if actor_source(actor) == "sim" else {}), **(GATHERED_BATCHES if gathers else {})}
+def preset(actor: str, gathers: bool, free_running: bool = False) -> CourierSettings:
+    """The settings an actor sends with (module doc): a simulator's flow bound, large batches for
+    one that ``gathers`` (not paced at 50 Hz), and a slower tick for one ``free_running``."""
+    changes = {**(SIMULATOR_FLOW if actor_source(actor) == "sim" else {}), **(GATHERED_BATCHES if gathers else {}),
+               **(FREE_RUNNING if free_running else {})}
     return dataclasses.replace(CourierSettings(), **changes)

@@ -33,8 +33,6 @@ QUEUE_LIMIT = 8192
 """Batches waiting per queue at most; more are dropped unacknowledged, and their actors send them again."""
 CHANNEL_SIZE = 65_536
 """Samples Zenoh holds for the receiver (far more than flow control lets the actors have in flight)."""
-IDLE_S = 0.0005
-"""The receiver's nap when nothing waits (the most a batch waits to be looked at)."""
 SWITCH_INTERVAL_S = 0.001
 """The learner process's GIL switch interval: a thread that wants the GIL (the snapshot's
 publisher, the committer) gets it within 1 ms of a busy receiver, not Python's default 5."""
@@ -132,11 +130,18 @@ class Ingest:
 
     def stop(self) -> None:
         self._stop.set()
+        try:
+            self.session.put(self.keys.transitions_wake(), b"")  # the receiver may be waiting in Zenoh's channel
+        except zenoh.ZError as error:
+            log.warning("could not wake the receiver to stop it: %s", error)
         for thread in self._threads:
             if thread.is_alive():
                 thread.join(timeout=5)
         self._commit()  # whatever came last is durable and acknowledged too
         sys.setswitchinterval(self._switch_interval)
+        if self._threads[0].is_alive():  # still in Zenoh's channel (the wake-up lost): closing the session ends it
+            log.warning("the receiver did not stop within 5 s; its subscriber goes with the session")
+            return
         try:
             self._sub_transitions.undeclare()  # (episode summaries are for watchers: the rows carry the ends)
         except zenoh.ZError:
@@ -147,22 +152,27 @@ class Ingest:
     def _sort_arrivals(self) -> None:
         """Every sample waiting in Zenoh's channel into its queue (a few microseconds each)."""
         while (sample := self._sub_transitions.try_recv()) is not None:
-            queue = self._urgent if sample.priority in URGENT else self._bulk
-            if len(queue) >= QUEUE_LIMIT:  # a flood beyond flow control: dropped unacknowledged, so sent again
-                self.overflowed += 1
-                continue
-            queue.append(sample)
+            self._sort(sample)
+
+    def _sort(self, sample: zenoh.Sample) -> None:
+        queue = self._urgent if sample.priority in URGENT else self._bulk
+        if len(queue) >= QUEUE_LIMIT:  # a flood beyond flow control: dropped unacknowledged, so sent again
+            self.overflowed += 1
+            return
+        queue.append(sample)
 
     def _receive_loop(self) -> None:
         """Take the urgent batches first: between any two bulk batches, whatever came meanwhile is
-        sorted, so that an urgent one waits for one bulk batch at most."""
+        sorted, so that an urgent one waits for one bulk batch at most. With nothing waiting it
+        blocks in Zenoh's channel, without the GIL, until a sample comes (``stop`` sends one): a
+        nap of 0.5 ms between looks cost 7 % of a CPU here, a wake-up taking about 37 us."""
         while not self._stop.is_set():
             self._sort_arrivals()
             queue = self._urgent or self._bulk
-            if not queue:
-                time.sleep(IDLE_S)
-                continue
-            self._accept(queue.popleft())
+            if queue:
+                self._accept(queue.popleft())
+            else:
+                self._sort(self._sub_transitions.recv())
 
     def _accept(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)

@@ -26,20 +26,23 @@ def test_the_sim_actor_s_flags_default_to_its_settings():
     assert sim.chosen_niceness(sim.build_parser().parse_args(["--count", "8", "--nice", "1"])) == 1
     assert settings_from(args, LoopSettings, LoopSettings(block_when_full=True)) == LoopSettings(
         pace="snapshot", episodes_per_snapshot=1, block_when_full=True)
-    launch = courier_launch(args, "sim-c-0", "physics", gathers=True)
+    launch = courier_launch(args, "sim-c-0", "physics", "snapshot")
     assert launch.settings.drain_seconds == CourierSettings().drain_seconds == 3.0
-    assert (launch.settings.min_batch_rows, launch.settings.max_unacked_rows) == (1024, 200_000)
+    assert (launch.settings.min_batch_rows, launch.settings.max_unacked_rows, launch.settings.tick_s) == (1024, 200_000, 0.01)
+    free = courier_launch(sim.build_parser().parse_args(["--pace", "free"]), "sim-c-0", "physics", "free")
+    assert (free.settings.min_batch_rows, free.settings.tick_s) == (1024, 0.05)  # it ticks slower, it gathers anyway
     given = sim.build_parser().parse_args(["--pace", "realtime", "--episodes-per-snapshot", "3", "--drain-seconds", "0.5",
                                            "--connect", "tcp/127.0.0.1:9"])
     assert settings_from(given, LoopSettings, LoopSettings()) == LoopSettings(pace="realtime", episodes_per_snapshot=3)
-    launch = courier_launch(given, "sim-c-0", "physics", gathers=False)
+    launch = courier_launch(given, "sim-c-0", "physics", "realtime")
+    assert (launch.settings.min_batch_rows, launch.settings.tick_s) == (1, 0.01)
     assert launch.settings.drain_seconds == 0.5 and launch.network.connect == ("tcp/127.0.0.1:9",)
 
 
 def test_the_hardware_actor_s_flags(tmp_path):
     args = hardware.build_parser().parse_args(["--port", "/dev/x", "--state-dir", str(tmp_path)])
     assert (args.id, args.priority, args.drain_seconds) == ("cart-0", 50, None)   # None: the dataclass's default
-    launch = courier_launch(args, args.id, "cart", gathers=False)
+    launch = courier_launch(args, args.id, "cart", "free")  # the cart's courier is the cart's, whatever the pace
     assert launch.identity.state_dir == tmp_path and launch.settings == CourierSettings()
     help_text = hardware.build_parser().format_help()
     assert "(default 3.0)" in " ".join(help_text.split())

@@ -49,6 +49,29 @@ def test_the_carts_batches_are_stored_before_a_flood_of_simulator_batches_alread
     assert ingest.actor_figures()["cart-0"]["transition_latency_p99_ms"] >= 0
 
 
+def test_a_receiver_waiting_with_nothing_to_do_stores_a_batch_as_it_comes_and_stops_at_once(sessions, tmp_path):
+    actor_session, learner_session = sessions
+    keys = RunKeys(RUN)
+    store = DatasetStore(tmp_path)
+    ingest = Ingest(learner_session, keys, store, "learner-test")
+    cart = actor_session.declare_publisher(keys.transitions("cart-0"), priority=zenoh.Priority.INTERACTIVE_HIGH)
+    ingest.start()
+    time.sleep(0.5)  # the sessions see each other's subscriptions; the receiver waits in Zenoh's channel
+    sent = time.monotonic()
+    cart.put(wire.encode(transitions(n=1, actor="cart-0", first_seq=0)))
+    while store.rows < 1 and time.monotonic() - sent < 5:
+        time.sleep(0.001)
+    stored_after = time.monotonic() - sent
+    time.sleep(0.3)  # waiting again, nothing coming
+    began = time.monotonic()
+    ingest.stop()
+    stopped_after = time.monotonic() - began
+    store.close()
+    assert store.rows == 1 and stored_after < 0.5
+    assert not any(thread.is_alive() for thread in ingest._threads) and stopped_after < 2.0  # (a join waits 5 s)
+    assert ingest.rejections.total == 0  # the stop's own wake-up is not taken for a batch
+
+
 def test_latencies_keep_a_cart_batch_whole_and_sample_a_simulator_batch_with_its_extremes():
     latencies = Latencies(window_s=60, size=1000)
     for value in (1.0, 2.0, 3.0):

@@ -1,6 +1,6 @@
 """The courier itself: its parts composed, and the tick that drives them.
 
-Every tick (``tick_s``, 10 ms):
+Every tick (``tick_s``: 10 ms, a free-running simulator's 50 ms, ``actor.courier.settings``):
 
 | order | part                       | what happens                                                   |
 |-------|----------------------------|----------------------------------------------------------------|

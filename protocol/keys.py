@@ -69,7 +69,7 @@ class RunKeys:
 
     def transitions_wake(self) -> str:
         """A key among every actor's transitions that no actor may send on (its id is no actor's):
-        the learner wakes its own receiver with it at a stop."""
+        the learner wakes its own receiver with it at a stop, a put that never leaves its session."""
         return f"{self.base}/actor/wake/transitions"
 
     def episodes(self, actor: str = "*") -> str:

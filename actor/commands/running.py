@@ -69,9 +69,10 @@ def courier_launch(args: argparse.Namespace, actor: str, simulator: str, pace: s
     """What the courier of ``actor`` is started with (``pace``: its loop's, ``LoopSettings.pace``)."""
     state_dir = Path(args.state_dir) if args.state_dir else default_state_dir(args.run, actor)
     network = transport.NetworkOptions.from_args(args)
+    simulated = simulator != "cart"
+    settings = preset(actor, gathers=simulated and pace != "realtime", free_running=simulated and pace == "free")
     return CourierLaunch(CourierIdentity(args.run, actor, simulator, state_dir, args.verify_key),
-                         settings_from(args, CourierSettings, preset(actor, gathers=pace != "realtime" and simulator != "cart",
-                                                                   free_running=pace == "free" and simulator != "cart")),
+                         settings_from(args, CourierSettings, settings),
                          network.zenoh_config, network.connect, network.listen, args.rerun_save, args.rerun_connect)
 
 

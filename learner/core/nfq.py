@@ -288,17 +288,19 @@ class NFQ:
                          and crossed <= s.reset_until * s.episodes)
         return due
 
-    def iterate(self, deadline: float | None = None) -> IterationReport:
+    def iterate(self, deadline: float | None = None, fit_rows: int | None = None) -> IterationReport:
         """``iterations`` NFQ iterations on every row so far: targets from the current network,
         a reset where due (after the first targets, as the authors do), then Rprop (which stops at
-        ``deadline``, a ``time.monotonic()`` value, once ``min_epochs`` have run)."""
+        ``deadline``, a ``time.monotonic()`` value, once ``min_epochs`` have run). ``fit_rows``, where
+        given, draws that many rows in place of the settings' ``fit_rows``."""
         first = self.settings[0]
         self.last_draw = None
         inputs, next_states, costs, bootstrap, row_weight = self.patterns.view(self.source_weights, first.weigh_repeats)
         bound = self.patterns.bound[:, :inputs.shape[-1]] if first.return_bound else None
-        if first.fit_rows and inputs.shape[-1] > first.fit_rows:
+        draw = fit_rows or first.fit_rows
+        if draw and inputs.shape[-1] > draw:
             inputs, next_states, costs, bootstrap, row_weight = self._draw_rows(
-                first.fit_rows, inputs, next_states, costs, bootstrap, row_weight)
+                draw, inputs, next_states, costs, bootstrap, row_weight)
             bound = None if bound is None else torch.gather(bound, 1, self.last_draw)
         reset = self.resets_due()
         epochs_run = np.zeros(self.lanes, dtype=np.int64)

@@ -131,7 +131,8 @@ class Ingest:
     def stop(self) -> None:
         self._stop.set()
         try:
-            self.session.put(self.keys.transitions_wake(), b"")  # the receiver may be waiting in Zenoh's channel
+            # the receiver may be waiting in Zenoh's channel; the wake-up stays in this session
+            self.session.put(self.keys.transitions_wake(), b"", allowed_destination=zenoh.Locality.SESSION_LOCAL)
         except zenoh.ZError as error:
             log.warning("could not wake the receiver to stop it: %s", error)
         for thread in self._threads:

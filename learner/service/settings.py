@@ -87,6 +87,13 @@ class LearnerSettings:
     however many rows and sims there are. Beside 2 sims an iteration of 150
     epochs takes about 0.4 s and the budget never binds; beside 8 free-running sims the fit gets a
     third of a CPU and 150 epochs took 1.5 s (``tests/bench/transport.py``)."""
+    iteration_bound_s: Annotated[float, Meta(ge=0)] = 1.0
+    """The wall clock a whole iteration (new rows, fit, validation) aims to stay within (0: no aim).
+    After one that took longer the next fit draws fewer rows, so that its fit takes what the rest
+    left of the bound (at least an eighth of ``NFQSettings.fit_rows``); after one well within it
+    (under 90 %) a tenth more, up to ``fit_rows``. Beside 2 sims an iteration takes 0.25-0.5 s and
+    the draw stays whole; beside a flood, where ``min_epochs`` on the whole draw outlast the
+    budget, the draw shrinks instead of the snapshots falling behind."""
     validate_every_iterations: Annotated[int, Meta(ge=1)] = 4
     """Iterations between validation rounds at least. A round costs about 0.1 s of CPU (5 networks
     from 100 starts in the model); beside 2 sims an iteration takes about 0.4 s, so ``validate_every_s``
@@ -123,7 +130,8 @@ class LearnerSettings:
     def __post_init__(self) -> None:
         if not self.sim_weight > 0 or self.sim_weight_halflife < 0 or self.sim_window < 0 or self.fit_intake_sim_rows < 0:
             raise ValueError("sim_weight must be > 0, sim_weight_halflife, sim_window and fit_intake_sim_rows >= 0")
-        if self.iteration_budget_s < 0:
-            raise ValueError(f"iteration_budget_s must be >= 0, got {self.iteration_budget_s}")
+        if self.iteration_budget_s < 0 or self.iteration_bound_s < 0:
+            raise ValueError(f"iteration_budget_s and iteration_bound_s must be >= 0, got {self.iteration_budget_s} "
+                             f"and {self.iteration_bound_s}")
         if self.validate_every_iterations < 1:
             raise ValueError(f"validate_every_iterations must be >= 1, got {self.validate_every_iterations}")

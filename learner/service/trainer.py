@@ -88,6 +88,8 @@ class Trainer:
         self.report = None
         self.iteration_s = 0.0
         self.validation_s = 0.0
+        self.draw_rows = config.settings.nfq.fit_rows
+        """Rows the next fit draws (``LearnerSettings.iteration_bound_s``); None: every row."""
         self._rate_mark = (time.monotonic(), 0)
         self.iterations_per_s = 0.0
         self.sim_rows_skipped = 0
@@ -160,14 +162,15 @@ class Trainer:
         snapshot's latency."""
         budget = self.settings.iteration_budget_s
         validating = self.chooser.due()
+        started = time.monotonic()
         # A round of validation is inside the budget too: Rprop stops as much earlier as the last round took.
-        deadline = time.monotonic() + budget - (self.validation_s if validating else 0.0) if budget else None
+        deadline = started + budget - (self.validation_s if validating else 0.0) if budget else None
         self.take_new_rows()
         if self.nfq.patterns.rows[0] == 0:
             return None
         self.feed.weigh()
         began = time.perf_counter()
-        self.report = self.nfq.iterate(deadline)
+        self.report = self.nfq.iterate(deadline, self.draw_rows)
         self.iteration_s = time.perf_counter() - began
         draw = self.nfq.last_draw
         self.drawn = self.feed.rows_by_kind(None if draw is None else draw[0])
@@ -177,6 +180,7 @@ class Trainer:
             self.chooser.consider(self.model)
             self.validation_s = time.perf_counter() - began
         snapshot = self.snapshot()
+        self.draw_rows = next_draw(self.draw_rows, self.settings, time.monotonic() - started, self.iteration_s)
         try:
             wire.encode(snapshot)
         except wire.WireError as error:  # e.g. a fit gone to NaN: actors keep the last good one
@@ -292,6 +296,21 @@ def q_maps(nfq: NFQ, network: Weights | None = None, size: int = 64) -> tuple[np
     greedy = (outputs[:, 1] < outputs[:, 0]).reshape(size, size)
     colours = np.array([[0.12, 0.47, 0.71], [1.0, 0.5, 0.05]])
     return (q_image * 255).astype(np.uint8), (colours[greedy.astype(int)] * 255).astype(np.uint8)
+
+
+def next_draw(rows: int | None, settings: LearnerSettings, took_s: float, fit_s: float) -> int | None:
+    """The rows the next fit draws after an iteration of ``took_s``, ``fit_s`` of it the fit's
+    (``LearnerSettings.iteration_bound_s``): over the bound, as many as let the fit take what the
+    rest left of it (a fit's time grows with its rows once ``min_epochs`` outlast the budget); well
+    within it, a tenth more; never below an eighth of ``fit_rows`` nor above it."""
+    full, bound = settings.nfq.fit_rows, settings.iteration_bound_s
+    if not full or not bound or rows is None:
+        return rows
+    if took_s > bound and fit_s > 0:
+        rows = int(rows * max(bound - (took_s - fit_s), 0.0) / fit_s)
+    elif took_s < 0.9 * bound:
+        rows = int(rows * 1.1) + 1
+    return min(max(rows, full // 8, 256), full)
 
 
 def run_trainer(connection: Connection, config: TrainerConfig) -> None:

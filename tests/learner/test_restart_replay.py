@@ -3,7 +3,8 @@
 The fit keeps every real row and the ``sim_window`` newest simulated rows; a replay that decoded
 and added every stored batch grew with the run (chaos, 10 minutes of 4 sims: the restarted fit's
 first snapshot 52-85 s after the kill). It reads every header, decodes the cart's batches and the
-newest window's sim batches, and counts the rest as the full replay did.
+newest window's sim batches, and counts the rest as the full replay did. The iteration's own
+bounds are here too: its budget, the validation inside it, the draw that shrinks after one too long.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from learner.core.nfq import NFQ
 from learner.service.feed import Feed
 from learner.service.settings import LearnerSettings, learner_nfq
 from learner.service.store import DatasetStore
-from learner.service.trainer import Trainer, TrainerConfig
+from learner.service.trainer import Trainer, TrainerConfig, next_draw
 from protocol import wire
 from protocol.task import TaskSettings
 from tests.learner.test_population import flat_batch
@@ -124,4 +125,27 @@ def test_an_iteration_that_validates_leaves_its_budget_the_last_round_s_time_and
     trainer.validation_s = 600.0
     trainer.iterate()  # the next round waits for its seconds and iterations: the whole budget is the fit's
     assert trainer.report.epochs.tolist() == [30, 30] and trainer.chooser.rounds == 1
+    trainer.close(checkpoint=False)
+
+
+def test_after_an_iteration_over_its_bound_the_next_fit_draws_what_the_rest_leaves_it_and_more_after_short_ones():
+    settings = LearnerSettings(nfq=learner_nfq([]))  # fit_rows 20,000, a bound of 1 s
+    full = settings.nfq.fit_rows
+    assert next_draw(full, settings, took_s=2.0, fit_s=1.5) == full // 3          # the rest took 0.5 s: 0.5 s of fit
+    assert next_draw(full, settings, took_s=3.0, fit_s=0.5) == full // 8          # the rest alone is over: the floor
+    assert next_draw(full // 3, settings, took_s=0.3, fit_s=0.2) == int(full // 3 * 1.1) + 1
+    assert next_draw(full, settings, took_s=0.3, fit_s=0.2) == full               # never above fit_rows
+    assert next_draw(5000, settings, took_s=0.95, fit_s=0.5) == 5000              # near the bound: kept
+    unbound = LearnerSettings(nfq=learner_nfq([]), iteration_bound_s=0.0)
+    assert next_draw(full, unbound, took_s=5.0, fit_s=4.0) == full
+
+
+def test_a_fit_given_fewer_rows_draws_that_many_from_each_lane(tmp_path):
+    store = DatasetStore(tmp_path)
+    store_all(store, stored_run())
+    trainer = Trainer(TrainerConfig(LearnerSettings(nfq=learner_nfq(["population=2", "fit_rows=4000"])), "run",
+                                    str(tmp_path), "learner-test"))
+    trainer.draw_rows = 1000
+    trainer.iterate()
+    assert tuple(trainer.nfq.last_draw.shape) == (2, 1000) and sum(trainer.drawn.values()) == 1000
     trainer.close(checkpoint=False)

@@ -91,8 +91,8 @@ class LearnerSettings:
     """The wall clock a whole iteration (new rows, fit, validation) aims to stay within (0: no aim).
     After one that took longer the next fit draws fewer rows, so that its fit takes what the rest
     left of the bound (at least an eighth of ``NFQSettings.fit_rows``); after one well within it
-    (under 90 %) a tenth more, up to ``fit_rows``. Beside 2 sims an iteration takes 0.25-0.5 s and
-    the draw stays whole; beside a flood, where ``min_epochs`` on the whole draw outlast the
+    (under 90 %) a tenth more, up to ``fit_rows``. Beside 2 sims the draw mostly stays whole (at 236k
+    rows held the fit's part took 0.6 s, a round 0.2 s); beside a flood, where ``min_epochs`` on the whole draw outlast the
     budget, the draw shrinks instead of the snapshots falling behind."""
     validate_every_iterations: Annotated[int, Meta(ge=1)] = 4
     """Iterations between validation rounds at least. A round costs about 0.1 s of CPU (5 networks
